@@ -1,0 +1,55 @@
+# transfusion-edge: the embedded default cell. Works as shipped: an in-process replay publishes a
+# shipped real mocap clip at 120 Hz through Zenoh on loopback, and the pipeline consumes it exactly
+# as it would a live mocap system. Relative paths are relative to this file.
+zenoh:
+  mode: peer
+  listen: ["tcp/127.0.0.1:7447"]   # any local Zenoh subscriber can connect here
+  connect: []                      # a deployment points this at its router instead
+  multicast_scouting: false
+  # config_file: zenoh-secure/predictor.json5   # a full Zenoh configuration (TLS, auth, ACL) instead
+  prefix: hrc
+  cell: cell1                      # keys: hrc/cell1/skeleton/<track> in, hrc/cell1/prediction/<track> out
+
+source:
+  kind: replay                     # zenoh: a live mocap publisher; replay: the embedded demo source
+  replay:
+    path: ../edge/assets/demo_clips.npz
+    subject: S02
+    rate_hz: 120                   # the clips are 50 Hz; published at 120 Hz like a mocap system
+    speed: 1.0
+    loop: true
+    tracks: 1
+
+skeleton:
+  joint_names: null                # the input's joint names in order; null: the model's own
+  mapping: {}                      # input joint name -> model joint name
+  up_axis: y
+  frame_id: cell
+
+filter:
+  motion_model: constant_velocity  # or constant_acceleration
+  measurement_std: 0.01            # m
+  process_std: 30.0
+  gate_sigma: 6.0
+  reinit_after: 5
+  max_gap_s: 0.5
+  track_timeout_s: 3.0
+  max_tracks: 16
+
+predictor:
+  checkpoint: ../edge/assets/transfusion-cmu.safetensors
+  hypotheses: 20
+  rate_hz: 10                      # predictions per second per track
+  threads: 2
+
+recording:
+  enabled: true
+  folder: ../recordings
+  segment_mb: 256
+  segment_minutes: 10
+  flush_s: 1.0
+  scene: true
+
+log:
+  level: info
+  status_line: true

@@ -1,0 +1,173 @@
+"""The cell configuration (``configs/cell.yaml``): YAML -> typed dataclasses, validated up front.
+
+Relative paths in the file are relative to the file's own folder. Errors name the file and the key.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from .typedconfig import ConfigError, load_yaml, require
+
+KEY_CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+@dataclass
+class ZenohSection:
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL) instead of the keys above
+    prefix: str = "hrc"
+    cell: str = "cell1"
+
+    def __post_init__(self):
+        for name in ("prefix", "cell"):
+            value = getattr(self, name)
+            require(all(KEY_CHUNK.match(c) for c in value.split("/")), name,
+                    f"must be '/'-separated chunks of letters, digits, '_' or '-', got {value!r}")
+        for name in ("listen", "connect"):
+            for e in getattr(self, name):
+                require(bool(re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", e)), name,
+                        f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+
+    @property
+    def base(self) -> str:
+        return f"{self.prefix}/{self.cell}"
+
+
+@dataclass
+class ReplaySection:
+    """The embedded source: a dataset clip (npz) or a recording (mcap) published through Zenoh in-process."""
+
+    path: str = "../edge/assets/demo_clips.npz"
+    subject: str | None = None  # npz: default the first subject
+    clip: str | None = None  # npz: default every clip of the subject, one after another
+    rate_hz: float | None = None  # publish rate (interpolated); default the clip's own
+    speed: float = 1.0
+    loop: bool = True
+    tracks: int = 1  # publish this many people (the same clip, shifted in space and time)
+
+    def __post_init__(self):
+        require(self.speed > 0, "speed", f"must be positive, got {self.speed}")
+        require(self.tracks >= 1, "tracks", "must be at least 1")
+        require(self.rate_hz is None or 1 <= self.rate_hz <= 1000, "rate_hz", "must be in 1..1000 Hz")
+
+
+@dataclass
+class SourceSection:
+    kind: Literal["zenoh", "replay"] = "replay"
+    replay: ReplaySection = field(default_factory=ReplaySection)
+
+
+@dataclass
+class SkeletonSection:
+    joint_names: list[str] | None = None  # the input's joints, in order; default: the model's
+    mapping: dict[str, str] = field(default_factory=dict)  # input joint name -> model joint name
+    up_axis: Literal["x", "y", "z"] = "y"  # the cell frame's up axis
+    frame_id: str = "cell"
+
+
+@dataclass
+class FilterSection:
+    motion_model: Literal["constant_velocity", "constant_acceleration"] = "constant_velocity"
+    measurement_std: float = 0.01  # m, per axis
+    process_std: float = 30.0  # white-noise acceleration (cv, m/s^2) or jerk (ca, m/s^3) density
+    gate_sigma: float = 6.0  # Mahalanobis distance beyond which a joint measurement is an outlier
+    reinit_after: int = 5  # consecutive rejections of a joint after which it is re-initialised on its measurement
+    max_gap_s: float = 0.5  # a longer gap in a track's capture times resets the track
+    track_timeout_s: float = 3.0  # a track with no frame for this long (receive time) expires
+    max_tracks: int = 16
+    future_tolerance_s: float = 1.0  # capture stamps more than this ahead of the local clock are refused
+    max_age_s: float = 10.0  # capture stamps more than this behind the local clock are refused
+    max_abs_coordinate: float = 50.0  # m; beyond it a coordinate is absurd
+
+    def __post_init__(self):
+        for name in ("measurement_std", "process_std", "gate_sigma", "max_gap_s", "track_timeout_s",
+                     "future_tolerance_s", "max_age_s", "max_abs_coordinate"):
+            require(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
+        require(self.reinit_after >= 1, "reinit_after", "must be at least 1")
+        require(self.max_tracks >= 1, "max_tracks", "must be at least 1")
+
+
+@dataclass
+class PredictorSection:
+    checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
+    hypotheses: int = 20
+    rate_hz: float = 10.0  # predictions per second per track
+    ddim_steps: int | None = None  # default: the checkpoint's sampling
+    sampler: Literal["ddim", "dpmsolver"] | None = None
+    guidance_scale: float | None = None
+    precision: Literal["fp32", "bf16", "int8"] | None = None
+    warm_start_step: int | None = None
+    threads: int = 2
+    max_batch_tracks: int = 8
+    seed: int | None = None
+
+    def __post_init__(self):
+        require(1 <= self.hypotheses <= 1000, "hypotheses", f"must be in 1..1000, got {self.hypotheses}")
+        require(0 < self.rate_hz <= 100, "rate_hz", f"must be in (0, 100], got {self.rate_hz}")
+        require(self.ddim_steps is None or self.ddim_steps >= 1, "ddim_steps", "must be at least 1")
+        require(self.threads >= 1, "threads", "must be at least 1")
+        require(self.max_batch_tracks >= 1, "max_batch_tracks", "must be at least 1")
+
+
+@dataclass
+class RecordingSection:
+    enabled: bool = True
+    folder: str = "../recordings"
+    segment_mb: float = 256.0  # start a new file beyond this size ...
+    segment_minutes: float = 10.0  # ... or this age
+    flush_s: float = 1.0  # a killed process loses at most this much
+    filtered: bool = True  # record the filtered frames
+    prediction_every: int = 10  # record every n-th prediction of a track (50 hypotheses at 10 Hz is ~10 MB/s)
+    scene: bool = True  # a thinned foxglove.SceneUpdate channel (skeleton and hypotheses in 3D)
+    scene_rate_hz: float = 5.0
+    scene_hypotheses: int = 5
+
+    def __post_init__(self):
+        require(self.segment_mb > 0, "segment_mb", "must be positive")
+        require(self.segment_minutes > 0, "segment_minutes", "must be positive")
+        require(0 < self.flush_s <= 1.0, "flush_s", "must be in (0, 1] s")
+        require(self.prediction_every >= 1, "prediction_every", "must be at least 1")
+
+
+@dataclass
+class LogSection:
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    status_line: bool = True  # a compact live line on stderr
+    status_period_s: float = 1.0
+
+
+@dataclass
+class CellConfig:
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
+    source: SourceSection = field(default_factory=SourceSection)
+    skeleton: SkeletonSection = field(default_factory=SkeletonSection)
+    filter: FilterSection = field(default_factory=FilterSection)
+    predictor: PredictorSection = field(default_factory=PredictorSection)
+    recording: RecordingSection = field(default_factory=RecordingSection)
+    log: LogSection = field(default_factory=LogSection)
+    source_file: str = field(default="", init=False)
+
+    def resolve(self, path: str) -> Path:
+        p = Path(path).expanduser()
+        return p if p.is_absolute() or not self.source_file else (Path(self.source_file).parent / p).resolve()
+
+
+def load_config(path: str | Path) -> CellConfig:
+    cfg = load_yaml(path, CellConfig)
+    cfg.source_file = str(path)
+    checks = [("predictor.checkpoint", cfg.predictor.checkpoint)]
+    if cfg.zenoh.config_file:
+        checks.append(("zenoh.config_file", cfg.zenoh.config_file))
+    if cfg.source.kind == "replay":
+        checks.append(("source.replay.path", cfg.source.replay.path))
+    for key, value in checks:
+        if not cfg.resolve(value).is_file():
+            raise ConfigError(str(path), key, f"file not found: {cfg.resolve(value)}")
+    return cfg

@@ -1,0 +1,12 @@
+# K hypotheses of one person's future motion, made from the observed frames up to header.stamp.
+# Key: hrc/<cell>/prediction/<track>. Future frame f (0-based) is at header.stamp + (f + 1) * step.
+std_msgs/Header header        # stamp: capture time of the newest observed frame used; frame_id: the cell frame
+string track_id
+string[] joint_names          # J names
+builtin_interfaces/Duration step  # time between consecutive future frames
+uint32 hypotheses             # K
+uint32 horizon                # F
+float32[] positions           # K x F x J x 3 metres in the cell frame, row-major
+float32[] mean                # F x J x 3: mean over the hypotheses
+float32[] radius90            # F x J: radius around the mean that holds 90% of the hypotheses
+string model                  # the checkpoint that made it (file name and sha256 prefix)

@@ -1,0 +1,121 @@
+"""One-file checkpoints: safetensors weights + JSON metadata. Loading never executes pickled code.
+
+The file holds the model configuration, the skeleton, the data rate, the coordinate mode, the
+normalisation and the (EMA) weights, plus free-form ``info`` (how it was trained, the sampling
+it was made for).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .motion import COORDINATES, Normalisation, Skeleton, feature_count
+from .network import ModelConfig, TransFusion
+
+FORMAT = "transfusion-edge/1"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message says which file and what is wrong."""
+
+
+@dataclass
+class Checkpoint:
+    model: ModelConfig
+    skeleton: Skeleton
+    rate: float
+    coordinates: str
+    normalisation: Normalisation
+    state: dict[str, torch.Tensor]
+    info: dict = field(default_factory=dict)
+
+    def build(self) -> TransFusion:
+        net = TransFusion(self.model)
+        net.load_state_dict(self.state)
+        return net.eval()
+
+
+def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
+    """Write atomically: a temporary file in the same folder, fsynced, then renamed over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"net.{k}": v.detach().float().contiguous().cpu() for k, v in ckpt.state.items()}
+    tensors["normalisation.mean"] = torch.as_tensor(np.asarray(ckpt.normalisation.mean, np.float32))
+    tensors["normalisation.std"] = torch.as_tensor(np.asarray(ckpt.normalisation.std, np.float32))
+    meta = {
+        "format": FORMAT,
+        "model": json.dumps(ckpt.model.to_dict()),
+        "skeleton": json.dumps(ckpt.skeleton.to_dict()),
+        "rate": repr(float(ckpt.rate)),
+        "coordinates": ckpt.coordinates,
+        "info": json.dumps(ckpt.info),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.chmod(tmp, 0o644)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        tensors = load_file(str(path))
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint (truncated or corrupt?): {exc}") from exc
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+    try:
+        model = ModelConfig.from_dict(json.loads(meta["model"]))
+        skeleton = Skeleton.from_dict(json.loads(meta["skeleton"]))
+        rate = float(meta["rate"])
+        coordinates = meta["coordinates"]
+        info = json.loads(meta.get("info", "{}"))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad metadata: {exc}") from exc
+    if coordinates not in COORDINATES:
+        raise CheckpointError(f"{path}: coordinates {coordinates!r} not one of {COORDINATES}")
+    expected = feature_count(skeleton.joints, coordinates)
+    if model.features != expected:
+        raise CheckpointError(f"{path}: model has {model.features} features but a {skeleton.joints}-joint skeleton "
+                              f"in {coordinates} coordinates needs {expected}")
+    state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+    reference = TransFusion(model).state_dict()
+    missing = sorted(set(reference) - set(state))
+    unexpected = sorted(set(state) - set(reference))
+    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in reference.items()
+             if k in state and state[k].shape != v.shape]
+    if missing or unexpected or wrong:
+        raise CheckpointError(f"{path}: weights do not match the model configuration: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}")
+    for k, v in state.items():
+        if not torch.isfinite(v).all():
+            raise CheckpointError(f"{path}: weight {k} holds NaN or infinite values")
+    try:
+        norm = Normalisation(tensors["normalisation.mean"].numpy(), tensors["normalisation.std"].numpy())
+    except KeyError as exc:
+        raise CheckpointError(f"{path}: missing tensor {exc}") from exc
+    if norm.mean.shape != (model.features,) or norm.std.shape != (model.features,) or (norm.std <= 0).any():
+        raise CheckpointError(f"{path}: normalisation must be {model.features} means and positive deviations")
+    return Checkpoint(model, skeleton, rate, coordinates, norm, state, info)

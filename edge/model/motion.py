@@ -1,0 +1,182 @@
+"""Skeletons and the two coordinate modes in which the network sees motion.
+
+``root_relative`` (the benchmark's): every joint minus the root, root dropped -> ``3 (J - 1)`` features.
+``global``: feature 0 is the root trajectory relative to the last observed root position, the others
+are root-relative joints -> ``3 J`` features; hypotheses can then be placed in the cell's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+COORDINATES = ("root_relative", "global")
+AXES = "xyz"
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    joint_names: tuple[str, ...]
+    parents: tuple[int, ...]
+    up_axis: str = "y"
+
+    def __post_init__(self) -> None:
+        if len(self.joint_names) != len(self.parents):
+            raise ValueError(f"{len(self.joint_names)} joint names but {len(self.parents)} parents")
+        if len(set(self.joint_names)) != len(self.joint_names):
+            raise ValueError("joint names must be unique")
+        if self.parents and self.parents[0] != -1:
+            raise ValueError("joint 0 must be the root (parent -1)")
+        for j, p in enumerate(self.parents[1:], start=1):
+            if not 0 <= p < j:
+                raise ValueError(f"joint {j} ({self.joint_names[j]}) has parent {p}; parents must precede children")
+        if self.up_axis not in AXES:
+            raise ValueError(f"up_axis must be one of x, y, z, got {self.up_axis!r}")
+
+    @property
+    def joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def up_index(self) -> int:
+        return AXES.index(self.up_axis)
+
+    def mirror_permutation(self) -> np.ndarray:
+        """Index of each joint's left/right twin (itself for central joints), found from the names.
+
+        A twin is the name with a left/right prefix or suffix swapped (``LHip``/``RHip``,
+        ``LeftArm``/``RightArm``, ``l_knee``/``r_knee``, ``hip.L``/``hip.R``) that exists in the skeleton.
+        """
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        pairs = [("Left", "Right"), ("left", "right"), ("L", "R"), ("l", "r")]
+        pairs += [(b, a) for a, b in pairs]
+        perm = np.arange(self.joints)
+        for i, name in enumerate(self.joint_names):
+            for a, b in pairs:
+                candidates = []
+                if name.startswith(a):
+                    candidates.append(b + name[len(a):])
+                if name.endswith(a):
+                    candidates.append(name[: len(name) - len(a)] + b)
+                twin = next((c for c in candidates if c in index and c != name), None)
+                if twin is not None:
+                    perm[i] = index[twin]
+                    break
+        if not np.array_equal(perm[perm], np.arange(self.joints)):
+            raise ValueError("left/right joint pairing from the names is not symmetric")
+        return perm
+
+    def subset(self, names: list[str]) -> tuple["Skeleton", np.ndarray]:
+        """The skeleton restricted to ``names`` (root first); parents skip removed joints."""
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        missing = [n for n in names if n not in index]
+        if missing:
+            raise ValueError(f"joints not in the skeleton: {missing}")
+        keep = [index[n] for n in names]
+        if keep[0] != 0:
+            raise ValueError("a joint subset must start with the root joint")
+        parents = []
+        for j in keep:
+            p = self.parents[j]
+            while p >= 0 and p not in keep:
+                p = self.parents[p]
+            parents.append(keep.index(p) if p >= 0 else -1)
+        return Skeleton(tuple(names), tuple(parents), self.up_axis), np.asarray(keep)
+
+    def bone_lengths(self, positions: np.ndarray) -> np.ndarray:
+        """``[..., J, 3]`` -> ``[..., J - 1]`` lengths of the bones to each non-root joint."""
+        child = np.arange(1, self.joints)
+        parent = np.asarray(self.parents[1:])
+        return np.linalg.norm(positions[..., child, :] - positions[..., parent, :], axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"joint_names": list(self.joint_names), "parents": list(self.parents), "up_axis": self.up_axis}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Skeleton":
+        return cls(tuple(d["joint_names"]), tuple(int(p) for p in d["parents"]), d.get("up_axis", "y"))
+
+
+def feature_count(joints: int, coordinates: str) -> int:
+    if coordinates not in COORDINATES:
+        raise ValueError(f"coordinates must be one of {COORDINATES}, got {coordinates!r}")
+    return 3 * (joints - 1) if coordinates == "root_relative" else 3 * joints
+
+
+def to_features(positions, observed: int, coordinates: str):
+    """``[..., N, J, 3]`` positions -> (``[..., N, D]`` features, ``[..., 3]`` anchor = last observed root)."""
+    xp = _namespace(positions)
+    root = positions[..., :, :1, :]
+    rel = positions[..., :, 1:, :] - root
+    anchor = positions[..., observed - 1, 0, :]
+    if coordinates == "root_relative":
+        feats = rel
+    elif coordinates == "global":
+        feats = xp.concatenate([root - anchor[..., None, None, :], rel], axis=-2) if xp is np else \
+            xp.cat([root - anchor[..., None, None, :], rel], dim=-2)
+    else:
+        raise ValueError(f"coordinates must be one of {COORDINATES}, got {coordinates!r}")
+    return feats.reshape(*feats.shape[:-2], -1), anchor
+
+
+def from_features(features, anchor, coordinates: str):
+    """Inverse of :func:`to_features`: ``[..., N, D]`` + anchor ``[..., 3]`` -> ``[..., N, J, 3]``.
+
+    In ``root_relative`` mode the root is held at the anchor (the model does not predict it).
+    """
+    xp = _namespace(features)
+    f = features.reshape(*features.shape[:-1], -1, 3)
+    a = anchor[..., None, None, :]
+    if coordinates == "root_relative":
+        root = xp.zeros_like(f[..., :1, :]) + a
+        cat = [root, f + root]
+    else:
+        root = f[..., :1, :] + a
+        cat = [root, f[..., 1:, :] + root]
+    return xp.concatenate(cat, axis=-2) if xp is np else xp.cat(cat, dim=-2)
+
+
+def pose_features(positions):
+    """Root-relative pose with the root dropped, the benchmark's evaluation space: ``[..., 3 (J - 1)]``."""
+    rel = positions[..., 1:, :] - positions[..., :1, :]
+    return rel.reshape(*rel.shape[:-2], -1)
+
+
+def _namespace(a):
+    if isinstance(a, np.ndarray):
+        return np
+    import torch
+
+    return torch
+
+
+@dataclass
+class Normalisation:
+    """Per-feature affine map applied in the time domain before the DCT (identity by default)."""
+
+    mean: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    std: np.ndarray = field(default_factory=lambda: np.ones(0, np.float32))
+
+    @classmethod
+    def identity(cls, features: int) -> "Normalisation":
+        return cls(np.zeros(features, np.float32), np.ones(features, np.float32))
+
+
+def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
+    """Per-joint, per-frame mean of ``[..., K, F, J, 3]`` hypotheses and the radius holding ``quantile`` of them."""
+    mean = hypotheses.mean(axis=-4)
+    radius = np.quantile(np.linalg.norm(hypotheses - np.expand_dims(mean, -4), axis=-1), quantile, axis=-3)
+    return mean, radius
+
+
+def resample(clip: np.ndarray, src_rate: float, dst_rate: float) -> np.ndarray:
+    """Linear interpolation in time of ``[T, ...]`` frames from ``src_rate`` to ``dst_rate`` (identity if equal)."""
+    if abs(src_rate - dst_rate) < 1e-9 or len(clip) < 2:
+        return clip
+    duration = (len(clip) - 1) / src_rate
+    pos = np.arange(0.0, duration + 1e-9, 1.0 / dst_rate) * src_rate
+    i0 = np.clip(np.floor(pos).astype(int), 0, len(clip) - 1)
+    i1 = np.clip(i0 + 1, 0, len(clip) - 1)
+    w = (pos - i0).reshape(-1, *([1] * (clip.ndim - 1)))
+    return ((1 - w) * clip[i0] + w * clip[i1]).astype(clip.dtype)

@@ -1,0 +1,131 @@
+"""From observed skeletons to hypotheses: the one code path used by the edge runtime, eval and bench.
+
+``MotionPredictor(checkpoint, sampling).predict(observed [B, H, J, 3], K) -> [B, K, F, J, 3]``
+(positions in the frame of the input, metres). Pure torch/numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from .checkpoint import Checkpoint
+from .dct import dct_basis, from_dct, pad_observation, to_dct
+from .diffusion import Guidance, NoiseSchedule, make_sampler
+from .motion import from_features, to_features
+
+log = logging.getLogger(__name__)
+
+PRECISIONS = ("fp32", "bf16", "int8")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    sampler: str = "ddim"  # ddim | dpmsolver
+    ddim_steps: int = 100  # network evaluations (times two with classifier-free guidance != 1)
+    guidance: bool = True  # the paper's noisy-observation guidance (Eq. 11)
+    guidance_scale: float = 1.0  # classifier-free guidance; 1.0 reproduces the paper
+    eta: float = 0.0
+    precision: str = "fp32"  # fp32 | bf16 | int8
+    warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
+    spacing: str = "auto"  # trailing | leading | auto (leading for eps-prediction, as the published code)
+
+    @classmethod
+    def for_checkpoint(cls, ckpt: Checkpoint, **overrides) -> "SamplingConfig":
+        """The sampling a checkpoint was made for (a distilled student records its own), then overrides."""
+        base = cls(**{k: v for k, v in ckpt.info.get("sampling", {}).items() if k in cls.__dataclass_fields__})
+        return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+
+class MotionPredictor:
+    def __init__(self, ckpt: Checkpoint, sampling: SamplingConfig | None = None):
+        self.ckpt = ckpt
+        self.cfg = ckpt.model
+        self.sampling = sampling or SamplingConfig.for_checkpoint(ckpt)
+        if self.sampling.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.sampling.precision!r}")
+        self.net = _prepare(ckpt.build(), self.sampling.precision)
+        self.basis = dct_basis(self.cfg.frames, self.cfg.dct_rows)
+        self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
+        guidance = Guidance(self.basis, self.cfg.observed) if self.sampling.guidance else None
+        self.sampler = make_sampler(self.sampling.sampler, self.schedule, self.cfg.prediction,
+                                    self.sampling.ddim_steps, guidance, self.sampling.guidance_scale,
+                                    self.sampling.eta, self.sampling.spacing)
+        self.mean = torch.as_tensor(ckpt.normalisation.mean, dtype=torch.float32)
+        self.std = torch.as_tensor(ckpt.normalisation.std, dtype=torch.float32)
+
+    @property
+    def observed(self) -> int:
+        return self.cfg.observed
+
+    @property
+    def horizon(self) -> int:
+        return self.cfg.horizon
+
+    @property
+    def rate(self) -> float:
+        return self.ckpt.rate
+
+    def _window_features(self, positions: torch.Tensor):
+        feats, anchor = to_features(positions, self.cfg.observed, self.ckpt.coordinates)
+        return (feats - self.mean) / self.std, anchor
+
+    @torch.no_grad()
+    def predict(self, observed, hypotheses: int, generator: torch.Generator | None = None,
+                previous: np.ndarray | None = None, shift=0) -> np.ndarray:
+        """``observed`` [B, H, J, 3] -> hypotheses [B, K, F, J, 3] (float32 numpy, the input's frame).
+
+        ``previous`` (the last prediction for the same tracks, [B, K, F, J, 3]) and ``shift`` (frames
+        elapsed since it, one per window or one for all) enable the streaming warm start when ``warm_start_step > 0``.
+        """
+        obs = torch.as_tensor(np.asarray(observed, np.float32))
+        if obs.dim() != 4 or obs.shape[1] != self.cfg.observed or obs.shape[-1] != 3:
+            raise ValueError(f"observed must be [B, {self.cfg.observed}, J, 3], got {tuple(obs.shape)}")
+        feats, anchor = self._window_features(obs)
+        observed_dct = to_dct(pad_observation(feats, self.cfg.frames), self.basis)
+        init, start = None, None
+        if previous is not None and self.sampling.warm_start_step > 0:
+            init, start = self._warm_init(obs, np.asarray(previous, np.float32), shift), self.sampling.warm_start_step
+        coeffs = self.sampler.sample(self.net, observed_dct, hypotheses, generator, init=init, start_step=start)
+        future = from_dct(coeffs, self.basis)[..., self.cfg.observed:, :] * self.std + self.mean
+        positions = from_features(future, anchor[:, None, :], self.ckpt.coordinates)
+        return positions.numpy()
+
+    def _warm_init(self, obs: torch.Tensor, previous: np.ndarray, shift) -> torch.Tensor:
+        """Previous hypotheses moved forward by ``shift`` frames (one per window), joined to the new observation."""
+        b, k = previous.shape[:2]
+        prev = torch.as_tensor(previous)
+        shifts = np.clip(np.broadcast_to(np.asarray(shift, int), (b,)), 0, self.cfg.horizon - 1)
+        moved = torch.stack([torch.cat([prev[i, :, s:], prev[i, :, -1:].expand(-1, int(s), -1, -1)], dim=1)
+                             for i, s in enumerate(shifts)])
+        window = torch.cat([obs[:, None].expand(-1, k, -1, -1, -1), moved], dim=2)  # [B, K, N, J, 3]
+        feats, _ = self._window_features(window.reshape(b * k, *window.shape[2:]))
+        return to_dct(feats, self.basis).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
+
+
+def _prepare(net: torch.nn.Module, precision: str) -> torch.nn.Module:
+    if precision == "int8":
+        from torch.ao.quantization import quantize_dynamic
+
+        return quantize_dynamic(net, {torch.nn.Linear}, dtype=torch.qint8)
+    if precision == "bf16":
+        return _Autocast(net)
+    return net
+
+
+class _Autocast(torch.nn.Module):
+    """Run the network under CPU bf16 autocast; outputs back in fp32 for the sampler's arithmetic."""
+
+    def __init__(self, net: torch.nn.Module):
+        super().__init__()
+        self.net = net
+
+    def embed_observation(self, *args, **kwargs):
+        return self.net.embed_observation(*args, **kwargs)
+
+    def forward(self, x, t, cond):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return self.net(x, t, cond).float()

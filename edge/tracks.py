@@ -1,0 +1,99 @@
+"""The people in the cell: per track, timing checks, its Kalman filter (stage 2) and its history (stage 3).
+
+Timing uses the capture stamps in the messages, never arrival time: a duplicate stamp or one older
+than the track's last is refused (counted), a gap longer than ``max_gap_s`` resets the track, a
+stamp too far in the future or the past of the local clock is refused. Tracks appear on their first
+frame and expire after ``track_timeout_s`` without one.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import FilterSection
+from .filter import FilterOutput, JointFilter
+from .ingest import Fault, Frame
+from .window import MotionHistory
+
+log = logging.getLogger(__name__)
+
+MIN_FRAME_SPACING_S = 1e-3  # faster than 1 kHz in capture time is a flood, not mocap
+
+
+@dataclass
+class Track:
+    track_id: str
+    filter: JointFilter
+    history: MotionHistory
+    last_stamp: float | None = None
+    last_received: float = 0.0
+    resets: int = 0
+    frames: int = 0
+    previous: object = None  # the last prediction (for warm starts)
+    previous_stamp: float | None = None
+    next_due: float = 0.0  # local monotonic time of its next prediction
+    extra: dict = field(default_factory=dict)
+
+
+class TrackTable:
+    def __init__(self, joints: int, observed: int, rate: float, cfg: FilterSection):
+        self.joints, self.observed, self.rate, self.cfg = joints, observed, rate, cfg
+        self.tracks: dict[str, Track] = {}
+
+    def _new(self, track_id: str) -> Track:
+        return Track(track_id, JointFilter(self.joints, self.cfg), MotionHistory(self.joints, self.observed, self.rate))
+
+    def accept(self, frame: Frame, now: float) -> tuple[FilterOutput | None, list[Fault]]:
+        """Check the frame's timing, filter it and append it to its track's history."""
+        cfg = self.cfg
+        if frame.stamp > now + cfg.future_tolerance_s:
+            return None, [Fault("future_timestamp", f"capture stamp {frame.stamp - now:+.3f} s ahead of the local "
+                                f"clock (tolerance {cfg.future_tolerance_s} s)", frame.raw, frame.track_id)]
+        if frame.stamp < now - cfg.max_age_s:
+            return None, [Fault("stale_timestamp", f"capture stamp {now - frame.stamp:.3f} s behind the local clock "
+                                f"(limit {cfg.max_age_s} s)", frame.raw, frame.track_id)]
+        track = self.tracks.get(frame.track_id)
+        if track is None:
+            if len(self.tracks) >= cfg.max_tracks:
+                return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
+                                    frame.track_id)]
+            track = self.tracks[frame.track_id] = self._new(frame.track_id)
+            log.info("track %s appeared", frame.track_id)
+        faults: list[Fault] = []
+        if track.last_stamp is not None:
+            dt = frame.stamp - track.last_stamp
+            if dt == 0:
+                return None, [Fault("duplicate", f"capture stamp {frame.stamp:.6f} repeated", frame.raw,
+                                    frame.track_id)]
+            if dt < 0:
+                return None, [Fault("out_of_order", f"capture stamp {-dt:.4f} s older than the track's last",
+                                    frame.raw, frame.track_id)]
+            if dt < MIN_FRAME_SPACING_S:
+                return None, [Fault("flood", f"frames {dt * 1e3:.3f} ms apart in capture time", frame.raw,
+                                    frame.track_id)]
+            if dt > cfg.max_gap_s:
+                track.filter = JointFilter(self.joints, cfg)
+                track.history.clear()
+                track.previous, track.previous_stamp = None, None
+                track.resets += 1
+                log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
+        track.last_stamp = frame.stamp
+        track.last_received = now
+        track.frames += 1
+        out = track.filter.step(frame.stamp, frame.positions, frame.valid, frame.variance)
+        if out.outliers.any():
+            faults.append(Fault("outlier", f"joints {np.flatnonzero(out.outliers).tolist()} rejected by the "
+                                f"{cfg.gate_sigma}-sigma gate", frame.raw, frame.track_id, refused=False))
+        if np.isfinite(out.positions).all():
+            track.history.push(frame.stamp, out.positions)
+        return out, faults
+
+    def expire(self, now: float) -> list[str]:
+        gone = [k for k, t in self.tracks.items() if now - t.last_received > self.cfg.track_timeout_s]
+        for k in gone:
+            del self.tracks[k]
+            log.info("track %s expired", k)
+        return gone

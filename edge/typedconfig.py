@@ -1,0 +1,162 @@
+"""YAML -> typed dataclasses, validated, with errors that name the file and the key.
+
+Used by :mod:`edge.config` (the cell) and :mod:`trainer.config` (training). A dataclass checks its
+own values in ``__post_init__`` by raising :class:`Invalid` with the field name; the loader adds
+the file and the full key path (``predictor.ddim_steps``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, Union
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; ``str()`` names the file, the key and what was expected."""
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key = source, key
+        where = f"{source}: " + (f"key '{key}': " if key else "")
+        super().__init__(where + message)
+
+
+class Invalid(ValueError):
+    """Raised from a dataclass's ``__post_init__``: ``Invalid('field', 'must be > 0, got -1')``."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(message)
+
+
+def require(condition: bool, field: str, message: str) -> None:
+    if not condition:
+        raise Invalid(field, message)
+
+
+_TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
+def _describe(tp) -> str:
+    origin = typing.get_origin(tp)
+    if tp in _TYPE_NAMES:
+        return _TYPE_NAMES[tp]
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (list, tuple):
+        return "a list"
+    if origin is dict:
+        return "a mapping"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(a) if a is not type(None) else "null" for a in typing.get_args(tp))
+    return str(tp)
+
+
+def _convert(value: Any, tp, source: str, key: str):
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, source, key)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(source, key, f"must be {_describe(tp)}, got {value!r}")
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise ConfigError(source, key, f"must be {_describe(tp)}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            raise ConfigError(source, key, f"must be a mapping, got {value!r}")
+        return from_dict(tp, value, source, key)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(source, key, f"must be a list, got {value!r}")
+        args = typing.get_args(tp)
+        item = args[0] if args else Any
+        items = [_convert(v, item, source, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(source, key, f"must be a mapping, got {value!r}")
+        kt, vt = typing.get_args(tp) or (Any, Any)
+        return {_convert(k, kt, source, key): _convert(v, vt, source, f"{key}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(source, key, f"must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(source, key, f"must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(source, key, f"must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(source, key, f"must be a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls, data: dict, source: str = "<config>", prefix: str = ""):
+    """Build dataclass ``cls`` from ``data``; unknown keys, wrong types and invalid values raise ConfigError."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else str(unknown[0])
+        raise ConfigError(source, key, f"unknown key (expected one of: {', '.join(fields)})")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        kwargs[name] = _convert(value, hints[name], source, key)
+    try:
+        return cls(**kwargs)
+    except Invalid as exc:
+        key = f"{prefix}.{exc.field}" if prefix else exc.field
+        raise ConfigError(source, key, str(exc)) from None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(source, prefix, str(exc)) from None
+
+
+def load_yaml(path: str | Path, cls):
+    """Read ``path`` and build ``cls``; a missing file or a YAML syntax error also names the file."""
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(source, "", f"cannot read configuration: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        raise ConfigError(source, "", f"not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(source, "", f"top level must be a mapping, got {type(data).__name__}")
+    return from_dict(cls, data, source)
+
+
+def to_dict(obj) -> dict:
+    return dataclasses.asdict(obj)

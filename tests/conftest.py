@@ -1,0 +1,68 @@
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data"
+SAMPLE = DATA / "cmu_sample.npz"
+SHIPPED_CHECKPOINT = ROOT / "edge" / "assets" / "transfusion-cmu.safetensors"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture(scope="session")
+def sample_dataset():
+    from trainer.data.dataset import load_dataset
+
+    return load_dataset(SAMPLE)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A small real model, trained briefly on the shipped sample (global coordinates, x0-prediction)."""
+    from edge.typedconfig import from_dict
+    from trainer.config import TrainConfig
+    from trainer.train import train
+
+    out = tmp_path_factory.mktemp("tiny")
+    cfg = from_dict(TrainConfig, {
+        "data": {"path": str(SAMPLE), "validation_fraction": 0.0},
+        "model": {"width": 32, "heads": 4, "depth": 3, "ff_width": 64, "dropout": 0.0, "prediction": "x0",
+                  "coordinates": "global", "normalise": True},
+        "optim": {"batch_size": 16, "iterations": 60},
+        "sampling": {"ddim_steps": 5},
+        "run": {"out": str(out), "log_every": 20, "checkpoint_every": 1000},
+    })
+    return train(cfg)
+
+
+def make_frames(n: int = 200, joints: int = 17, rate: float = 50.0, seed: int = 0) -> np.ndarray:
+    """Smooth synthetic motion ``[n, joints, 3]`` (for unit tests that need no real data)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)[:, None, None] / rate
+    base = rng.normal(0, 0.3, (1, joints, 3))
+    freq = rng.uniform(0.2, 1.0, (1, joints, 3))
+    return (base + 0.1 * np.sin(2 * np.pi * freq * t)).astype(np.float32)
+
+
+def meta_of(npz: Path) -> dict:
+    return json.loads(npz.with_name(npz.stem + ".meta.json").read_text())
+
+
+torch.set_num_threads(int(os.environ.get("TEST_TORCH_THREADS", "2")))

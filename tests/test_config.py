@@ -1,0 +1,57 @@
+from pathlib import Path
+
+import pytest
+
+from edge.config import load_config
+from edge.typedconfig import ConfigError
+from tests.conftest import ROOT
+
+CELL = ROOT / "configs" / "cell.yaml"
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "cell.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_shipped_default_loads_and_resolves_paths():
+    cfg = load_config(CELL)
+    assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.zenoh.multicast_scouting is False
+    assert cfg.resolve(cfg.predictor.checkpoint).is_file()
+    assert cfg.resolve(cfg.source.replay.path).is_file()
+
+
+@pytest.mark.parametrize("text, key, words", [
+    ("predictor:\n  hypothesis: 20\n", "predictor.hypothesis", "unknown key"),
+    ("predictor:\n  hypotheses: many\n", "predictor.hypotheses", "must be an integer"),
+    ("predictor:\n  hypotheses: 0\n", "predictor.hypotheses", "must be in 1..1000"),
+    ("filter:\n  motion_model: jerk\n", "filter.motion_model", "one of 'constant_velocity'"),
+    ("zenoh:\n  listen: [\"127.0.0.1:7447\"]\n", "zenoh.listen", "must look like tcp/"),
+    ("recording:\n  flush_s: 5\n", "recording.flush_s", "(0, 1]"),
+    ("log: [1, 2]\n", "log", "must be a mapping"),
+    ("source:\n  replay:\n    speed: -1\n", "source.replay.speed", "must be positive"),
+])
+def test_errors_name_the_file_and_the_key(tmp_path, text, key, words):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    msg = str(info.value)
+    assert str(path) in msg and f"'{key}'" in msg and words in msg, msg
+
+
+def test_yaml_syntax_error_names_file_and_line(tmp_path):
+    path = write(tmp_path, "zenoh:\n  mode: peer\n   bad: [\n")
+    with pytest.raises(ConfigError, match=r"cell.yaml.*line \d+"):
+        load_config(path)
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    path = write(tmp_path, "predictor:\n  checkpoint: nowhere.safetensors\nsource:\n  kind: zenoh\n")
+    with pytest.raises(ConfigError, match="'predictor.checkpoint'.*file not found"):
+        load_config(path)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "absent.yaml")

@@ -1,0 +1,59 @@
+"""The embedded default, as a user runs it: ``edge-predict --config configs/cell.yaml``."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from edge import messages
+from tests.conftest import ROOT
+from tests.zenoh_util import Collector, open_client, wait_connected
+
+
+@pytest.mark.timeout(180)
+def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, port):
+    proc = subprocess.Popen([sys.executable, "-m", "edge.app", "--config", "configs/cell.yaml",
+                             "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(os.environ))
+    client = open_client(port)
+    try:
+        wait_connected(client, "hrc/cell1/alive/predictor", timeout=90)
+        preds = Collector(client, "hrc/cell1/prediction/*")
+        frames = Collector(client, "hrc/cell1/skeleton/*")
+        status = Collector(client, "hrc/cell1/predictor/status")
+        assert preds.wait(1, timeout=30), "no prediction within 30 s"
+        t0 = time.time()
+        time.sleep(8.0)
+        window = [t for *_, t in preds.samples if t0 + 2 <= t <= t0 + 8]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out.decode()[-3000:]
+    rate = len(window) / 6.0
+    msg = messages.decode(preds.samples[-1][1], messages.PREDICTION)
+    assert msg.hypotheses == 20 and msg.horizon == 100 and len(msg.joint_names) == 17
+    assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
+    assert msg.positions.reshape(20, 100, 17, 3).shape == (20, 100, 17, 3)
+    assert rate >= 5.0, f"{rate:.1f} predictions/s"
+    # 120 Hz input, and no valid frame lost: all that the independent subscriber saw is in the recording
+    stamps = [messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp) for _, p, _, _ in
+              frames.samples]
+    steps = np.diff(stamps)
+    assert np.median(steps) == pytest.approx(1 / 120, rel=0.05)
+    recorded = []
+    for f in sorted(tmp_path.glob("*.mcap")):
+        with open(f, "rb") as fh:
+            recorded += [m.data for _, c, m in make_reader(fh).iter_messages() if "/skeleton/" in c.topic]
+    seen = {p for _, p, _, _ in frames.samples}
+    assert seen <= set(recorded)
+    last = messages.decode(status.samples[-1][1], messages.PREDICTOR_STATUS)
+    assert last.frames_accepted == last.frames_received  # every frame the replay sent was accepted
+    assert list(last.fault_kinds) in ([], ["outlier"])
+    client.close()

@@ -1,0 +1,117 @@
+import math
+
+import pytest
+import torch
+
+from edge.model.dct import dct_basis, from_dct, pad_observation, to_dct
+from edge.model.diffusion import (DDIMSampler, DPMSolverSampler, Guidance, NoiseSchedule, sampling_steps,
+                                  split_prediction, training_target)
+from edge.model.network import ModelConfig, TransFusion
+
+
+def test_cosine_schedule_values():
+    s = NoiseSchedule(1000, "cosine")
+    ab = s.alpha_bar
+    f = lambda t: math.cos((t / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    assert ab[0].item() == pytest.approx(f(1) / f(0), rel=1e-9)
+    assert ab[499].item() == pytest.approx(f(500) / f(0), rel=1e-6)
+    assert (ab[1:] < ab[:-1]).all()
+    assert ab[-1].item() < 1e-4
+    assert s.betas.max().item() <= 0.999
+    assert s.level(-1).item() == 1.0
+
+
+def test_sampling_steps_trailing():
+    assert sampling_steps(1000, 1) == [999]
+    assert sampling_steps(1000, 4) == [999, 749, 499, 249]
+    s = sampling_steps(1000, 100)
+    assert s[0] == 999 and s[-1] == 9 and len(set(s)) == 100
+    assert sampling_steps(1000, 100, "leading")[:2] == [990, 980] and sampling_steps(1000, 100, "leading")[-1] == 0
+    assert sampling_steps(1000, 20, "leading")[0] == 950
+
+
+@pytest.mark.parametrize("prediction", ["eps", "x0", "v"])
+def test_prediction_targets_invert(prediction):
+    x0, eps = torch.randn(4, 20, 6), torch.randn(4, 20, 6)
+    ab = torch.tensor([0.9, 0.5, 0.1, 0.01])
+    x_t = ab.sqrt()[:, None, None] * x0 + (1 - ab).sqrt()[:, None, None] * eps
+    out = training_target(x0, eps, ab, prediction)
+    x0_hat, eps_hat = split_prediction(out, x_t, ab, prediction)
+    assert torch.allclose(x0_hat, x0, atol=1e-4)
+    assert torch.allclose(eps_hat, eps, atol=1e-4)
+
+
+def _setup(prediction="eps", dct_rows=12):
+    cfg = ModelConfig(observed=10, horizon=30, dct_rows=dct_rows, features=6, width=32, heads=4, depth=3, ff_width=64,
+                      dropout=0.0, prediction=prediction)
+    torch.manual_seed(0)
+    net = TransFusion(cfg).eval()
+    for p in net.motion_out.parameters():  # an untrained but non-trivial network
+        torch.nn.init.normal_(p, std=0.5)
+    basis = dct_basis(cfg.frames, cfg.dct_rows)
+    obs = torch.randn(2, cfg.observed, cfg.features).cumsum(1) * 0.1
+    obs_dct = to_dct(pad_observation(obs, cfg.frames), basis)
+    return cfg, net, basis, obs, obs_dct
+
+
+@pytest.mark.parametrize("sampler_cls", [DDIMSampler, DPMSolverSampler])
+def test_sampler_shapes_and_determinism(sampler_cls):
+    cfg, net, basis, obs, obs_dct = _setup()
+    sampler = sampler_cls(NoiseSchedule(), cfg.prediction, 5, Guidance(basis, cfg.observed))
+    a = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
+    b = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (2, 7, cfg.dct_rows, cfg.features)
+    assert torch.equal(a, b)
+    assert torch.isfinite(a).all()
+
+
+def test_observation_guidance_pins_the_observed_frames():
+    """With a full DCT basis the replacement is exact: guided samples reproduce the observation, unguided do not."""
+    cfg, net, basis, obs, obs_dct = _setup("x0", dct_rows=40)
+    guided = DDIMSampler(NoiseSchedule(), "x0", 10, Guidance(basis, cfg.observed))
+    free = DDIMSampler(NoiseSchedule(), "x0", 10, None)
+    g = from_dct(guided.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)), basis)[:, :, : cfg.observed]
+    f = from_dct(free.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)), basis)[:, :, : cfg.observed]
+    target = obs[:, None]
+    assert (g - target).abs().max().item() < 1e-4
+    assert (f - target).abs().max().item() > 0.1
+
+
+def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_checkpoint):
+    """The paper's setting (L < N): the observed frames of guided samples stay within centimetres of the observation."""
+    from edge.model.checkpoint import load_checkpoint
+    from edge.model.predictor import MotionPredictor, SamplingConfig
+    from trainer.data.dataset import load_dataset
+    from tests.conftest import SAMPLE
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    clip = load_dataset(SAMPLE).clips["S39"]["39_01"][None, :125]
+    errors = {}
+    for guidance in (True, False):
+        p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10, guidance=guidance))
+        feats, anchor = p._window_features(torch.as_tensor(clip))
+        obs_dct = to_dct(pad_observation(feats[:, :25], 125), p.basis)
+        x = p.sampler.sample(p.net, obs_dct, 8, torch.Generator().manual_seed(0))
+        frames = from_dct(x, p.basis)[:, :, :25] * p.std + p.mean
+        truth = (feats[:, None, :25] * p.std + p.mean)
+        errors[guidance] = (frames - truth).reshape(1, 8, 25, -1, 3).norm(dim=-1).mean().item()
+    assert errors[True] < 0.03, errors
+    assert errors[True] < errors[False], errors
+
+
+def test_classifier_free_guidance_scale_changes_samples():
+    cfg, net, basis, obs, obs_dct = _setup()
+    one = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=1.0)
+    two = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=2.0)
+    a = one.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    b = two.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    assert not torch.allclose(a, b)
+
+
+def test_warm_start_starts_from_the_given_sample():
+    cfg, net, basis, obs, obs_dct = _setup("x0")
+    sampler = DDIMSampler(NoiseSchedule(), "x0", 2, None)
+    init = torch.randn(2, 3, cfg.dct_rows, cfg.features)
+    assert sampler.timesteps(start_step=199) == [199, 99]
+    out = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=init, start_step=199)
+    assert out.shape == init.shape

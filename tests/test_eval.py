@@ -1,0 +1,45 @@
+import json
+
+import numpy as np
+import pytest
+
+from edge.model.motion import pose_features
+from trainer.cli import main
+from trainer.data.dataset import load_dataset, evaluation_windows
+from trainer.metrics import METRICS
+from tests.conftest import SAMPLE
+
+
+def run_eval(ckpt, out, *extra):
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(SAMPLE), "--samples", "6", "--ddim-steps", "3",
+                 "--seed", "3", "--no-progress", "--json", str(out), *extra]) == 0
+    return json.loads(out.read_text())
+
+
+def test_eval_writes_every_metric_deterministically(tiny_checkpoint, tmp_path, capsys):
+    a = run_eval(tiny_checkpoint, tmp_path / "a.json")
+    table = capsys.readouterr().out
+    assert "| ADE |" in table and "zero-velocity" in table
+    for part in ("model", "baseline"):
+        assert set(METRICS) <= set(a[part])
+        for k in ("E@first", "E@0.5s", "E@1s", "E@1.5s", "E@2s", "bone-stretch", "jitter"):
+            assert k in a[part]
+    assert "coverage90" in a["model"]
+    c = a["config"]
+    assert c["samples"] == 6 and c["sampling"]["ddim_steps"] == 3 and c["seed"] == 3
+    assert c["subjects"] == ["S02", "S35", "S39"]  # the sample's test split
+    b = run_eval(tiny_checkpoint, tmp_path / "b.json")
+    assert a["model"] == b["model"]  # deterministic under the seed
+    other = run_eval(tiny_checkpoint, tmp_path / "c.json", "--seed", "4")
+    assert other["model"]["ADE"] != a["model"]["ADE"]
+
+
+def test_baseline_is_the_zero_velocity_prediction(tiny_checkpoint, tmp_path):
+    a = run_eval(tiny_checkpoint, tmp_path / "a.json", "--subjects", "S35")
+    data = load_dataset(SAMPLE)
+    windows, _ = evaluation_windows(data, ["S35"], 25, 100)
+    pose = pose_features(windows)
+    err = np.linalg.norm(pose[:, 25:] - pose[:, 24:25], axis=-1)
+    assert a["baseline"]["ADE"] == pytest.approx(err.mean(1).mean(), rel=1e-6)
+    assert a["baseline"]["FDE"] == pytest.approx(err[:, -1].mean(), rel=1e-6)
+    assert a["baseline"]["APD"] == 0.0 and a["config"]["windows"] == len(windows)

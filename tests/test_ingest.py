@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+from edge import messages
+from edge.config import FilterSection
+from edge.ingest import FrameDecoder, Inbox, RawMessage, up_rotation
+from edge.tracks import TrackTable
+
+JOINTS = ["Hip", "RHip", "LHip", "Spine"]
+BASE = "hrc/cell1"
+
+
+def decoder(**kw):
+    return FrameDecoder(BASE, JOINTS, kw.pop("input_joints", JOINTS), **kw)
+
+
+def raw(payload: bytes, track="p1", received=1000.0):
+    return RawMessage(f"{BASE}/skeleton/{track}", payload, None, received)
+
+
+def frame_bytes(t=1000.0, track="p1", names=JOINTS, pos=None, valid=None, variance=None):
+    pos = np.zeros((len(names), 3), np.float32) if pos is None else pos
+    return messages.encode(messages.skeleton_frame(t, track, names, pos, valid, variance), messages.SKELETON_FRAME)
+
+
+def test_valid_frame():
+    pos = np.arange(12, dtype=np.float32).reshape(4, 3) * 0.1
+    f, faults = decoder().decode(raw(frame_bytes(pos=pos)))
+    assert not faults and f.track_id == "p1" and f.stamp == pytest.approx(1000.0)
+    np.testing.assert_allclose(f.positions, pos)
+    assert f.valid.all()
+
+
+def test_reordered_and_mapped_input_joints():
+    d = FrameDecoder(BASE, JOINTS, ["spine_01", "pelvis", "l_hip", "r_hip"],
+                     {"spine_01": "Spine", "pelvis": "Hip", "l_hip": "LHip", "r_hip": "RHip"})
+    pos = np.array([[3, 3, 3], [0, 0, 0], [2, 2, 2], [1, 1, 1]], np.float32)
+    f, _ = d.decode(raw(frame_bytes(names=["spine_01", "pelvis", "l_hip", "r_hip"], pos=pos)))
+    np.testing.assert_allclose(f.positions[:, 0], [0, 1, 2, 3])
+
+
+@pytest.mark.parametrize("payload, kind", [
+    (b"\x00\x01\x00\x00\x07", "malformed"),
+    (b"", "malformed"),
+    (frame_bytes(names=JOINTS[:3], pos=np.zeros((3, 3))), "joint_count"),
+    (frame_bytes(names=["Hip", "RHip", "LHip", "Neck"]), "joint_names"),
+    (frame_bytes(track="p2"), "unknown_track"),
+])
+def test_refused_frames(payload, kind):
+    f, faults = decoder().decode(raw(payload))
+    assert f is None and [x.kind for x in faults] == [kind] and faults[0].refused
+    assert faults[0].detail
+
+
+def test_wrong_coordinate_count_is_refused():
+    msg = messages.skeleton_frame(1000.0, "p1", JOINTS, np.zeros((4, 3)))
+    msg.positions = np.zeros(11, np.float32)
+    f, faults = decoder().decode(raw(messages.encode(msg, messages.SKELETON_FRAME)))
+    assert f is None and faults[0].kind == "joint_count"
+
+
+def test_nan_and_absurd_joints_are_masked_not_the_frame():
+    pos = np.zeros((4, 3), np.float32)
+    pos[1, 0] = np.nan
+    pos[2, 2] = 1e6
+    f, faults = decoder().decode(raw(frame_bytes(pos=pos)))
+    assert f is not None and f.valid.tolist() == [True, False, False, True]
+    assert sorted(x.kind for x in faults) == ["absurd", "nan"] and not any(x.refused for x in faults)
+    assert np.isfinite(f.positions).all()
+
+
+def test_up_axis_rotation_is_proper():
+    for a in "xyz":
+        for b in "xyz":
+            R = up_rotation(a, b)
+            if a == b:
+                assert R is None
+                continue
+            assert np.linalg.det(R) == pytest.approx(1.0)
+            assert (R @ np.eye(3)["xyz".index(a)]).tolist() == np.eye(3)["xyz".index(b)].tolist()
+
+
+def test_inbox_counts_a_flood():
+    box = Inbox(capacity=3)
+    assert all(box.put(raw(b"x")) for _ in range(3))
+    assert not box.put(raw(b"x")) and box.overflow == 1
+    assert len(box.get_all(0)) == 3
+
+
+def _frame(t, track="p1", pos=None, now=None):
+    f, _ = decoder().decode(raw(frame_bytes(t=t, track=track, pos=pos), track=track))
+    return f
+
+
+def test_track_timing_rules():
+    cfg = FilterSection(max_gap_s=0.5, future_tolerance_s=1.0, max_age_s=10.0, max_tracks=2, track_timeout_s=3.0)
+    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    now = 1000.0
+    out, faults = table.accept(_frame(now), now)
+    assert out is not None and not faults
+    kinds = lambda r: [f.kind for f in r[1]]  # noqa: E731
+    assert kinds(table.accept(_frame(now), now)) == ["duplicate"]
+    assert kinds(table.accept(_frame(now - 0.01), now)) == ["out_of_order"]
+    assert kinds(table.accept(_frame(now + 5), now)) == ["future_timestamp"]
+    assert kinds(table.accept(_frame(now - 50), now)) == ["stale_timestamp"]
+    assert kinds(table.accept(_frame(now + 0.0001), now)) == ["flood"]
+    assert table.accept(_frame(now + 0.01), now)[0] is not None
+    assert table.accept(_frame(now + 0.9), now)[0] is not None  # 0.89 s gap: the track is reset
+    assert table.tracks["p1"].resets == 1 and table.tracks["p1"].history.n == 1
+    assert table.accept(_frame(now, track="p2"), now)[0] is not None
+    assert kinds(table.accept(_frame(now, track="p3"), now)) == ["too_many_tracks"]
+    assert table.expire(now + 2.0) == []
+    assert sorted(table.expire(now + 3.5)) == ["p1", "p2"]

@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+import torch
+
+from edge.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from edge.model.diffusion import NoiseSchedule, diffusion_loss
+from edge.model.motion import Normalisation, Skeleton, from_features, to_features
+from edge.model.network import ModelConfig, TransFusion
+from edge.model.predictor import MotionPredictor, SamplingConfig
+
+SKELETON = Skeleton(("Hip", "LHip", "RHip", "Spine"), (-1, 0, 0, 0))
+
+
+def small(**kw):
+    base = dict(observed=5, horizon=10, dct_rows=8, features=12, width=32, heads=4, depth=5, ff_width=64, dropout=0.0)
+    return ModelConfig(**(base | kw))
+
+
+def test_network_structure_and_zero_output():
+    cfg = small()
+    net = TransFusion(cfg)
+    assert len(net.blocks) == 5 and len(net.long_skips) == 2  # first half -> mirrored second half
+    out = net(torch.randn(3, 8, 12), torch.tensor([10, 20, 30]), net.embed_observation(torch.randn(3, 8, 12)))
+    assert out.shape == (3, 8, 12)
+    assert torch.count_nonzero(out) == 0  # zero-initialised output projection
+    net.motion_out.weight.data.normal_()
+    cond = net.embed_observation(torch.randn(1, 8, 12))
+    a = net(torch.randn(3, 8, 12), torch.tensor([5]), cond)
+    assert a.shape == (3, 8, 12) and torch.count_nonzero(a) > 0
+
+
+def test_paper_size_parameter_count():
+    """The paper's Human3.6M network: 9 layers, width 512, about 20M parameters."""
+    n = sum(p.numel() for p in TransFusion(ModelConfig()).parameters())
+    assert 18e6 < n < 23e6, n
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="divisible"):
+        small(width=30, heads=4)
+    with pytest.raises(ValueError, match="prediction"):
+        small(prediction="score")
+
+
+@pytest.mark.parametrize("coordinates", ["root_relative", "global"])
+def test_features_round_trip(coordinates):
+    pos = np.random.default_rng(0).normal(size=(2, 15, 4, 3)).astype(np.float32)
+    feats, anchor = to_features(pos, 5, coordinates)
+    back = from_features(feats, anchor, coordinates)
+    if coordinates == "global":
+        np.testing.assert_allclose(back, pos, atol=1e-5)
+    else:  # the root is not modelled: it stays at the anchor, the pose is exact
+        np.testing.assert_allclose(back - back[..., :1, :], pos - pos[..., :1, :], atol=1e-5)
+
+
+def test_mirror_pairs_from_names():
+    s = Skeleton(("Hip", "RHip", "LHip", "LeftArm", "RightArm", "spine", "l_knee", "r_knee"),
+                 (-1, 0, 0, 0, 0, 0, 0, 0))
+    assert s.mirror_permutation().tolist() == [0, 2, 1, 4, 3, 5, 7, 6]
+
+
+def _checkpoint(cfg=None):
+    cfg = cfg or small()
+    net = TransFusion(cfg)
+    return Checkpoint(cfg, SKELETON, 50.0, "global", Normalisation.identity(cfg.features), net.state_dict(),
+                      {"sampling": {"ddim_steps": 3}})
+
+
+def test_checkpoint_round_trip(tmp_path):
+    ckpt = _checkpoint()
+    save_checkpoint(tmp_path / "m.safetensors", ckpt)
+    back = load_checkpoint(tmp_path / "m.safetensors")
+    assert back.model == ckpt.model and back.skeleton == ckpt.skeleton and back.rate == 50.0
+    assert back.info == ckpt.info
+    for k, v in ckpt.state.items():
+        assert torch.equal(back.state[k], v)
+    assert SamplingConfig.for_checkpoint(back).ddim_steps == 3
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_corrupt_checkpoint_fails_clearly(tmp_path):
+    path = tmp_path / "m.safetensors"
+    save_checkpoint(path, _checkpoint())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="m.safetensors.*truncated or corrupt"):
+        load_checkpoint(path)
+    path.write_bytes(b"\x00" * 100)
+    with pytest.raises(CheckpointError, match="m.safetensors"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.safetensors")
+
+
+def test_mismatched_checkpoint_fails_clearly(tmp_path):
+    ckpt = _checkpoint()
+    ckpt.state = TransFusion(small(width=64)).state_dict()  # weights of another width
+    save_checkpoint(tmp_path / "m.safetensors", ckpt)
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_checkpoint(tmp_path / "m.safetensors")
+    bad = _checkpoint(small(features=9))  # 9 features cannot be a 4-joint global skeleton
+    save_checkpoint(tmp_path / "b.safetensors", bad)
+    with pytest.raises(CheckpointError, match="needs 12"):
+        load_checkpoint(tmp_path / "b.safetensors")
+
+
+def test_tiny_model_overfits_one_clip(sample_dataset):
+    """A tiny TransFusion learns one real window: loss falls by 10x and its sample follows the truth."""
+    from trainer.train import BatchMaker
+
+    clip = sample_dataset.clips["S35"]["35_02"][:60]  # walking, 1.2 s
+    skeleton = sample_dataset.skeleton
+    cfg = ModelConfig(observed=20, horizon=40, dct_rows=15, features=51, width=64, heads=4, depth=3, ff_width=128,
+                      dropout=0.0, prediction="x0")
+    maker = BatchMaker(cfg, "global", Normalisation.identity(51))
+    x0, obs = maker(clip[None].repeat(32, 0))
+    torch.manual_seed(0)
+    net = TransFusion(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    schedule = NoiseSchedule()
+    gen = torch.Generator().manual_seed(0)
+    losses = []
+    for i in range(400):
+        loss = diffusion_loss(net, schedule, x0, obs, "x0", 0.0, generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-20:]) < 0.1 * np.mean(losses[:20])
+    ckpt = Checkpoint(cfg, skeleton, 50.0, "global", Normalisation.identity(51), net.state_dict())
+    predictor = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10))
+    hyps = predictor.predict(clip[None, :20], 4, torch.Generator().manual_seed(0))
+    err = np.linalg.norm(hyps[0] - clip[None, 20:], axis=-1).mean()
+    still = np.linalg.norm(clip[None, 19:20] - clip[20:], axis=-1).mean()
+    assert err < 0.5 * still, (err, still)

@@ -1,0 +1,205 @@
+"""The edge pipeline with real Zenoh sessions on loopback, the real model and real MCAP files.
+
+One predictor runs for the module; an independent publisher streams two people at 120 Hz while it
+also sends every kind of bad input, and a third person whose joints disappear; the tests then look
+at what an independent subscriber received and at what the recording holds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from edge import messages
+from edge.app import EdgeApp
+from edge.config import CellConfig
+from edge.typedconfig import from_dict
+from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
+from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
+
+BASE = "hrc/testcell"
+K = 8
+LOST = [13, 16]  # LWrist, RWrist of person3 disappear after one second
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from trainer.data.dataset import load_dataset
+
+    tmp = tmp_path_factory.mktemp("pipeline")
+    port = free_port()
+    cfg = from_dict(CellConfig, {
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": "testcell"},
+        "source": {"kind": "zenoh"},
+        "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": K, "rate_hz": 5, "seed": 0},
+        "recording": {"folder": str(tmp / "rec"), "flush_s": 0.25, "prediction_every": 1},
+        "log": {"status_line": False},
+    }, "test")
+    app = EdgeApp(cfg).start()
+    client = open_client(port)
+    wait_connected(client, f"{BASE}/alive/predictor")
+    preds = Collector(client, f"{BASE}/prediction/*")
+    status = Collector(client, f"{BASE}/predictor/status")
+    data = load_dataset(SAMPLE)
+    joints = list(data.skeleton.joint_names)
+    walk, other = data.clips["S35"]["35_02"], data.clips["S01"]["01_01"]
+    s = Streamer(client, BASE, joints)
+    now = time.time
+    bad = {  # frame index -> the bad input sent then (on the track "bad" or as the named fault)
+        30: ("malformed", lambda: s.put("bad", b"\x00\x01\x00\x00not cdr")),
+        40: ("joint_count", lambda: s.put("bad", messages.encode(messages.skeleton_frame(
+            now(), "bad", joints[:10], walk[0, :10]), messages.SKELETON_FRAME))),
+        50: ("joint_names", lambda: s.put("bad", messages.encode(messages.skeleton_frame(
+            now(), "bad", joints[:-1] + ["Tail"], walk[0]), messages.SKELETON_FRAME))),
+        60: ("nan", lambda: s.put("nan", s.frame("nan", now(), np.full((17, 3), np.nan)))),
+        70: ("absurd", lambda: s.put("absurd", s.frame("absurd", now(), walk[0] * 1e5))),
+        80: ("future_timestamp", lambda: s.put("future", s.frame("future", now() + 3600, walk[0]))),
+        90: ("stale_timestamp", lambda: s.put("stale", s.frame("stale", now() - 3600, walk[0]))),
+        100: ("unknown_track", lambda: s.put("bad", s.frame("impostor", now(), walk[0]))),
+        110: ("duplicate", lambda: s.put("person1", next(p for k, p, _ in reversed(s.sent)
+                                                         if k.endswith("person1")))),  # its last frame again
+        130: ("out_of_order", lambda: s.put("person1", s.frame("person1", now() - 0.5, walk[0]))),
+    }
+
+    def between(i):
+        if i in bad:
+            bad[i][1]()
+        if i == 150:  # a flood: 3000 frames as fast as possible on one track
+            for k in range(3000):
+                s.put("flood", s.frame("flood", now(), walk[k % 50]))
+
+    def valid_fn(track, i):
+        v = np.ones(17, np.uint8)
+        if track == "person3" and i >= 120:
+            v[LOST] = 0
+        return v
+
+    s.stream({"person1": walk, "person2": other, "person3": walk}, seconds=4.0, valid_fn=valid_fn, between=between)
+    time.sleep(1.0)
+    health = [r.ok.payload.to_string() for r in client.get(f"{BASE}/predictor/health", timeout=5) if r.ok]
+    alive = [str(r.ok.key_expr) for r in client.liveliness().get(f"{BASE}/alive/**", timeout=2) if r.ok]
+    snapshot = app.status.snapshot()
+    app.stop()
+    time.sleep(0.2)
+    yield {"app": app, "sent": s.sent, "preds": preds.samples, "status": status.samples, "health": health,
+           "alive": alive, "snapshot": snapshot, "files": app.recorder.files, "kinds": [v[0] for v in bad.values()]}
+    preds.close()
+    status.close()
+    s.close()
+    client.close()
+
+
+def decode_predictions(run, track):
+    return [(messages.decode(p, messages.PREDICTION), a, t) for k, p, a, t in run["preds"] if k.endswith(track)]
+
+
+def test_predictions_have_the_documented_shape(run):
+    preds = decode_predictions(run, "person1")
+    assert len(preds) >= 5
+    msg, att, _ = preds[-1]
+    assert msg.track_id == "person1" and msg.hypotheses == K and msg.horizon == 100
+    assert len(msg.joint_names) == 17
+    assert msg.positions.shape == (K * 100 * 17 * 3,) and msg.mean.shape == (100 * 17 * 3,)
+    assert msg.radius90.shape == (100 * 17,) and (msg.radius90 >= 0).all()
+    assert messages.seconds(msg.step) == pytest.approx(0.02)
+    hyps = msg.positions.reshape(K, 100, 17, 3)
+    np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)
+    # the stamp is the capture time of a frame that was sent, and the prediction starts near it
+    sent = {messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp): p
+            for k, p, _ in run["sent"] if k.endswith("person1") and len(p) > 100}
+    t = messages.seconds(msg.header.stamp)
+    assert t in sent
+    last = messages.decode(sent[t], messages.SKELETON_FRAME).positions.reshape(17, 3)
+    assert np.linalg.norm(hyps[:, 0] - last, axis=-1).mean() < 0.25  # no jump from the newest frame
+    # rmw_zenoh attachments: numbered from 0 without gaps, source time after the capture time
+    seqs = [messages.Attachment.decode(a).sequence_number for _, a, _ in preds]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert messages.Attachment.decode(att).source_timestamp / 1e9 > t
+
+
+def test_two_people_at_once(run):
+    assert len(decode_predictions(run, "person1")) >= 5 and len(decode_predictions(run, "person2")) >= 5
+
+
+def test_every_bad_input_is_counted_and_the_process_keeps_serving(run):
+    faults = run["snapshot"]["faults"]
+    for kind in run["kinds"] + ["flood"]:
+        assert faults.get(kind, 0) >= 1, (kind, faults)
+    # predictions for the valid people kept coming after the flood (sent at 150/120 = 1.25 s)
+    t_flood = run["sent"][0][2] + 1.25
+    late = [t for _, _, t in decode_predictions(run, "person1") if t > t_flood + 1.0]
+    assert len(late) >= 3
+
+
+def test_status_health_and_liveliness(run):
+    assert len(run["status"]) >= 3
+    st = messages.decode(run["status"][-1][1], messages.PREDICTOR_STATUS)
+    assert st.frames_received > 1000 and st.predictions_published >= 5 and st.active_tracks >= 3
+    assert "malformed" in list(st.fault_kinds)
+    health = json.loads(run["health"][0])
+    assert health["predictions_published"] >= st.predictions_published and "latency_p99_ms" in health
+    assert f"{BASE}/alive/predictor" in run["alive"]
+
+
+def _read(files):
+    from mcap_ros2.decoder import DecoderFactory
+
+    out = []
+    for f in files:
+        with open(f, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            assert reader.get_summary() is not None  # finalised, with summary
+            for schema, channel, message in reader.iter_messages():
+                out.append((schema.name, channel.topic, message))
+    return out
+
+
+def test_recording_holds_every_frame_byte_for_byte(run):
+    records = _read(run["files"])
+    raw = [(topic, m.data) for name, topic, m in records if "/skeleton/" in topic]
+    rejected = [m for name, topic, m in records if topic.endswith("/rejected")]
+    sent_valid = [(("/" + k), p) for k, p, _ in run["sent"] if not p.startswith(b"\x00\x01\x00\x00not")]
+    assert len(raw) == len(sent_valid)
+    assert sorted(raw) == sorted(sent_valid)
+    # and the malformed one is on the rejected channel, bytes included, with its reason
+    reasons = [messages.decode(m.data, messages.REJECTED_FRAME) for m in rejected]
+    malformed = [r for r in reasons if r.reason == "malformed"]
+    assert malformed and bytes(malformed[0].payload) == b"\x00\x01\x00\x00not cdr"
+    assert {r.reason for r in reasons} >= set(run["kinds"])
+
+
+def test_recording_decodes_without_this_project(run):
+    from mcap_ros2.decoder import DecoderFactory
+
+    topics = set()
+    with open(run["files"][0], "rb") as fh:
+        for schema, channel, message, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]) \
+                .iter_decoded_messages(topics=[f"/{BASE}/prediction/person1", f"/{BASE}/predictor/status",
+                                               f"/{BASE}/filtered/person1"]):
+            topics.add(channel.topic)
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            if "prediction" in channel.topic:
+                assert decoded.hypotheses == K and len(decoded.positions) == K * 100 * 17 * 3
+    assert len(topics) == 3
+
+
+def test_missing_joints_are_filled_and_their_variance_grows(run):
+    records = _read(run["files"])
+    filtered = [messages.decode(m.data, messages.SKELETON_FRAME) for _, topic, m in records
+                if topic == f"/{BASE}/filtered/person3"]
+    assert len(filtered) > 300
+    start = messages.seconds(filtered[0].header.stamp)
+    before = [f for f in filtered if messages.seconds(f.header.stamp) - start < 0.95]
+    after = [f for f in filtered if messages.seconds(f.header.stamp) - start > 1.05]
+    var_before = np.array([f.variance[LOST] for f in before[-10:]]).mean()
+    var_after = np.array([f.variance[LOST] for f in after])
+    assert var_after[10].min() > 10 * var_before
+    assert (np.diff(var_after[:200], axis=0) > 0).all()  # keeps growing while they stay missing
+    assert all(np.isfinite(f.positions).all() for f in after)  # and are filled
+    preds = decode_predictions(run, "person3")
+    assert any(messages.seconds(p.header.stamp) - start > 2.0 for p, _, _ in preds)  # still predicted

@@ -1,0 +1,85 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from trainer.cli import main
+from trainer.data.dataset import augment
+from tests.conftest import ROOT, SAMPLE
+
+
+def tiny_config(tmp_path, out, iterations=30, extra=""):
+    p = tmp_path / "tiny.yaml"
+    p.write_text(f"""
+data: {{path: {SAMPLE}, validation_fraction: 0.2}}
+model: {{width: 32, heads: 4, depth: 3, ff_width: 64, dropout: 0.0, coordinates: global, normalise: true}}
+optim: {{batch_size: 8, iterations: {iterations}, lr_schedule: cosine}}
+run: {{out: {out}, log_every: 10, validate_every: 10, checkpoint_every: 10, threads: 1}}
+{extra}""")
+    return p
+
+
+def log_lines(out):
+    return [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+
+
+def test_train_logs_validates_saves_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    cfg = tiny_config(tmp_path, out, 20)
+    assert main(["train", "--config", str(cfg)]) == 0
+    lines = log_lines(out)
+    assert [x["iteration"] for x in lines if "loss" in x] == [10, 20]
+    assert all("lr" in x and "val_loss" in x for x in lines if "loss" in x)
+    assert (out / "model.safetensors").is_file() and not list(out.glob("*.tmp"))
+    assert main(["train", "--config", str(cfg), "--iterations", "30"]) == 0
+    lines = log_lines(out)
+    assert [x["iteration"] for x in lines if "loss" in x] == [10, 20, 30]  # resumed at 20, not from 0
+    from edge.model.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(out / "model.safetensors")
+    assert ckpt.info["iterations"] == 30 and ckpt.coordinates == "global"
+
+
+def test_bad_training_config_names_file_and_key(tmp_path, caplog):
+    p = tmp_path / "bad.yaml"
+    p.write_text("optim: {batch_size: -3}\n")
+    assert main(["train", "--config", str(p)]) == 2
+    assert "bad.yaml" in caplog.text and "'optim.batch_size'" in caplog.text
+
+
+def test_augmentation_rotates_about_up_and_mirrors(sample_dataset):
+    rng = np.random.default_rng(0)
+    w = sample_dataset.clips["S35"]["35_02"][None, :50]
+    sk = sample_dataset.skeleton
+    many = np.repeat(w, 16, 0)
+    out = augment(many, sk, rng, rotate=True, mirror=False)
+    np.testing.assert_allclose(out[..., 1], many[..., 1], atol=1e-6)  # y (up) untouched
+    np.testing.assert_allclose(sk.bone_lengths(out), sk.bone_lengths(many), atol=1e-5)
+    radius = lambda x: np.linalg.norm(x[..., [0, 2]], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(radius(out), radius(many), atol=1e-5)  # a rotation about the vertical
+    assert np.abs(out - many).max() > 0.1
+    mirrored = augment(w, sk, np.random.default_rng(1), rotate=False, mirror=True)
+    flip = augment(np.repeat(w, 64, 0), sk, np.random.default_rng(2), rotate=False)
+    perm = sk.mirror_permutation()
+    changed = [not np.allclose(f, w[0]) for f in flip]
+    assert 10 < sum(changed) < 54  # about half are mirrored
+    f = flip[changed.index(True)]
+    np.testing.assert_allclose(f[:, perm, 0], -w[0, :, :, 0], atol=1e-6)  # x negated, left<->right swapped
+    assert mirrored.shape == w.shape
+
+
+@pytest.mark.timeout(300)
+def test_ddp_two_cpu_ranks_stay_in_step(tmp_path):
+    out = tmp_path / "ddp"
+    cfg = tiny_config(tmp_path, out, 20)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                        "--master_port", str(29500 + os.getpid() % 1000), "-m", "trainer.cli", "train",
+                        "--config", str(cfg)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
+    assert r.returncode == 0, r.stderr[-3000:]
+    saves = [x for x in log_lines(out) if x.get("event") == "checkpoint"]
+    assert len(saves) >= 2 and all("rank_checksum_spread" in x for x in saves)
+    assert all(x["rank_checksum_spread"] == 0.0 for x in saves), saves

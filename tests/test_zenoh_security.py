@@ -1,0 +1,328 @@
+"""The locked-down Zenoh example in configs/zenoh-secure/ really locks the cell down.
+
+Real Zenoh sessions on 127.0.0.1 (multicast scouting off, free ports picked at test time) load
+the shipped JSON5 files with ``zenoh.Config.from_file`` exactly as edge-predict does; the test
+only rewrites the endpoints and the file paths (certificates generated into a temporary folder by
+the shipped make-certs.sh, the shipped example user dictionary). A "predictor" session plays the
+app: it subscribes to ``hrc/cell1/skeleton/*``, declares ``hrc/cell1/predictor/health`` and the
+liveliness token ``hrc/cell1/alive/predictor``, and publishes predictions and status.
+
+Every negative check is paired with a positive control on the same sessions (the authorised path
+must deliver), so a broken setup where nothing at all gets through fails the test.
+
+Without openssl the TLS-specific test is skipped and the rest runs over plain TCP with the same
+authentication and access-control sections.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+pytestmark = pytest.mark.timeout(60)  # the whole module takes ~4 s; a hang must not stall the suite
+
+ROOT = Path(__file__).resolve().parents[1]
+SECURE = ROOT / "configs" / "zenoh-secure"
+CELL = "cell1"
+DELIVERY_TIMEOUT_S = 5.0  # generous bound for an authorised message to arrive on loopback
+GRACE_S = 0.5  # after the positive control arrived, how long a forbidden message may still lag
+
+
+# -- helpers ------------------------------------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def unique(prefix: str) -> str:
+    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+
+
+class Inbox:
+    """Thread-safe record of (key, payload) seen by a Zenoh callback."""
+
+    def __init__(self) -> None:
+        self._items: list[tuple[str, str]] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, sample) -> None:
+        with self._cond:
+            self._items.append((str(sample.key_expr), sample.payload.to_string()))
+            self._cond.notify_all()
+
+    def items(self) -> list[tuple[str, str]]:
+        with self._cond:
+            return list(self._items)
+
+    def keys(self) -> set[str]:
+        return {k for k, _ in self.items()}
+
+    def wait_for(self, key: str, timeout: float = DELIVERY_TIMEOUT_S) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not any(k == key for k, _ in self._items):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+
+def keep_putting_until(put, inbox: Inbox, key: str, timeout: float = DELIVERY_TIMEOUT_S) -> bool:
+    """Repeat ``put()`` until ``key`` shows up in ``inbox``: declarations propagate asynchronously,
+    so the first put after declaring a subscriber may legitimately precede the route."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        put()
+        if inbox.wait_for(key, timeout=0.2):
+            return True
+    return False
+
+
+class Net:
+    """Endpoints and file locations for this test run (TLS when openssl is available)."""
+
+    def __init__(self, port: int, certs: Path | None):
+        self.port, self.certs = port, certs
+        self.proto = "tls" if certs else "tcp"
+        self.endpoint = f"{self.proto}/127.0.0.1:{port}"
+
+    def _link(self, cfg) -> None:
+        cfg.insert_json5("transport/link/protocols", json.dumps([self.proto]))
+        if not self.certs:
+            cfg.insert_json5("transport/link/tls", "{}")
+
+    def _relocate(self, cfg, key: str) -> None:
+        """Point a file path of the shipped config at this run's files, keeping unset ones unset:
+        certificates at the generated folder, anything else at the repository root (the shipped
+        paths are relative to the working directory, which the test does not rely on)."""
+        value = json.loads(cfg.get_json(key))
+        if value is None:
+            return
+        path = self.certs / Path(value).name if key.startswith("transport/link/tls/") else ROOT / value
+        cfg.insert_json5(key, json.dumps(str(path)))
+
+    def predictor_config(self):
+        cfg = zenoh.Config.from_file(str(SECURE / "predictor.json5"))
+        cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        self._relocate(cfg, "transport/auth/usrpwd/dictionary_file")
+        self._link(cfg)
+        if self.certs:
+            self._relocate(cfg, "transport/link/tls/listen_certificate")
+            self._relocate(cfg, "transport/link/tls/listen_private_key")
+        return cfg
+
+    def client_config(self, name: str, *, usrpwd: dict | None = None, mode: str | None = None, trust_ca: bool = True):
+        cfg = zenoh.Config.from_file(str(SECURE / f"{name}.json5"))
+        cfg.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
+        self._link(cfg)
+        if self.certs:
+            self._relocate(cfg, "transport/link/tls/root_ca_certificate")
+            if not trust_ca:
+                cfg.insert_json5("transport/link/tls/root_ca_certificate", "null")
+        if usrpwd is not None:
+            cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if mode is not None:
+            cfg.insert_json5("mode", json.dumps(mode))
+        return cfg
+
+
+class Predictor:
+    """Stands in for edge-predict: the same declarations the app makes, on the shipped config."""
+
+    def __init__(self, net: Net):
+        self.session = zenoh.open(net.predictor_config())
+        self.skeletons = Inbox()
+        self.outputs = Inbox()  # local view of prediction/status keys: shows what remote nodes injected
+        self._decl = [
+            self.session.declare_subscriber(f"hrc/{CELL}/skeleton/*", self.skeletons),
+            self.session.declare_subscriber(f"hrc/{CELL}/prediction/*", self.outputs),
+            self.session.declare_queryable(f"hrc/{CELL}/predictor/health", self._health),
+            self.session.liveliness().declare_token(f"hrc/{CELL}/alive/predictor"),
+        ]
+
+    @staticmethod
+    def _health(query) -> None:
+        query.reply(f"hrc/{CELL}/predictor/health", json.dumps({"state": "ok"}))
+
+    def close(self) -> None:
+        for d in self._decl:
+            d.undeclare()
+        self.session.close()
+
+
+# -- fixtures -----------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path | None:
+    if shutil.which("openssl") is None:
+        return None
+    out = tmp_path_factory.mktemp("zenoh-certs")
+    subprocess.run(["sh", str(SECURE / "make-certs.sh"), str(out), "127.0.0.1", "localhost"],
+                   check=True, capture_output=True, timeout=30)
+    return out
+
+
+@pytest.fixture(scope="module")
+def net(certs) -> Net:
+    return Net(free_port(), certs)
+
+
+@pytest.fixture(scope="module")
+def predictor(net):
+    p = Predictor(net)
+    yield p
+    p.close()
+
+
+@pytest.fixture
+def open_client(net, predictor):
+    """Opens client sessions from the shipped configs; closes them all after the test."""
+    sessions = []
+
+    def _open(name: str, **kw):
+        s = zenoh.open(net.client_config(name, **kw))
+        sessions.append(s)
+        return s
+
+    yield _open
+    for s in reversed(sessions):
+        s.close()
+
+
+# -- (a) no valid credentials, no session -------------------------------------------------------------
+@pytest.mark.parametrize("usrpwd", [
+    pytest.param({}, id="no-credentials"),
+    pytest.param({"user": "mocap", "password": "wrong"}, id="wrong-password"),
+    pytest.param({"user": "intruder", "password": "EXAMPLE-mocap-password-CHANGE-ME"}, id="unknown-user"),
+])
+def test_client_without_valid_credentials_cannot_open(net, predictor, open_client, usrpwd):
+    with pytest.raises(zenoh.ZError):
+        open_client("mocap", usrpwd=usrpwd)
+    # positive control: the genuine mocap configuration connects to the same predictor
+    mocap = open_client("mocap")
+    assert mocap.info.routers_zid() == [predictor.session.info.zid()]
+
+
+def test_peer_without_credentials_never_delivers(net, predictor, open_client):
+    """A peer-mode session is allowed to open while its connection is being refused (it keeps
+    retrying in the background); whatever it puts must never reach the predictor."""
+    intruder_key = f"hrc/{CELL}/skeleton/{unique('intruder')}"
+    try:
+        intruder = open_client("mocap", usrpwd={}, mode="peer")
+    except zenoh.ZError:
+        intruder = None  # refusing to open at all is just as good
+    if intruder is not None:
+        assert intruder.info.peers_zid() == [] and intruder.info.routers_zid() == []
+        for _ in range(3):
+            intruder.put(intruder_key, b"forged frame")
+
+    mocap = open_client("mocap")
+    mocap_key = f"hrc/{CELL}/skeleton/{unique('mocap')}"
+    assert keep_putting_until(lambda: mocap.put(mocap_key, b"frame"), predictor.skeletons, mocap_key)
+    time.sleep(GRACE_S)
+    assert intruder_key not in predictor.skeletons.keys()
+
+
+def test_client_must_trust_the_predictor_certificate(net, predictor, open_client):
+    if net.certs is None:
+        pytest.skip("openssl not available: TLS not exercised")
+    # valid credentials, but the client does not trust the cell CA: TLS handshake fails
+    with pytest.raises(zenoh.ZError):
+        open_client("mocap", trust_ca=False)
+    assert open_client("mocap").info.routers_zid() == [predictor.session.info.zid()]
+
+
+# -- (b) only the mocap identity may put skeleton frames ----------------------------------------------
+def test_only_mocap_identity_can_put_skeletons(predictor, open_client):
+    robot = open_client("robot")  # valid credentials, not the mocap identity
+    mocap = open_client("mocap")
+    robot_key = f"hrc/{CELL}/skeleton/{unique('robot')}"
+    robot_pub_key = f"hrc/{CELL}/skeleton/{unique('robot-pub')}"
+    mocap_key = f"hrc/{CELL}/skeleton/{unique('mocap')}"
+
+    robot_pub = robot.declare_publisher(robot_pub_key)
+    mocap_pub = mocap.declare_publisher(mocap_key)  # how a mocap bridge publishes: a declared publisher
+    for _ in range(3):
+        robot.put(robot_key, b"forged frame")
+        robot_pub.put(b"forged frame")
+
+    assert keep_putting_until(lambda: mocap_pub.put(b"frame"), predictor.skeletons, mocap_key)
+    time.sleep(GRACE_S)
+    got = predictor.skeletons.keys()
+    assert robot_key not in got and robot_pub_key not in got
+    # the predictor's subscription is hidden from the robot, visible to the mocap publisher
+    assert mocap_pub.matching_status.matching
+    assert not robot_pub.matching_status.matching
+    robot_pub.undeclare()
+    mocap_pub.undeclare()
+
+
+# -- (c) a consumer can read the predictor's outputs --------------------------------------------------
+def test_consumer_can_subscribe_to_predictions_status_health_and_liveliness(predictor, open_client):
+    robot = open_client("robot")
+    mocap = open_client("mocap")
+    robot_inbox, mocap_inbox = Inbox(), Inbox()
+    subs = [robot.declare_subscriber(f"hrc/{CELL}/prediction/*", robot_inbox),
+            robot.declare_subscriber(f"hrc/{CELL}/predictor/status", robot_inbox),
+            mocap.declare_subscriber(f"hrc/{CELL}/prediction/*", mocap_inbox)]  # mocap is no consumer
+
+    pred_key = f"hrc/{CELL}/prediction/{unique('track')}"
+    status_key = f"hrc/{CELL}/predictor/status"
+    assert keep_putting_until(lambda: predictor.session.put(pred_key, b"prediction"), robot_inbox, pred_key)
+    assert keep_putting_until(lambda: predictor.session.put(status_key, b"status"), robot_inbox, status_key)
+
+    replies = list(robot.get(f"hrc/{CELL}/predictor/health", timeout=DELIVERY_TIMEOUT_S))
+    assert [json.loads(r.ok.payload.to_string()) for r in replies if r.ok] == [{"state": "ok"}]
+    alive = [str(r.ok.key_expr) for r in robot.liveliness().get(f"hrc/{CELL}/alive/**", timeout=DELIVERY_TIMEOUT_S)
+             if r.ok]
+    assert alive == [f"hrc/{CELL}/alive/predictor"]
+
+    # least privilege: the mocap identity reads nothing
+    time.sleep(GRACE_S)
+    assert mocap_inbox.items() == []
+    assert [r for r in mocap.get(f"hrc/{CELL}/predictor/health", timeout=1.0) if r.ok] == []
+    for s in subs:
+        s.undeclare()
+
+
+# -- consumers cannot impersonate the predictor ------------------------------------------------------
+def test_consumer_cannot_impersonate_the_predictor(predictor, open_client):
+    rogue = open_client("robot")  # a compromised consumer
+    robot = open_client("robot")  # an honest consumer of the same cell
+    inbox = Inbox()
+    subs = [robot.declare_subscriber(f"hrc/{CELL}/prediction/*", inbox),
+            robot.declare_subscriber(f"hrc/{CELL}/predictor/status", inbox)]
+
+    spoof_key = f"hrc/{CELL}/prediction/{unique('spoof')}"
+    decl = [rogue.declare_queryable("hrc/cell2/predictor/health", lambda q: q.reply(q.key_expr, b"fake ok")),
+            rogue.liveliness().declare_token("hrc/cell2/alive/predictor")]
+    for _ in range(3):
+        rogue.put(spoof_key, b"fake prediction")
+        rogue.put(f"hrc/{CELL}/predictor/status", b"fake status")
+
+    real_key = f"hrc/{CELL}/prediction/{unique('track')}"
+    assert keep_putting_until(lambda: predictor.session.put(real_key, b"prediction"), inbox, real_key)
+    time.sleep(GRACE_S)
+    assert spoof_key not in inbox.keys() and spoof_key not in predictor.outputs.keys()
+    assert all(payload != "fake status" for _, payload in inbox.items())
+
+    # the rogue queryable and token never reach anyone; the real ones still do (positive control)
+    assert [r for r in robot.get("hrc/cell2/predictor/health", timeout=1.0) if r.ok] == []
+    assert [r for r in robot.liveliness().get("hrc/cell2/alive/**", timeout=1.0) if r.ok] == []
+    assert [str(r.ok.key_expr) for r in robot.liveliness().get(f"hrc/{CELL}/alive/**", timeout=2.0) if r.ok] \
+        == [f"hrc/{CELL}/alive/predictor"]
+    assert [str(r.ok.key_expr) for r in predictor.session.liveliness().get("hrc/*/alive/**", timeout=1.0) if r.ok] \
+        == [f"hrc/{CELL}/alive/predictor"]
+    for d in decl + subs:
+        d.undeclare()

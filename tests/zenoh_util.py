@@ -1,0 +1,106 @@
+"""Real Zenoh sessions on loopback for the tests (peer mode, tcp/127.0.0.1, multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from edge import messages
+
+
+def open_client(port: int, listen_port: int | None = None) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"] if listen_port else []))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+@dataclass
+class Collector:
+    """Subscribes to a key expression and keeps (key, payload, attachment, receive time)."""
+
+    session: zenoh.Session
+    key_expr: str
+    samples: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self._lock = threading.Lock()
+        self._sub = self.session.declare_subscriber(self.key_expr, self._on)
+
+    def _on(self, s: zenoh.Sample) -> None:
+        with self._lock:
+            self.samples.append((str(s.key_expr), s.payload.to_bytes(),
+                                 s.attachment.to_bytes() if s.attachment else None, time.time()))
+
+    def wait(self, n: int, timeout: float) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            if len(self.samples) >= n:
+                return True
+            time.sleep(0.02)
+        return len(self.samples) >= n
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def wait_connected(session: zenoh.Session, key: str, timeout: float = 10.0) -> None:
+    """Until a liveliness token on ``key`` is visible (the predictor is up and routed)."""
+    end = time.time() + timeout
+    while time.time() < end:
+        replies = list(session.liveliness().get(key, timeout=0.5))
+        if any(r.ok is not None for r in replies):
+            return
+        time.sleep(0.1)
+    raise TimeoutError(f"no liveliness token {key}")
+
+
+class Streamer:
+    """Publishes clip frames at ``rate`` Hz in real time on ``<base>/skeleton/<track>``; keeps every payload."""
+
+    def __init__(self, session: zenoh.Session, base: str, joint_names: list[str]):
+        self.session, self.base, self.joint_names = session, base, joint_names
+        self.sent: list[tuple[str, bytes, float]] = []  # (key, payload, wall time sent)
+        self._pubs = {}
+
+    def put(self, track: str, payload: bytes) -> None:
+        key = f"{self.base}/skeleton/{track}"
+        pub = self._pubs.get(key) or self._pubs.setdefault(key, self.session.declare_publisher(key))
+        pub.put(payload)
+        self.sent.append((key, payload, time.time()))
+
+    def frame(self, track: str, t: float, pos: np.ndarray, valid=None) -> bytes:
+        return messages.encode(messages.skeleton_frame(t, track, self.joint_names, pos, valid),
+                               messages.SKELETON_FRAME)
+
+    def stream(self, tracks: dict[str, np.ndarray], seconds: float, rate: float = 120.0, clip_rate: float = 50.0,
+               valid_fn=None, between=None) -> None:
+        """``tracks``: track -> clip [T, J, 3] at ``clip_rate``; interpolated to ``rate`` and sent in real time."""
+        start = time.time()
+        n = int(seconds * rate)
+        for i in range(n):
+            due = start + i / rate
+            delay = due - time.time()
+            if delay > 0:
+                time.sleep(delay)
+            t = time.time()
+            for track, clip in tracks.items():
+                x = (i / rate) * clip_rate
+                a = int(x) % (len(clip) - 1)
+                w = x - int(x)
+                pos = (1 - w) * clip[a] + w * clip[a + 1]
+                valid = valid_fn(track, i) if valid_fn else None
+                self.put(track, self.frame(track, t, pos, valid))
+            if between:
+                between(i)
+
+    def close(self) -> None:
+        for p in self._pubs.values():
+            p.undeclare()

@@ -1,0 +1,158 @@
+"""``trainer``: train, evaluate, distill and import data for TransFusion."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("trainer")
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper()), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+
+
+def cmd_train(args) -> int:
+    from .config import load_train_config
+    from .train import train
+
+    cfg = load_train_config(args.config)
+    if args.out:
+        cfg.run.out = args.out
+    if args.iterations:
+        cfg.optim.iterations = args.iterations
+    if args.minutes is not None:
+        cfg.optim.time_budget_minutes = args.minutes
+    path = train(cfg, resume=not args.no_resume)
+    log.info("checkpoint: %s", path)
+    return 0
+
+
+def cmd_eval(args) -> int:
+    import torch
+
+    from .evaluate import evaluate, markdown_table
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = evaluate(args.checkpoint, args.data, args.meta, args.subjects, samples=args.samples, seed=args.seed,
+                      batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
+                      progress=not args.no_progress, max_windows=args.max_windows, ddim_steps=args.ddim_steps,
+                      sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
+                      guidance=None if args.guidance is None else args.guidance == "on")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    print(markdown_table(result))
+    return 0
+
+
+def cmd_import_bvh(args) -> int:
+    from .data.bvh import import_bvh_folder
+
+    import_bvh_folder(args.folder, args.out, rate=args.rate, subject=args.subject)
+    return 0
+
+
+def cmd_subset(args) -> int:
+    from .data.dataset import subset_dataset
+
+    result = subset_dataset(args.data, args.out, args.clips, args.meta)
+    log.info("wrote %s: %d subjects, %d clips", args.out, result["subjects"], result["clips"])
+    return 0
+
+
+def cmd_distill(args) -> int:
+    from .distill import distill_main
+
+    return distill_main(args)
+
+
+def cmd_import_recordings(args) -> int:
+    from .data.recordings import import_recordings
+
+    import_recordings(args.paths, args.out, subject=args.subject, min_seconds=args.min_seconds)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="trainer", description=__doc__)
+    p.add_argument("--log-level", default="info")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train TransFusion from a YAML configuration")
+    t.add_argument("--config", required=True)
+    t.add_argument("--out", help="output folder (overrides run.out)")
+    t.add_argument("--iterations", type=int, help="override optim.iterations")
+    t.add_argument("--minutes", type=float, help="override optim.time_budget_minutes")
+    t.add_argument("--no-resume", action="store_true", help="start afresh even if OUT/state.pt exists")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a checkpoint with the paper's protocol")
+    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
+    e.add_argument("--meta", help="metadata JSON (default: meta.json beside the npz)")
+    e.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none)")
+    e.add_argument("--samples", type=int, default=50, help="hypotheses K per window")
+    e.add_argument("--ddim-steps", type=int, help="default: the checkpoint's")
+    e.add_argument("--sampler", choices=["ddim", "dpmsolver"])
+    e.add_argument("--guidance", choices=["on", "off"], help="noisy-observation guidance (default: checkpoint's)")
+    e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
+    e.add_argument("--precision", choices=["fp32", "bf16", "int8"])
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--multimodal-threshold", type=float, default=0.5)
+    e.add_argument("--batch-windows", type=int, default=4)
+    e.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
+    e.add_argument("--threads", type=int)
+    e.add_argument("--json", help="write every metric and the configuration used here")
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    b = sub.add_parser("import-bvh", help="convert a folder of CMU BVH files into the npz layout")
+    b.add_argument("folder")
+    b.add_argument("--out", required=True)
+    b.add_argument("--rate", type=float, default=50.0)
+    b.add_argument("--subject", help="subject name for every clip (default: from the file names)")
+    b.set_defaults(func=cmd_import_bvh)
+
+    r = sub.add_parser("import-recordings", help="turn edge MCAP recordings into the npz layout for retraining")
+    r.add_argument("paths", nargs="+", help="MCAP files or folders")
+    r.add_argument("--out", required=True)
+    r.add_argument("--subject", default="cell")
+    r.add_argument("--min-seconds", type=float, default=2.5)
+    r.set_defaults(func=cmd_import_recordings)
+
+    s = sub.add_parser("subset", help="copy some clips of a dataset into a new npz (+ .meta.json)")
+    s.add_argument("data")
+    s.add_argument("--clips", nargs="+", required=True, help="SUBJECT/CLIP or SUBJECT")
+    s.add_argument("--meta")
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_subset)
+
+    d = sub.add_parser("distill", help="distill a many-step sampler into a few-step student checkpoint")
+    d.add_argument("--config", required=True)
+    d.set_defaults(func=cmd_distill)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.log_level)
+    from edge.model.checkpoint import CheckpointError
+    from edge.typedconfig import ConfigError
+
+    from .data.dataset import DatasetError
+
+    try:
+        return args.func(args)
+    except (ConfigError, CheckpointError, DatasetError) as exc:
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Mocap datasets in the benchmark layout (Human3.6M / HumanEva-I / our CMU conversion).
+
+An ``.npz`` whose ``positions_3d`` maps subject -> clip -> ``[T, J, 3]`` metres, and a ``meta.json``
+(beside it, or given) with ``joint_names``, ``parents``, ``fps``, ``up_axis`` and ``split``
+(``train``/``test`` subject lists). Skeletons come from the metadata, never from a table here.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from edge.model.motion import Skeleton, resample
+
+log = logging.getLogger(__name__)
+
+
+class DatasetError(ValueError):
+    pass
+
+
+@dataclass
+class MotionDataset:
+    clips: dict[str, dict[str, np.ndarray]]  # subject -> clip -> [T, J, 3] float32 at ``rate``
+    skeleton: Skeleton
+    rate: float
+    split: dict[str, list[str]] = field(default_factory=dict)
+    source: str = ""
+
+    def subjects(self, which: str | list[str] | None) -> list[str]:
+        """``'train'``/``'test'`` from the metadata's split (all subjects if it names none), or a list."""
+        if which is None or which == "test":
+            names = self.split.get("test") or sorted(self.clips)
+        elif which == "train":
+            names = self.split.get("train") or sorted(self.clips)
+        else:
+            names = list(which)
+        missing = [s for s in names if s not in self.clips]
+        if missing:
+            raise DatasetError(f"{self.source}: subjects not in the dataset: {missing} (have {sorted(self.clips)})")
+        return names
+
+    def sequences(self, subjects: list[str]) -> list[tuple[str, str, np.ndarray]]:
+        return [(s, c, self.clips[s][c]) for s in subjects for c in sorted(self.clips[s])]
+
+
+def default_meta_path(npz_path: Path) -> Path:
+    """``<stem>.meta.json`` beside the npz if it exists, else ``meta.json`` beside it."""
+    own = npz_path.with_name(npz_path.stem + ".meta.json")
+    return own if own.exists() else npz_path.with_name("meta.json")
+
+
+def load_meta(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_text())
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read the dataset metadata ({exc.strerror}); pass --meta") from None
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}: not valid JSON: {exc}") from None
+    for key in ("joint_names", "parents", "fps"):
+        if key not in meta:
+            raise DatasetError(f"{path}: metadata lacks '{key}'")
+    return meta
+
+
+def load_dataset(npz_path: str | Path, meta_path: str | Path | None = None, rate: float | None = None,
+                 joints: list[str] | None = None) -> MotionDataset:
+    """Read the npz + metadata; resample to ``rate`` and keep ``joints`` (names, root first) if given."""
+    npz_path = Path(npz_path)
+    meta_path = Path(meta_path) if meta_path else default_meta_path(npz_path)
+    meta = load_meta(meta_path)
+    try:
+        skeleton = Skeleton(tuple(meta["joint_names"]), tuple(int(p) for p in meta["parents"]),
+                            meta.get("up_axis", "y"))
+    except ValueError as exc:
+        raise DatasetError(f"{meta_path}: bad skeleton: {exc}") from None
+    try:
+        with np.load(npz_path, allow_pickle=True) as data:  # the benchmark layout is a pickled dict
+            positions = data["positions_3d"].item()
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"{npz_path}: not a positions_3d dataset: {exc}") from None
+    src_rate = float(meta["fps"])
+    dst_rate = float(rate or src_rate)
+    keep = None
+    if joints:
+        try:
+            skeleton, keep = skeleton.subset(list(joints))
+        except ValueError as exc:
+            raise DatasetError(f"{meta_path}: {exc}") from None
+    clips: dict[str, dict[str, np.ndarray]] = {}
+    for subject, takes in positions.items():
+        for name, clip in takes.items():
+            clip = np.asarray(clip, np.float32)
+            if clip.ndim != 3 or clip.shape[1:] != (len(meta["joint_names"]), 3):
+                raise DatasetError(f"{npz_path}: {subject}/{name} has shape {clip.shape}, expected "
+                                   f"[T, {len(meta['joint_names'])}, 3]")
+            if not np.isfinite(clip).all():
+                raise DatasetError(f"{npz_path}: {subject}/{name} holds NaN or infinite coordinates")
+            if keep is not None:
+                clip = clip[:, keep]
+            clips.setdefault(subject, {})[name] = resample(clip, src_rate, dst_rate)
+    split = {k: list(v) for k, v in meta.get("split", {}).items() if k in ("train", "test")}
+    return MotionDataset(clips, skeleton, dst_rate, split, str(npz_path))
+
+
+def evaluation_windows(dataset: MotionDataset, subjects: list[str], observed: int, horizon: int):
+    """The paper's test protocol: windows of ``observed + horizon`` frames starting every ``observed`` frames.
+
+    As in the published code (DLow, GSPS, TransFusion), starts run over ``range(0, T - N, observed)``:
+    the last possible start ``T - N`` is excluded. Returns (windows ``[W, N, J, 3]``, list of (subject, clip, start)).
+    """
+    n = observed + horizon
+    windows, index = [], []
+    for subject, clip_name, clip in dataset.sequences(subjects):
+        for start in range(0, len(clip) - n, observed):
+            windows.append(clip[start:start + n])
+            index.append((subject, clip_name, start))
+    if not windows:
+        raise DatasetError(f"{dataset.source}: no clip of subjects {subjects} is {n} frames long")
+    return np.stack(windows).astype(np.float32), index
+
+
+class WindowSampler:
+    """Uniformly random training windows of ``frames`` frames from the given subjects' clips."""
+
+    def __init__(self, dataset: MotionDataset, subjects: list[str], frames: int):
+        parts, starts, offset = [], [], 0
+        for _, _, clip in dataset.sequences(subjects):
+            if len(clip) >= frames:
+                parts.append(clip)
+                starts.append(offset + np.arange(len(clip) - frames + 1))
+            offset += len(clip) if len(clip) >= frames else 0
+        if not parts:
+            raise DatasetError(f"{dataset.source}: no clip of subjects {subjects} is {frames} frames long")
+        self.frames_all = np.concatenate(parts).astype(np.float32)
+        self.starts = np.concatenate(starts)
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def sample(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        s = self.starts[rng.integers(0, len(self.starts), batch)]
+        return self.frames_all[s[:, None] + np.arange(self.frames)]  # [B, N, J, 3]
+
+
+def augment(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, rotate: bool = True,
+            mirror: bool = True) -> np.ndarray:
+    """Random rotation about the up axis and left-right mirroring, per window; ``[B, N, J, 3]``."""
+    out = windows.copy()
+    b = len(out)
+    up = skeleton.up_index
+    h1, h2 = [a for a in range(3) if a != up]  # the two horizontal axes, right-handed order below
+    if mirror:
+        flip = rng.random(b) < 0.5
+        if flip.any():
+            perm = skeleton.mirror_permutation()
+            m = out[flip][:, :, perm]
+            m[..., h1] = -m[..., h1]
+            out[flip] = m
+    if rotate:
+        theta = rng.uniform(0, 2 * np.pi, b).astype(np.float32)
+        c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
+        a, bb = out[..., h1].copy(), out[..., h2].copy()
+        out[..., h1] = c * a - s * bb
+        out[..., h2] = s * a + c * bb
+    return out
+
+
+def save_dataset(path: str | Path, clips: dict[str, dict[str, np.ndarray]], meta: dict) -> None:
+    """Write ``path`` (npz, compressed) and ``<stem>.meta.json`` beside it, each atomically."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    obj = np.empty((), dtype=object)
+    obj[()] = {s: {c: np.asarray(x, np.float32) for c, x in v.items()} for s, v in clips.items()}
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent)
+    os.close(fd)
+    np.savez_compressed(tmp, positions_3d=obj)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+    meta_path = path.with_name(path.stem + ".meta.json")
+    tmp = meta_path.with_name(meta_path.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1) + "\n")
+    os.replace(tmp, meta_path)
+
+
+def subset_dataset(src: str | Path, out: str | Path, picks: list[str], meta_path: str | Path | None = None) -> dict:
+    """Copy clips ``SUBJECT/CLIP`` (or whole ``SUBJECT``) of a dataset into a new, smaller one."""
+    src = Path(src)
+    meta = load_meta(Path(meta_path) if meta_path else default_meta_path(src))
+    with np.load(src, allow_pickle=True) as data:
+        positions = data["positions_3d"].item()
+    clips: dict[str, dict[str, np.ndarray]] = {}
+    for pick in picks:
+        subject, _, clip = pick.partition("/")
+        if subject not in positions or (clip and clip not in positions[subject]):
+            raise DatasetError(f"{src}: no {pick}")
+        for name in ([clip] if clip else sorted(positions[subject])):
+            clips.setdefault(subject, {})[name] = positions[subject][name]
+    split = {k: [s for s in v if s in clips] for k, v in meta.get("split", {}).items() if k in ("train", "test")}
+    keep = {k: meta[k] for k in ("dataset", "fps", "units", "up_axis", "coordinates", "joint_names", "parents",
+                                 "license", "acknowledgment") if k in meta}
+    described = {s: {c: meta.get("clips", {}).get(s, {}).get(c, {}) for c in v} for s, v in clips.items()}
+    save_dataset(out, clips, keep | {"split": split, "clips": described, "subset_of": str(src.name)})
+    return {"subjects": len(clips), "clips": sum(len(v) for v in clips.values())}

@@ -1,0 +1,135 @@
+"""``trainer eval``: the paper's protocol on a dataset's test subjects, beside a zero-velocity baseline."""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from edge.model.checkpoint import load_checkpoint
+from edge.model.motion import pose_features
+from edge.model.predictor import MotionPredictor, SamplingConfig
+
+from .data.dataset import load_dataset, evaluation_windows
+from .metrics import METRICS, bone_stretch, coverage, jitter, multimodal_groups, window_metrics
+
+log = logging.getLogger(__name__)
+
+HORIZON_SECONDS = (0.5, 1.0, 1.5, 2.0)
+
+
+def _extras(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray, parents, rate: float) -> dict:
+    """Per-horizon errors, the first step, bone stretch, jitter and 90% coverage of one window.
+
+    ``hyp_pose`` [K, F, D] root-relative poses (root dropped), ``future`` [F, D], ``last_obs`` [D].
+    """
+    k, f, d = hyp_pose.shape
+    err = np.linalg.norm(hyp_pose - future[None], axis=-1)  # [K, F]
+    out = {"E@first": float(err[:, 0].min()), "E@first-mean": float(err[:, 0].mean())}
+    for s in HORIZON_SECONDS:
+        i = int(round(s * rate)) - 1
+        if i < f:
+            out[f"E@{s:g}s"] = float(err[:, i].min())
+            out[f"E@{s:g}s-mean"] = float(err[:, i].mean())
+    out["first-step"] = float(np.linalg.norm(hyp_pose[:, 0] - last_obs[None], axis=-1).mean())
+    joints = d // 3 + 1
+    with_root = lambda x: np.concatenate([np.zeros(x.shape[:-1] + (1, 3)), x.reshape(*x.shape[:-1], joints - 1, 3)],  # noqa: E731
+                                         axis=-2)
+    out["bone-stretch"] = bone_stretch(with_root(hyp_pose), with_root(last_obs), parents)
+    out["jitter"] = jitter(with_root(hyp_pose), rate)
+    if k > 1:
+        out["coverage90"] = coverage(hyp_pose.reshape(k, f, joints - 1, 3), future.reshape(f, joints - 1, 3))
+    return out
+
+
+def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
+             subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
+             multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
+             **sampling_overrides) -> dict:
+    ckpt = load_checkpoint(checkpoint)
+    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
+    predictor = MotionPredictor(ckpt, sampling)
+    dataset = load_dataset(data, meta, rate=ckpt.rate)
+    if list(dataset.skeleton.joint_names) != list(ckpt.skeleton.joint_names):
+        dataset = load_dataset(data, meta, rate=ckpt.rate, joints=list(ckpt.skeleton.joint_names))
+    names = dataset.subjects(subjects)
+    windows, index = evaluation_windows(dataset, names, ckpt.model.observed, ckpt.model.horizon)
+    if max_windows:
+        windows, index = windows[:max_windows], index[:max_windows]
+    h = ckpt.model.observed
+    pose = pose_features(windows)  # [W, N, D]
+    obs_last, future = pose[:, h - 1], pose[:, h:]
+    groups = multimodal_groups(obs_last, multimodal_threshold)
+    gen = torch.Generator().manual_seed(seed)
+    parents = ckpt.skeleton.parents
+
+    per_model, per_base, extras_model, extras_base, gt_jitter = [], [], [], [], []
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(windows), unit="window", desc="eval", dynamic_ncols=True)
+    for start in range(0, len(windows), batch_windows):
+        stop = min(start + batch_windows, len(windows))
+        hyps = predictor.predict(windows[start:stop, :h], samples, generator=gen)  # [B, K, F, J, 3]
+        hyp_pose = pose_features(hyps)
+        for b, w in enumerate(range(start, stop)):
+            mm = future[groups[w]]
+            per_model.append(window_metrics(hyp_pose[b], future[w], mm))
+            extras_model.append(_extras(hyp_pose[b], future[w], obs_last[w], parents, ckpt.rate))
+            zero = np.repeat(obs_last[w][None, None], future.shape[1], axis=1)  # [1, F, D]
+            per_base.append(window_metrics(zero, future[w], mm))
+            extras_base.append(_extras(zero, future[w], obs_last[w], parents, ckpt.rate))
+            gt_jitter.append(_extras(future[w][None], future[w], obs_last[w], parents, ckpt.rate)["jitter"])
+        if bar:
+            bar.update(stop - start)
+    if bar:
+        bar.close()
+    seconds = time.perf_counter() - t0
+
+    def mean(rows):
+        return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
+
+    multimodal_sizes = [len(g) for g in groups]
+    return {
+        "config": {
+            "checkpoint": str(checkpoint), "data": str(data), "subjects": names, "windows": len(windows),
+            "samples": samples, "seed": seed, "sampling": asdict(sampling),
+            "multimodal_threshold": multimodal_threshold, "multimodal_mean_size": float(np.mean(multimodal_sizes)),
+            "observed": ckpt.model.observed, "horizon": ckpt.model.horizon, "rate": ckpt.rate,
+            "coordinates": ckpt.coordinates, "model": ckpt.model.to_dict(), "checkpoint_info": ckpt.info,
+            "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+        },
+        "model": mean(per_model) | mean(extras_model),
+        "baseline": mean(per_base) | mean(extras_base),
+        "ground_truth": {"jitter": float(np.mean(gt_jitter))},
+        "seconds": seconds,
+    }
+
+
+def markdown_table(result: dict) -> str:
+    model, base = result["model"], result["baseline"]
+    lines = ["| metric | TransFusion | zero-velocity | change |", "|---|---:|---:|---:|"]
+    keys = list(METRICS) + [k for k in model if k not in METRICS]
+    for k in keys:
+        m, b = model.get(k), base.get(k)
+        if m is None:
+            continue
+        change = f"{100 * (m - b) / b:+.1f}%" if b not in (None, 0) and k != "APD" else ""
+        lines.append(f"| {k} | {m:.4f} | {'' if b is None else f'{b:.4f}'} | {change} |")
+    lines.append(f"| jitter (ground truth) | {result['ground_truth']['jitter']:.4f} | | |")
+    c = result["config"]
+    s = c["sampling"]
+    lines.append("")
+    lines.append(f"{c['windows']} windows of {', '.join(c['subjects'])}; K = {c['samples']}; {s['sampler']} "
+                 f"{s['ddim_steps']} steps, observation guidance {'on' if s['guidance'] else 'off'}, "
+                 f"guidance scale {s['guidance_scale']:g}, {s['precision']}; seed {c['seed']}; "
+                 f"{result['seconds']:.0f} s.")
+    return "\n".join(lines)

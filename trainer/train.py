@@ -1,0 +1,250 @@
+"""``trainer train --config FILE.yaml``: DDPM training of TransFusion with EMA, resumable, DDP-ready.
+
+Under ``torchrun`` each rank draws its own batches; gradients are averaged by DDP (gloo on CPU,
+NCCL on GPUs) and rank 0 logs, validates and saves. Checkpoints are written atomically; ``state.pt``
+(weights, EMA, optimiser, random state; tensors and plain values only) lets a run resume.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from edge.model.checkpoint import Checkpoint, save_checkpoint
+from edge.model.dct import dct_basis, pad_observation, to_dct
+from edge.model.diffusion import NoiseSchedule, diffusion_loss
+from edge.model.motion import Normalisation, feature_count, to_features
+from edge.model.network import ModelConfig, TransFusion
+
+from .config import TrainConfig
+from .data.dataset import MotionDataset, WindowSampler, augment, load_dataset, evaluation_windows
+
+log = logging.getLogger(__name__)
+
+
+def model_config(cfg: TrainConfig, joints: int) -> ModelConfig:
+    m = cfg.model
+    return ModelConfig(observed=m.observed, horizon=m.horizon, dct_rows=m.dct_rows,
+                       features=feature_count(joints, m.coordinates), width=m.width, heads=m.heads, depth=m.depth,
+                       ff_width=m.ff_width, dropout=m.dropout, se_reduction=m.se_reduction, prediction=m.prediction,
+                       diffusion_steps=m.diffusion_steps, schedule=m.schedule)
+
+
+def split_validation(dataset: MotionDataset, subjects: list[str], fraction: float, frames: int):
+    """Hold out every k-th long-enough training clip (deterministic) for validation windows."""
+    long = [(s, c) for s, c, clip in dataset.sequences(subjects) if len(clip) > frames]
+    if fraction <= 0 or len(long) < 2:
+        return dataset, None
+    every = max(int(round(1 / fraction)), 2)
+    held = set(long[every // 2::every])
+    train = {s: {c: x for c, x in dataset.clips[s].items() if (s, c) not in held} for s in subjects}
+    val = {}
+    for s, c in held:
+        val.setdefault(s, {})[c] = dataset.clips[s][c]
+    mk = lambda clips: MotionDataset(clips, dataset.skeleton, dataset.rate, {}, dataset.source)  # noqa: E731
+    return mk(train), mk(val)
+
+
+class BatchMaker:
+    """Windows of positions -> (clean DCT rows ``x0``, DCT of the padded observation), normalised."""
+
+    def __init__(self, mcfg: ModelConfig, coordinates: str, norm: Normalisation):
+        self.cfg, self.coordinates = mcfg, coordinates
+        self.basis = dct_basis(mcfg.frames, mcfg.dct_rows)
+        self.mean = torch.as_tensor(norm.mean)
+        self.std = torch.as_tensor(norm.std)
+
+    def features(self, windows: np.ndarray) -> torch.Tensor:
+        feats, _ = to_features(torch.as_tensor(windows), self.cfg.observed, self.coordinates)
+        return feats
+
+    def __call__(self, windows: np.ndarray):
+        feats = (self.features(windows) - self.mean) / self.std
+        x0 = to_dct(feats, self.basis)
+        obs = to_dct(pad_observation(feats[:, : self.cfg.observed], self.cfg.frames), self.basis)
+        return x0, obs
+
+
+def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainConfig, skeleton, features: int,
+                          rng: np.random.Generator) -> Normalisation:
+    if not cfg.model.normalise:
+        return Normalisation.identity(features)
+    windows = augment(sampler.sample(4096, rng), skeleton, rng, cfg.optim.rotate, cfg.optim.mirror)
+    feats = maker.features(windows).reshape(-1, features).numpy()
+    return Normalisation(feats.mean(0).astype(np.float32), np.maximum(feats.std(0), 1e-3).astype(np.float32))
+
+
+def learning_rate(cfg: TrainConfig, it: int) -> float:
+    o = cfg.optim
+    warm = min(1.0, (it + 1) / o.warmup) if o.warmup else 1.0
+    if o.lr_schedule == "step":
+        return o.lr * warm * o.lr_decay ** (it // o.lr_decay_every)
+    if o.lr_schedule == "cosine":
+        return o.lr * warm * 0.5 * (1 + math.cos(math.pi * min(it, o.iterations) / o.iterations))
+    return o.lr * warm
+
+
+def _checksum(net: torch.nn.Module) -> torch.Tensor:
+    return torch.stack([p.detach().double().sum() for p in net.parameters()]).sum().reshape(1)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, resume: bool = True) -> Path:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() else \
+        torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if cfg.run.threads:
+        torch.set_num_threads(cfg.run.threads)
+    out = Path(cfg.run.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    data = cfg.data
+    dataset = load_dataset(cfg.resolve(data.path), cfg.resolve(data.meta) if data.meta else None,
+                           rate=cfg.model.rate, joints=data.joints)
+    subjects = dataset.subjects(data.train_subjects or "train")
+    mcfg = model_config(cfg, dataset.skeleton.joints)
+    train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames)
+    sampler = WindowSampler(train_set, list(train_set.clips), mcfg.frames)
+    rng = np.random.default_rng(cfg.run.seed)
+    norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(mcfg.features)),
+                                 sampler, cfg, dataset.skeleton, mcfg.features, rng)
+    maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+    schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
+
+    torch.manual_seed(cfg.run.seed)  # same initial weights on every rank
+    net = TransFusion(mcfg).to(device)
+    ema = copy.deepcopy(net).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    start, elapsed_before = 0, 0.0
+    state_path = out / "state.pt"
+    if resume and state_path.exists():
+        state = torch.load(state_path, map_location=device, weights_only=True)
+        net.load_state_dict(state["net"])
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["opt"])
+        norm = Normalisation(state["norm_mean"].numpy(), state["norm_std"].numpy())
+        maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+        start, elapsed_before = int(state["iteration"]), float(state["elapsed"])
+        log.info("resumed %s at iteration %d", state_path, start)
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    rng = np.random.default_rng([cfg.run.seed, rank, start])  # each rank, each resume: its own stream
+    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+
+    val_batch = None
+    if val_set is not None and rank == 0:
+        windows, _ = evaluation_windows(val_set, list(val_set.clips), mcfg.observed, mcfg.horizon)
+        pick = np.random.default_rng(1234).permutation(len(windows))[: cfg.run.validation_windows]
+        val_batch = maker(windows[pick])
+    n_params = sum(p.numel() for p in net.parameters())
+    if rank == 0:
+        log.info("model %s: %.2fM parameters; %d training windows, %d ranks", mcfg, n_params / 1e6, len(sampler),
+                 world)
+    log_file = open(out / "train_log.jsonl", "a") if rank == 0 else None
+
+    def save(it: int, elapsed: float) -> None:
+        in_step = None
+        if world > 1:  # all ranks must hold identical weights
+            sums = [torch.zeros(1, dtype=torch.float64) for _ in range(world)]
+            dist.all_gather(sums, _checksum(net).cpu())
+            in_step = float(max(s.item() for s in sums) - min(s.item() for s in sums))
+        if rank != 0:
+            return
+        info = {"trained_by": "trainer train", "config": cfg.source, "iterations": it, "minutes": elapsed / 60,
+                "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
+                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror}}
+        ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
+                          {k: v.cpu() for k, v in ema.state_dict().items()}, info)
+        save_checkpoint(out / "model.safetensors", ckpt)
+        _atomic_torch_save({"net": net.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
+                            "norm_mean": torch.as_tensor(norm.mean), "norm_std": torch.as_tensor(norm.std),
+                            "iteration": it, "elapsed": elapsed}, state_path)
+        record = {"iteration": it, "event": "checkpoint", "path": str(out / "model.safetensors")}
+        if in_step is not None:
+            record["rank_checksum_spread"] = in_step
+        log_file.write(json.dumps(record) + "\n")
+        log_file.flush()
+
+    t0 = time.perf_counter()
+    running, it = [], start
+    budget = cfg.optim.time_budget_minutes
+    for it in range(start, cfg.optim.iterations):
+        elapsed = elapsed_before + time.perf_counter() - t0
+        stop = torch.tensor([budget is not None and elapsed > budget * 60], dtype=torch.float32)
+        if world > 1:
+            dist.broadcast(stop, 0)
+        if stop.item():
+            log.info("time budget of %.1f min reached at iteration %d", budget, it)
+            break
+        net.train()
+        lr = learning_rate(cfg, it)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        windows = augment(sampler.sample(cfg.optim.batch_size, rng), dataset.skeleton, rng, cfg.optim.rotate,
+                          cfg.optim.mirror)
+        x0, obs = maker(windows)
+        loss = diffusion_loss(model, schedule, x0.to(device), obs.to(device), mcfg.prediction,
+                              cfg.optim.condition_drop, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.optim.grad_clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.optim.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            decay = cfg.optim.ema if it >= cfg.optim.ema_start else 0.0
+            for pe, p in zip(ema.parameters(), net.parameters()):
+                pe.lerp_(p, 1.0 - decay)
+        running.append(loss.item())
+        done = it + 1
+        if rank == 0 and done % cfg.run.log_every == 0:
+            rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
+            record = {"iteration": done, "loss": float(np.mean(running)), "lr": lr, "it_per_s": rate,
+                      "minutes": (elapsed_before + time.perf_counter() - t0) / 60}
+            running = []
+            if val_batch is not None and done % cfg.run.validate_every == 0:
+                record["val_loss"] = validation_loss(ema, schedule, val_batch, mcfg.prediction)
+            log.info(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
+            log_file.write(json.dumps(record) + "\n")
+            log_file.flush()
+        if done % cfg.run.checkpoint_every == 0:
+            save(done, elapsed_before + time.perf_counter() - t0)
+    else:
+        it = cfg.optim.iterations
+    save(it, elapsed_before + time.perf_counter() - t0)
+    if log_file:
+        log_file.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return out / "model.safetensors"
+
+
+@torch.no_grad()
+def validation_loss(net, schedule: NoiseSchedule, batch, prediction: str) -> float:
+    """Loss of the EMA network on fixed held-out windows, with fixed steps and noise (comparable over time)."""
+    x0, obs = batch
+    gen = torch.Generator().manual_seed(0)
+    losses = [diffusion_loss(net, schedule, x0, obs, prediction, 0.0, generator=gen).item() for _ in range(4)]
+    return float(np.mean(losses))
