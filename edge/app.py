@@ -112,7 +112,9 @@ class EdgeApp:
         if cfg.recording.enabled:
             session_name = time.strftime("edge-%Y%m%d-%H%M%S", time.gmtime()) + f"-{os.getpid()}"
             meta = {"version": __version__, "model": self.model_id, "config": json.dumps(asdict(cfg)),
-                    "model_joints": json.dumps(self.model_joints)}
+                    "model_joints": json.dumps(self.model_joints),
+                    "model_parents": json.dumps(list(self.ckpt.skeleton.parents)),
+                    "model_rate": repr(self.ckpt.rate), "up_axis": cfg.skeleton.up_axis}
             self.recorder = Recorder(cfg.resolve(cfg.recording.folder), cfg.recording, session_name, meta).start()
         self.running.set()
         for target, name in ((self._ingest_loop, "ingest"), (self._predict_loop, "predict"),

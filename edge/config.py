@@ -167,6 +167,10 @@ def load_config(path: str | Path) -> CellConfig:
         checks.append(("zenoh.config_file", cfg.zenoh.config_file))
     if cfg.source.kind == "replay":
         checks.append(("source.replay.path", cfg.source.replay.path))
+    if cfg.zenoh.config_file and cfg.source.kind == "replay":
+        raise ConfigError(str(path), "source.kind", "the embedded replay opens its own session without credentials, so "
+                          "it cannot join a session configured by zenoh.config_file; use source.kind: zenoh and run "
+                          "edge-replay --zenoh-config FILE as the publisher")
     for key, value in checks:
         if not cfg.resolve(value).is_file():
             raise ConfigError(str(path), key, f"file not found: {cfg.resolve(value)}")

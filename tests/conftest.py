@@ -44,7 +44,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     cfg = from_dict(TrainConfig, {
         "data": {"path": str(SAMPLE), "validation_fraction": 0.0},
         "model": {"width": 32, "heads": 4, "depth": 3, "ff_width": 64, "dropout": 0.0, "prediction": "x0",
-                  "coordinates": "global", "normalise": True},
+                  "coordinates": "global", "normalise": "dct"},
         "optim": {"batch_size": 16, "iterations": 60},
         "sampling": {"ddim_steps": 5},
         "run": {"out": str(out), "log_every": 20, "checkpoint_every": 1000},

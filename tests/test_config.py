@@ -55,3 +55,12 @@ def test_missing_checkpoint_is_named(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "absent.yaml")
+
+
+def test_replay_source_cannot_join_a_secured_session(tmp_path):
+    (tmp_path / "z.json5").write_text("{}")
+    path = write(tmp_path, f"zenoh:\n  config_file: z.json5\npredictor:\n  checkpoint: {ROOT}/edge/assets/"
+                           f"transfusion-cmu.safetensors\nsource:\n  kind: replay\n  replay:\n    path: "
+                           f"{ROOT}/edge/assets/demo_clips.npz\n")
+    with pytest.raises(ConfigError, match="'source.kind'.*edge-replay --zenoh-config"):
+        load_config(path)

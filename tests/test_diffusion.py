@@ -3,7 +3,8 @@ import math
 import pytest
 import torch
 
-from edge.model.dct import dct_basis, from_dct, pad_observation, to_dct
+from edge.model.codec import MotionCodec
+from edge.model.motion import Normalisation
 from edge.model.diffusion import (DDIMSampler, DPMSolverSampler, Guidance, NoiseSchedule, sampling_steps,
                                   split_prediction, training_target)
 from edge.model.network import ModelConfig, TransFusion
@@ -48,16 +49,15 @@ def _setup(prediction="eps", dct_rows=12):
     net = TransFusion(cfg).eval()
     for p in net.motion_out.parameters():  # an untrained but non-trivial network
         torch.nn.init.normal_(p, std=0.5)
-    basis = dct_basis(cfg.frames, cfg.dct_rows)
+    codec = MotionCodec(cfg, Normalisation.identity(cfg.features))
     obs = torch.randn(2, cfg.observed, cfg.features).cumsum(1) * 0.1
-    obs_dct = to_dct(pad_observation(obs, cfg.frames), basis)
-    return cfg, net, basis, obs, obs_dct
+    return cfg, net, codec, obs, codec.encode_observation(obs)
 
 
 @pytest.mark.parametrize("sampler_cls", [DDIMSampler, DPMSolverSampler])
 def test_sampler_shapes_and_determinism(sampler_cls):
-    cfg, net, basis, obs, obs_dct = _setup()
-    sampler = sampler_cls(NoiseSchedule(), cfg.prediction, 5, Guidance(basis, cfg.observed))
+    cfg, net, codec, obs, obs_dct = _setup()
+    sampler = sampler_cls(NoiseSchedule(), cfg.prediction, 5, Guidance(codec, cfg.observed))
     a = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
     b = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
     assert a.shape == (2, 7, cfg.dct_rows, cfg.features)
@@ -67,11 +67,11 @@ def test_sampler_shapes_and_determinism(sampler_cls):
 
 def test_observation_guidance_pins_the_observed_frames():
     """With a full DCT basis the replacement is exact: guided samples reproduce the observation, unguided do not."""
-    cfg, net, basis, obs, obs_dct = _setup("x0", dct_rows=40)
-    guided = DDIMSampler(NoiseSchedule(), "x0", 10, Guidance(basis, cfg.observed))
+    cfg, net, codec, obs, obs_dct = _setup("x0", dct_rows=40)
+    guided = DDIMSampler(NoiseSchedule(), "x0", 10, Guidance(codec, cfg.observed))
     free = DDIMSampler(NoiseSchedule(), "x0", 10, None)
-    g = from_dct(guided.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)), basis)[:, :, : cfg.observed]
-    f = from_dct(free.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)), basis)[:, :, : cfg.observed]
+    g = codec.decode(guided.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)))[:, :, : cfg.observed]
+    f = codec.decode(free.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)))[:, :, : cfg.observed]
     target = obs[:, None]
     assert (g - target).abs().max().item() < 1e-4
     assert (f - target).abs().max().item() > 0.1
@@ -90,17 +90,16 @@ def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_check
     for guidance in (True, False):
         p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10, guidance=guidance))
         feats, anchor = p._window_features(torch.as_tensor(clip))
-        obs_dct = to_dct(pad_observation(feats[:, :25], 125), p.basis)
-        x = p.sampler.sample(p.net, obs_dct, 8, torch.Generator().manual_seed(0))
-        frames = from_dct(x, p.basis)[:, :, :25] * p.std + p.mean
-        truth = (feats[:, None, :25] * p.std + p.mean)
+        x = p.sampler.sample(p.net, p.codec.encode_observation(feats[:, :25]), 8, torch.Generator().manual_seed(0))
+        frames = p.codec.decode(x)[:, :, :25]
+        truth = feats[:, None, :25]
         errors[guidance] = (frames - truth).reshape(1, 8, 25, -1, 3).norm(dim=-1).mean().item()
     assert errors[True] < 0.03, errors
     assert errors[True] < errors[False], errors
 
 
 def test_classifier_free_guidance_scale_changes_samples():
-    cfg, net, basis, obs, obs_dct = _setup()
+    cfg, net, codec, obs, obs_dct = _setup()
     one = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=1.0)
     two = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=2.0)
     a = one.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
@@ -109,7 +108,7 @@ def test_classifier_free_guidance_scale_changes_samples():
 
 
 def test_warm_start_starts_from_the_given_sample():
-    cfg, net, basis, obs, obs_dct = _setup("x0")
+    cfg, net, codec, obs, obs_dct = _setup("x0")
     sampler = DDIMSampler(NoiseSchedule(), "x0", 2, None)
     init = torch.randn(2, 3, cfg.dct_rows, cfg.features)
     assert sampler.timesteps(start_step=199) == [199, 99]

@@ -12,7 +12,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
 from edge import messages
@@ -203,3 +202,17 @@ def test_missing_joints_are_filled_and_their_variance_grows(run):
     assert all(np.isfinite(f.positions).all() for f in after)  # and are filled
     preds = decode_predictions(run, "person3")
     assert any(messages.seconds(p.header.stamp) - start > 2.0 for p, _, _ in preds)  # still predicted
+
+
+def test_recordings_become_a_training_dataset(run, tmp_path):
+    from trainer.cli import main
+    from trainer.data.dataset import load_dataset
+
+    out = tmp_path / "cell.npz"
+    assert main(["import-recordings", str(run["files"][0].parent), "--out", str(out), "--min-seconds", "2.0"]) == 0
+    data = load_dataset(out)
+    clips = data.clips["cell"]
+    assert {c.split("_")[-2] for c in clips} >= {"person1", "person2", "person3"}
+    assert data.rate == 50.0 and data.skeleton.joint_names[0] == "Hip"
+    longest = max(len(c) for c in clips.values())
+    assert 3.5 * 50 <= longest <= 4.1 * 50  # the 4 s streamed, at the model's rate

@@ -3,7 +3,6 @@
 import time
 
 import numpy as np
-import pytest
 
 from edge import messages
 from edge.replay import ReplayOptions, Replayer, load_npz_clips, load_mcap_frames, replay_recording

@@ -15,7 +15,7 @@ def tiny_config(tmp_path, out, iterations=30, extra=""):
     p = tmp_path / "tiny.yaml"
     p.write_text(f"""
 data: {{path: {SAMPLE}, validation_fraction: 0.2}}
-model: {{width: 32, heads: 4, depth: 3, ff_width: 64, dropout: 0.0, coordinates: global, normalise: true}}
+model: {{width: 32, heads: 4, depth: 3, ff_width: 64, dropout: 0.0, coordinates: global, normalise: features}}
 optim: {{batch_size: 8, iterations: {iterations}, lr_schedule: cosine}}
 run: {{out: {out}, log_every: 10, validate_every: 10, checkpoint_every: 10, threads: 1}}
 {extra}""")

@@ -326,3 +326,44 @@ def test_consumer_cannot_impersonate_the_predictor(predictor, open_client):
         == [f"hrc/{CELL}/alive/predictor"]
     for d in decl + subs:
         d.undeclare()
+
+
+# -- the real edge-predict behind the locked-down configuration ---------------------------------------
+def test_edge_predict_serves_the_robot_and_ignores_forged_frames(certs):
+    """EdgeApp on a session opened from predictor.json5: mocap's frames become predictions that the robot
+    receives; frames the robot forges never reach the pipeline."""
+    from edge.app import EdgeApp
+    from edge.config import CellConfig
+    from edge.typedconfig import from_dict
+    from tests.conftest import SHIPPED_CHECKPOINT, make_frames
+    from tests.zenoh_util import Collector, Streamer
+
+    app_net = Net(free_port(), certs)
+    session = zenoh.open(app_net.predictor_config())
+    cfg = from_dict(CellConfig, {"zenoh": {"cell": CELL}, "source": {"kind": "zenoh"},
+                                 "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": 4, "rate_hz": 5},
+                                 "recording": {"enabled": False}, "log": {"status_line": False}}, "test")
+    app = EdgeApp(cfg, session=session).start()
+    mocap = zenoh.open(app_net.client_config("mocap"))
+    robot = zenoh.open(app_net.client_config("robot"))
+    try:
+        preds = Collector(robot, f"hrc/{CELL}/prediction/*")
+        joints = list(app.model_joints)
+        forger = Streamer(robot, f"hrc/{CELL}", joints)
+        s = Streamer(mocap, f"hrc/{CELL}", joints)
+        s.stream({"person1": make_frames(100)}, seconds=2.0,
+                 between=lambda i: forger.put("forged", forger.frame("forged", time.time(), make_frames(1)[0])))
+        assert preds.wait(1, timeout=DELIVERY_TIMEOUT_S)
+        assert {k for k, *_ in preds.samples} == {f"hrc/{CELL}/prediction/person1"}
+        assert "forged" not in app.tracks.tracks
+        deadline = time.monotonic() + DELIVERY_TIMEOUT_S
+        while app.status.snapshot()["frames_received"] < len(s.sent) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(GRACE_S)
+        assert app.status.snapshot()["frames_received"] == len(s.sent)  # only mocap's frames arrived
+        preds.close()
+    finally:
+        app.stop()
+        mocap.close()
+        robot.close()
+        session.close()

@@ -90,7 +90,7 @@ class Streamer:
             delay = due - time.time()
             if delay > 0:
                 time.sleep(delay)
-            t = time.time()
+            t = due  # the capture time: a mocap clock ticks evenly even when this sender is late
             for track, clip in tracks.items():
                 x = (i / rate) * clip_rate
                 a = int(x) % (len(clip) - 1)

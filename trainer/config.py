@@ -37,7 +37,7 @@ class ModelSection:
     schedule: Literal["cosine", "linear"] = "cosine"
     coordinates: Literal["root_relative", "global"] = "root_relative"
     rate: float | None = None  # model rate in Hz; default the dataset's
-    normalise: bool = False  # standardise each feature with training statistics
+    normalise: Literal["none", "features", "dct"] = "none"  # standardise per feature, or per DCT coefficient
 
     def __post_init__(self):
         for name in ("observed", "horizon", "dct_rows", "width", "heads", "depth", "ff_width", "diffusion_steps"):
@@ -91,6 +91,7 @@ class SamplingSection:
 @dataclass
 class RunConfig:
     out: str = "runs/train"  # relative to the current directory
+    init_from: str | None = None  # fine-tune: start from this checkpoint's weights and normalisation
     seed: int = 0
     threads: int | None = None
     log_every: int = 100

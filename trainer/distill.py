@@ -57,6 +57,7 @@ class DistillConfig:
     out: str = "runs/student"  # relative to the current directory
     seed: int = 0
     log_every: int = 100
+    validate_every: int = 1000
     checkpoint_every: int = 1000
     threads: int | None = None
     source: str = field(default="", init=False)
@@ -90,8 +91,7 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path) -> dict[s
     _, obs = maker(windows)  # [W, L, D]
     net = teacher.build()
     ts = cfg.teacher_sampling
-    basis = maker.basis
-    guidance = Guidance(basis, mcfg.observed) if ts.guidance else None
+    guidance = Guidance(maker.codec, mcfg.observed) if ts.guidance else None
     teacher_sampler = make_sampler(ts.sampler, NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule), mcfg.prediction,
                                    ts.ddim_steps, guidance, ts.guidance_scale)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -157,6 +157,7 @@ def distill(cfg: DistillConfig) -> Path:
         return path
 
     log.info("distilling %s into a one-step student: %d pairs, %d iterations", cfg.teacher, n, cfg.iterations)
+    log_file.write(json.dumps({"iteration": 0, "val_loss": val_loss(ema)}) + "\n")
     running = []
     it = 0
     for it in range(cfg.iterations):
@@ -179,7 +180,7 @@ def distill(cfg: DistillConfig) -> Path:
         if done % cfg.log_every == 0:
             rec = {"iteration": done, "loss": float(np.mean(running)), "lr": lr,
                    "minutes": (time.perf_counter() - t0) / 60}
-            if done % (cfg.log_every * 10) == 0:
+            if done % cfg.validate_every == 0:
                 rec["val_loss"] = val_loss(ema)
             running = []
             log.info(" ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in rec.items()))

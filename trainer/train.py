@@ -21,7 +21,8 @@ import torch
 import torch.distributed as dist
 
 from edge.model.checkpoint import Checkpoint, save_checkpoint
-from edge.model.dct import dct_basis, pad_observation, to_dct
+from edge.model.codec import MotionCodec
+from edge.model.dct import to_dct
 from edge.model.diffusion import NoiseSchedule, diffusion_loss
 from edge.model.motion import Normalisation, feature_count, to_features
 from edge.model.network import ModelConfig, TransFusion
@@ -56,32 +57,35 @@ def split_validation(dataset: MotionDataset, subjects: list[str], fraction: floa
 
 
 class BatchMaker:
-    """Windows of positions -> (clean DCT rows ``x0``, DCT of the padded observation), normalised."""
+    """Windows of positions -> (clean normalised DCT rows ``x0``, those of the padded observation)."""
 
     def __init__(self, mcfg: ModelConfig, coordinates: str, norm: Normalisation):
         self.cfg, self.coordinates = mcfg, coordinates
-        self.basis = dct_basis(mcfg.frames, mcfg.dct_rows)
-        self.mean = torch.as_tensor(norm.mean)
-        self.std = torch.as_tensor(norm.std)
+        self.codec = MotionCodec(mcfg, norm)
+        self.basis = self.codec.basis
 
     def features(self, windows: np.ndarray) -> torch.Tensor:
         feats, _ = to_features(torch.as_tensor(windows), self.cfg.observed, self.coordinates)
         return feats
 
     def __call__(self, windows: np.ndarray):
-        feats = (self.features(windows) - self.mean) / self.std
-        x0 = to_dct(feats, self.basis)
-        obs = to_dct(pad_observation(feats[:, : self.cfg.observed], self.cfg.frames), self.basis)
-        return x0, obs
+        feats = self.features(windows)
+        return self.codec.encode(feats), self.codec.encode_observation(feats[:, : self.cfg.observed])
 
 
 def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainConfig, skeleton, features: int,
                           rng: np.random.Generator) -> Normalisation:
-    if not cfg.model.normalise:
+    """Statistics of augmented training windows: per feature (time domain) or per DCT coefficient."""
+    mode = cfg.model.normalise
+    if mode == "none":
         return Normalisation.identity(features)
     windows = augment(sampler.sample(4096, rng), skeleton, rng, cfg.optim.rotate, cfg.optim.mirror)
-    feats = maker.features(windows).reshape(-1, features).numpy()
-    return Normalisation(feats.mean(0).astype(np.float32), np.maximum(feats.std(0), 1e-3).astype(np.float32))
+    feats = maker.features(windows)
+    if mode == "dct":
+        coeffs = to_dct(feats, maker.basis).numpy()  # [W, L, D]
+        return Normalisation(coeffs.mean(0).astype(np.float32), np.maximum(coeffs.std(0), 1e-3).astype(np.float32))
+    flat = feats.reshape(-1, features).numpy()
+    return Normalisation(flat.mean(0).astype(np.float32), np.maximum(flat.std(0), 1e-3).astype(np.float32))
 
 
 def learning_rate(cfg: TrainConfig, it: int) -> float:
@@ -134,6 +138,20 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 
     torch.manual_seed(cfg.run.seed)  # same initial weights on every rank
     net = TransFusion(mcfg).to(device)
+    if cfg.run.init_from:
+        from edge.model.checkpoint import load_checkpoint
+
+        base = load_checkpoint(cfg.resolve(cfg.run.init_from))
+        from edge.typedconfig import ConfigError
+
+        shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}  # noqa: E731
+        if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
+            raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} holds a different model "
+                              f"({base.model}, {base.coordinates}) than this configuration's model section")
+        net.load_state_dict(base.state)
+        norm = base.normalisation
+        maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+        log.info("fine-tuning from %s", cfg.run.init_from)
     ema = copy.deepcopy(net).eval()
     for p in ema.parameters():
         p.requires_grad_(False)

@@ -116,6 +116,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         norm = Normalisation(tensors["normalisation.mean"].numpy(), tensors["normalisation.std"].numpy())
     except KeyError as exc:
         raise CheckpointError(f"{path}: missing tensor {exc}") from exc
-    if norm.mean.shape != (model.features,) or norm.std.shape != (model.features,) or (norm.std <= 0).any():
-        raise CheckpointError(f"{path}: normalisation must be {model.features} means and positive deviations")
+    shapes = ((model.features,), (model.dct_rows, model.features))
+    if norm.mean.shape not in shapes or norm.std.shape != norm.mean.shape or (norm.std <= 0).any():
+        raise CheckpointError(f"{path}: normalisation must be means and positive deviations of shape {shapes[0]} "
+                              f"or {shapes[1]}, got {norm.mean.shape} and {norm.std.shape}")
     return Checkpoint(model, skeleton, rate, coordinates, norm, state, info)

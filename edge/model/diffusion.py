@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .dct import from_dct, to_dct
 
 
 class NoiseSchedule:
@@ -105,9 +104,10 @@ def sampling_steps(total: int, steps: int, spacing: str = "trailing") -> list[in
 
 @dataclass
 class Guidance:
-    """The paper's noisy-observation guidance (Eq. 11) needs the time basis and the observed length."""
+    """The paper's noisy-observation guidance (Eq. 11). ``codec`` maps the network's DCT rows to feature
+    frames and back (``decode``/``encode``); ``observed`` is the number of observed frames."""
 
-    basis: torch.Tensor  # [L, N] DCT basis
+    codec: object  # edge.model.codec.MotionCodec (anything with encode/decode)
     observed: int  # H
 
     def apply(self, x: torch.Tensor, observed_dct: torch.Tensor, alpha_bar: torch.Tensor,
@@ -115,9 +115,9 @@ class Guidance:
         """Replace the observed frames of ``x`` by the observation noised to ``alpha_bar``."""
         noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
         known = alpha_bar.sqrt() * observed_dct + (1 - alpha_bar).sqrt() * noise
-        frames = from_dct(x, self.basis)
-        frames[..., : self.observed, :] = from_dct(known, self.basis)[..., : self.observed, :]
-        return to_dct(frames, self.basis)
+        frames = self.codec.decode(x)
+        frames[..., : self.observed, :] = self.codec.decode(known)[..., : self.observed, :]
+        return self.codec.encode(frames)
 
 
 class Sampler:

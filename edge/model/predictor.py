@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from .checkpoint import Checkpoint
-from .dct import dct_basis, from_dct, pad_observation, to_dct
+from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, make_sampler
 from .motion import from_features, to_features
 
@@ -48,14 +48,12 @@ class MotionPredictor:
         if self.sampling.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.sampling.precision!r}")
         self.net = _prepare(ckpt.build(), self.sampling.precision)
-        self.basis = dct_basis(self.cfg.frames, self.cfg.dct_rows)
+        self.codec = MotionCodec(self.cfg, ckpt.normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
-        guidance = Guidance(self.basis, self.cfg.observed) if self.sampling.guidance else None
+        guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
         self.sampler = make_sampler(self.sampling.sampler, self.schedule, self.cfg.prediction,
                                     self.sampling.ddim_steps, guidance, self.sampling.guidance_scale,
                                     self.sampling.eta, self.sampling.spacing)
-        self.mean = torch.as_tensor(ckpt.normalisation.mean, dtype=torch.float32)
-        self.std = torch.as_tensor(ckpt.normalisation.std, dtype=torch.float32)
 
     @property
     def observed(self) -> int:
@@ -70,8 +68,7 @@ class MotionPredictor:
         return self.ckpt.rate
 
     def _window_features(self, positions: torch.Tensor):
-        feats, anchor = to_features(positions, self.cfg.observed, self.ckpt.coordinates)
-        return (feats - self.mean) / self.std, anchor
+        return to_features(positions, self.cfg.observed, self.ckpt.coordinates)
 
     @torch.no_grad()
     def predict(self, observed, hypotheses: int, generator: torch.Generator | None = None,
@@ -85,12 +82,12 @@ class MotionPredictor:
         if obs.dim() != 4 or obs.shape[1] != self.cfg.observed or obs.shape[-1] != 3:
             raise ValueError(f"observed must be [B, {self.cfg.observed}, J, 3], got {tuple(obs.shape)}")
         feats, anchor = self._window_features(obs)
-        observed_dct = to_dct(pad_observation(feats, self.cfg.frames), self.basis)
+        observed_dct = self.codec.encode_observation(feats)
         init, start = None, None
         if previous is not None and self.sampling.warm_start_step > 0:
             init, start = self._warm_init(obs, np.asarray(previous, np.float32), shift), self.sampling.warm_start_step
         coeffs = self.sampler.sample(self.net, observed_dct, hypotheses, generator, init=init, start_step=start)
-        future = from_dct(coeffs, self.basis)[..., self.cfg.observed:, :] * self.std + self.mean
+        future = self.codec.decode(coeffs)[..., self.cfg.observed:, :]
         positions = from_features(future, anchor[:, None, :], self.ckpt.coordinates)
         return positions.numpy()
 
@@ -103,7 +100,7 @@ class MotionPredictor:
                              for i, s in enumerate(shifts)])
         window = torch.cat([obs[:, None].expand(-1, k, -1, -1, -1), moved], dim=2)  # [B, K, N, J, 3]
         feats, _ = self._window_features(window.reshape(b * k, *window.shape[2:]))
-        return to_dct(feats, self.basis).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
+        return self.codec.encode(feats).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
 
 
 def _prepare(net: torch.nn.Module, precision: str) -> torch.nn.Module:
