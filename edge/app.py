@@ -255,9 +255,11 @@ class EdgeApp:
         while self.running.is_set():
             now = time.monotonic()
             with self.lock:
-                due = [t for t in self.tracks.tracks.values() if t.next_due <= now and t.history.ready()]
-                due.sort(key=lambda t: t.next_due)
-                due = due[: p.max_batch_tracks]
+                ready = [t for t in self.tracks.tracks.values() if t.history.ready()]
+                due = []
+                if any(t.next_due <= now for t in ready):  # batch with it the tracks due within half a period
+                    due = sorted((t for t in ready if t.next_due <= now + 0.5 * period), key=lambda t: t.next_due)
+                    due = due[: p.max_batch_tracks]
                 jobs = []
                 for t in due:
                     stamp, window = t.history.window()

@@ -2,8 +2,9 @@
 
 Each joint coordinate is an independent constant-velocity (or constant-acceleration) process that
 shares the transition ``F(dt)`` and the process noise ``Q(dt)`` (filterpy's discrete white-noise
-model), so the ``3 J`` filters run together as one vectorised update — exactly the equations of
-``filterpy.kalman.KalmanFilter`` for each coordinate (see ``tests/test_filter.py``). Missing joints
+model, ``filterpy.common.Q_discrete_white_noise``, in closed form because dt changes every frame),
+so the ``3 J`` filters run together as one vectorised update — exactly the equations of
+``filterpy.kalman.KalmanFilter`` for each coordinate (``tests/test_filter.py`` checks both). Missing joints
 are predict-only (their variance grows); a measurement further than ``gate_sigma`` (Mahalanobis,
 over the joint's three axes) is rejected as an outlier, and a joint rejected ``reinit_after`` times
 in a row is re-initialised on its measurement (the person really moved; the filter was wrong).
@@ -14,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 
 from .config import FilterSection
 
@@ -27,6 +27,15 @@ def transition(dt: float, order: int) -> np.ndarray:
     if order == 2:
         return np.array([[1.0, dt], [0.0, 1.0]])
     return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+
+
+def process_noise(dt: float, order: int, var: float) -> np.ndarray:
+    """filterpy's ``Q_discrete_white_noise(dim=order, dt=dt, var=var)`` without its per-call overhead."""
+    if order == 2:
+        q = [[0.25 * dt**4, 0.5 * dt**3], [0.5 * dt**3, dt**2]]
+    else:
+        q = [[0.25 * dt**4, 0.5 * dt**3, 0.5 * dt**2], [0.5 * dt**3, dt**2, dt], [0.5 * dt**2, dt, 1.0]]
+    return np.array(q) * var
 
 
 @dataclass
@@ -90,9 +99,9 @@ class JointFilter:
         dt = max(t - self.t, 1e-6)
         self.t = t
         F = transition(dt, self.order)
-        Q = Q_discrete_white_noise(dim=self.order, dt=dt, var=self.cfg.process_std**2)
+        Q = process_noise(dt, self.order, self.cfg.process_std**2)
         self.x = self.x @ F.T
-        self.P = np.einsum("ij,njk,lk->nil", F, self.P, F) + Q
+        self.P = F @ self.P @ F.T + Q
 
         first = valid & ~self.seen  # first measurement of a joint: take it as it is
         if first.any():

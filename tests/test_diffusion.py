@@ -51,7 +51,7 @@ def _setup(prediction="eps", dct_rows=12):
         torch.nn.init.normal_(p, std=0.5)
     codec = MotionCodec(cfg, Normalisation.identity(cfg.features))
     obs = torch.randn(2, cfg.observed, cfg.features).cumsum(1) * 0.1
-    return cfg, net, codec, obs, codec.encode_observation(obs)
+    return cfg, net, codec, obs, codec.condition(obs)
 
 
 @pytest.mark.parametrize("sampler_cls", [DDIMSampler, DPMSolverSampler])
@@ -90,8 +90,9 @@ def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_check
     for guidance in (True, False):
         p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10, guidance=guidance))
         feats, anchor = p._window_features(torch.as_tensor(clip))
-        x = p.sampler.sample(p.net, p.codec.encode_observation(feats[:, :25]), 8, torch.Generator().manual_seed(0))
-        frames = p.codec.decode(x)[:, :, :25]
+        x = p.sampler.sample(p.net, p.codec.condition(feats[:, :25]), 8, torch.Generator().manual_seed(0),
+                             known=p.codec.known(feats[:, :25]))
+        frames = p.codec.decode_window(x, feats[:, :25])[:, :, :25]
         truth = feats[:, None, :25]
         errors[guidance] = (frames - truth).reshape(1, 8, 25, -1, 3).norm(dim=-1).mean().item()
     assert errors[True] < 0.03, errors

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from edge.model.checkpoint import load_checkpoint
-from edge.model.predictor import MotionPredictor, SamplingConfig
+from edge.model.predictor import MotionPredictor
 from trainer.cli import main
 from tests.conftest import SAMPLE
 

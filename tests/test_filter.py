@@ -4,7 +4,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from edge.config import FilterSection
-from edge.filter import INITIAL_VELOCITY_VAR, JointFilter
+from edge.filter import INITIAL_VELOCITY_VAR, JointFilter, process_noise
 from tests.conftest import make_frames
 
 
@@ -87,3 +87,9 @@ def test_first_frame_with_missing_joints():
     assert np.isfinite(out.positions).all() and out.variance[2] > 0.5
     later = f.step(0.01, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32), np.ones(3, bool))
     assert later.positions[2].tolist() == pytest.approx([0, 1, 0])  # first sight initialises it
+
+
+@pytest.mark.parametrize("order", [2, 3])
+@pytest.mark.parametrize("dt", [1 / 240, 1 / 30, 0.2])
+def test_process_noise_is_filterpys(order, dt):
+    np.testing.assert_allclose(process_noise(dt, order, 7.0), Q_discrete_white_noise(dim=order, dt=dt, var=7.0))

@@ -68,10 +68,13 @@ def _checkpoint(cfg=None):
 
 def test_checkpoint_round_trip(tmp_path):
     ckpt = _checkpoint()
+    ckpt.target, ckpt.heading = "residual", "canonical"
+    ckpt.condition_normalisation = Normalisation(np.full(12, 0.5, np.float32), np.full(12, 2.0, np.float32))
     save_checkpoint(tmp_path / "m.safetensors", ckpt)
     back = load_checkpoint(tmp_path / "m.safetensors")
     assert back.model == ckpt.model and back.skeleton == ckpt.skeleton and back.rate == 50.0
-    assert back.info == ckpt.info
+    assert back.info == ckpt.info and back.target == "residual" and back.heading == "canonical"
+    np.testing.assert_array_equal(back.condition_normalisation.std, 2.0)
     for k, v in ckpt.state.items():
         assert torch.equal(back.state[k], v)
     assert SamplingConfig.for_checkpoint(back).ddim_steps == 3
@@ -104,7 +107,8 @@ def test_mismatched_checkpoint_fails_clearly(tmp_path):
         load_checkpoint(tmp_path / "b.safetensors")
 
 
-def test_tiny_model_overfits_one_clip(sample_dataset):
+@pytest.mark.parametrize("target", ["window", "residual"])
+def test_tiny_model_overfits_one_clip(sample_dataset, target):
     """A tiny TransFusion learns one real window: loss falls by 10x and its sample follows the truth."""
     from trainer.train import BatchMaker
 
@@ -112,7 +116,7 @@ def test_tiny_model_overfits_one_clip(sample_dataset):
     skeleton = sample_dataset.skeleton
     cfg = ModelConfig(observed=20, horizon=40, dct_rows=15, features=51, width=64, heads=4, depth=3, ff_width=128,
                       dropout=0.0, prediction="x0")
-    maker = BatchMaker(cfg, "global", Normalisation.identity(51))
+    maker = BatchMaker(cfg, "global", Normalisation.identity(51), target=target)
     x0, obs = maker(clip[None].repeat(32, 0))
     torch.manual_seed(0)
     net = TransFusion(cfg)
@@ -127,9 +131,45 @@ def test_tiny_model_overfits_one_clip(sample_dataset):
         opt.step()
         losses.append(loss.item())
     assert np.mean(losses[-20:]) < 0.1 * np.mean(losses[:20])
-    ckpt = Checkpoint(cfg, skeleton, 50.0, "global", Normalisation.identity(51), net.state_dict())
+    ckpt = Checkpoint(cfg, skeleton, 50.0, "global", Normalisation.identity(51), net.state_dict(), target=target)
     predictor = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10))
     hyps = predictor.predict(clip[None, :20], 4, torch.Generator().manual_seed(0))
     err = np.linalg.norm(hyps[0] - clip[None, 20:], axis=-1).mean()
     still = np.linalg.norm(clip[None, 19:20] - clip[20:], axis=-1).mean()
     assert err < 0.5 * still, (err, still)
+
+
+def test_canonical_heading_turns_windows_to_face_one_way(sample_dataset):
+    from edge.model.motion import canonicalise
+    from trainer.data.dataset import augment
+
+    sk = sample_dataset.skeleton
+    w = augment(np.repeat(sample_dataset.clips["S35"]["35_02"][None, :40], 4, 0), sk, np.random.default_rng(0),
+                mirror=False)  # four headings
+    rotated, R = canonicalise(w, 20, sk)
+    right, left = sk.hip_pair()
+    hips = rotated[:, 19, left] - rotated[:, 19, right]
+    assert np.allclose(hips[:, 2], 0, atol=1e-5) and (hips[:, 0] > 0).all()  # along +x, whatever the heading
+    np.testing.assert_allclose(rotated, rotated[:1].repeat(4, 0), atol=1e-4)  # the four become one
+    np.testing.assert_allclose(rotated @ R[:, None], w, atol=1e-5)  # and it is undone exactly
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+
+
+def test_predictor_with_canonical_heading_is_rotation_equivariant(tmp_path):
+    """Turning the observation turns the hypotheses the same way (the same noise gives the same motion)."""
+    from edge.model.motion import canonicalise
+
+    sk = Skeleton(("Hip", "RHip", "LHip", "Spine"), (-1, 0, 0, 0))
+    cfg = small()
+    torch.manual_seed(0)
+    net = TransFusion(cfg)
+    net.motion_out.weight.data.normal_(std=0.1)
+    ckpt = Checkpoint(cfg, sk, 50.0, "global", Normalisation.identity(12), net.state_dict(), {}, "canonical")
+    p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=3))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(0, 0.2, (1, 5, 4, 3)).astype(np.float32)
+    turn, _ = canonicalise(obs, 5, sk)  # some rotation about y
+    a = p.predict(obs, 3, torch.Generator().manual_seed(1))
+    b = p.predict(turn, 3, torch.Generator().manual_seed(1))
+    _, R = canonicalise(obs, 5, sk)
+    np.testing.assert_allclose(a @ R[0].T, b, atol=1e-4)

@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
     e.add_argument("--meta", help="metadata JSON (default: meta.json beside the npz)")
-    e.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none)")
+    e.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none); "
+                   "'validation': the clips the checkpoint's training held out")
     e.add_argument("--samples", type=int, default=50, help="hypotheses K per window")
     e.add_argument("--ddim-steps", type=int, help="default: the checkpoint's")
     e.add_argument("--sampler", choices=["ddim", "dpmsolver"])

@@ -36,6 +36,8 @@ class ModelSection:
     diffusion_steps: int = 1000
     schedule: Literal["cosine", "linear"] = "cosine"
     coordinates: Literal["root_relative", "global"] = "root_relative"
+    heading: Literal["none", "canonical"] = "none"  # canonical: turn each window to face a fixed way first
+    target: Literal["window", "residual"] = "window"  # residual: diffuse the departure from the last pose
     rate: float | None = None  # model rate in Hz; default the dataset's
     normalise: Literal["none", "features", "dct"] = "none"  # standardise per feature, or per DCT coefficient
 

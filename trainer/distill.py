@@ -86,9 +86,11 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path) -> dict[s
     subjects = data.subjects(cfg.train_subjects or teacher.info.get("train_subjects") or "train")
     sampler = WindowSampler(data, subjects, mcfg.frames)
     rng = np.random.default_rng(cfg.seed)
-    maker = BatchMaker(mcfg, teacher.coordinates, teacher.normalisation)
+    maker = BatchMaker(mcfg, teacher.coordinates, teacher.normalisation, teacher.heading, teacher.skeleton,
+                       teacher.target, teacher.condition_normalisation)
     windows = augment(sampler.sample(cfg.windows, rng), data.skeleton, rng)
-    _, obs = maker(windows)  # [W, L, D]
+    _, obs = maker(windows)  # [W, L, D] the condition
+    known = maker.known(windows)
     net = teacher.build()
     ts = cfg.teacher_sampling
     guidance = Guidance(maker.codec, mcfg.observed) if ts.guidance else None
@@ -103,12 +105,13 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path) -> dict[s
 
     for start in tqdm(range(0, len(obs), per_batch), desc="teacher", unit="batch", mininterval=10):
         o = obs[start:start + per_batch]
+        kn = known[start:start + per_batch]
         z = torch.randn((len(o) * k, mcfg.dct_rows, mcfg.features), generator=gen)
         # the teacher's sampler, started from our own z so that the pair is known
         x = teacher_sampler.run(net, z.clone(), teacher_sampler.timesteps(),
                                 net.embed_observation(o).repeat_interleave(k, 0), None if ts.guidance_scale == 1
                                 else net.embed_observation(o, torch.zeros(len(o))).repeat_interleave(k, 0),
-                                o.repeat_interleave(k, 0), gen)
+                                kn.repeat_interleave(k, 0), gen)
         zs.append(z)
         x0s.append(x)
     pairs = {"obs": obs, "z": torch.cat(zs), "x0": torch.cat(x0s), "k": torch.tensor(k)}
@@ -153,7 +156,8 @@ def distill(cfg: DistillConfig) -> Path:
                                                      "guidance_scale": 1.0, "eta": 0.0}})
         path = out / "model.safetensors"
         save_checkpoint(path, Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
-                                         teacher.normalisation, ema.state_dict(), info))
+                                         teacher.normalisation, ema.state_dict(), info, teacher.heading,
+                                         teacher.target, teacher.condition_normalisation))
         return path
 
     log.info("distilling %s into a one-step student: %d pairs, %d iterations", cfg.teacher, n, cfg.iterations)

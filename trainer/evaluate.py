@@ -16,7 +16,7 @@ from edge.model.checkpoint import load_checkpoint
 from edge.model.motion import pose_features
 from edge.model.predictor import MotionPredictor, SamplingConfig
 
-from .data.dataset import load_dataset, evaluation_windows
+from .data.dataset import DatasetError, MotionDataset, evaluation_windows, load_dataset
 from .metrics import METRICS, bone_stretch, coverage, jitter, multimodal_groups, window_metrics
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,16 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     dataset = load_dataset(data, meta, rate=ckpt.rate)
     if list(dataset.skeleton.joint_names) != list(ckpt.skeleton.joint_names):
         dataset = load_dataset(data, meta, rate=ckpt.rate, joints=list(ckpt.skeleton.joint_names))
+    if subjects == ["validation"]:  # the training clips the checkpoint held out (for tuning without the test set)
+        held = ckpt.info.get("validation_clips") or []
+        if not held:
+            raise DatasetError(f"{checkpoint}: records no held-out validation clips")
+        clips: dict = {}
+        for sc in held:
+            s, c = sc.split("/", 1)
+            clips.setdefault(s, {})[c] = dataset.clips[s][c]
+        dataset = MotionDataset(clips, dataset.skeleton, dataset.rate, {}, dataset.source)
+        subjects = None
     names = dataset.subjects(subjects)
     windows, index = evaluation_windows(dataset, names, ckpt.model.observed, ckpt.model.horizon)
     if max_windows:

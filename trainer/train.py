@@ -24,7 +24,7 @@ from edge.model.checkpoint import Checkpoint, save_checkpoint
 from edge.model.codec import MotionCodec
 from edge.model.dct import to_dct
 from edge.model.diffusion import NoiseSchedule, diffusion_loss
-from edge.model.motion import Normalisation, feature_count, to_features
+from edge.model.motion import Normalisation, canonicalise, feature_count, to_features
 from edge.model.network import ModelConfig, TransFusion
 
 from .config import TrainConfig
@@ -57,35 +57,50 @@ def split_validation(dataset: MotionDataset, subjects: list[str], fraction: floa
 
 
 class BatchMaker:
-    """Windows of positions -> (clean normalised DCT rows ``x0``, those of the padded observation)."""
+    """Windows of positions -> (clean diffusion sample ``x0``, the network's condition), via the codec."""
 
-    def __init__(self, mcfg: ModelConfig, coordinates: str, norm: Normalisation):
-        self.cfg, self.coordinates = mcfg, coordinates
-        self.codec = MotionCodec(mcfg, norm)
+    def __init__(self, mcfg: ModelConfig, coordinates: str, norm: Normalisation, heading: str = "none",
+                 skeleton=None, target: str = "window", condition_norm: Normalisation | None = None):
+        self.cfg, self.coordinates, self.heading, self.skeleton = mcfg, coordinates, heading, skeleton
+        self.codec = MotionCodec(mcfg, norm, target, condition_norm)
         self.basis = self.codec.basis
 
     def features(self, windows: np.ndarray) -> torch.Tensor:
-        feats, _ = to_features(torch.as_tensor(windows), self.cfg.observed, self.coordinates)
+        w = torch.as_tensor(windows)
+        if self.heading == "canonical":
+            w, _ = canonicalise(w, self.cfg.observed, self.skeleton)
+        feats, _ = to_features(w, self.cfg.observed, self.coordinates)
         return feats
 
     def __call__(self, windows: np.ndarray):
         feats = self.features(windows)
-        return self.codec.encode(feats), self.codec.encode_observation(feats[:, : self.cfg.observed])
+        observed = feats[:, : self.cfg.observed]
+        return self.codec.encode_window(feats), self.codec.condition(observed)
+
+    def known(self, windows: np.ndarray) -> torch.Tensor:
+        return self.codec.known(self.features(windows)[:, : self.cfg.observed])
+
+
+def _statistics(frames: torch.Tensor, mode: str, basis: torch.Tensor, features: int) -> Normalisation:
+    if mode == "none":
+        return Normalisation.identity(features)
+    if mode == "dct":
+        coeffs = to_dct(frames, basis).numpy()  # [W, L, D]
+        return Normalisation(coeffs.mean(0).astype(np.float32), np.maximum(coeffs.std(0), 1e-3).astype(np.float32))
+    flat = frames.reshape(-1, features).numpy()
+    return Normalisation(flat.mean(0).astype(np.float32), np.maximum(flat.std(0), 1e-3).astype(np.float32))
 
 
 def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainConfig, skeleton, features: int,
-                          rng: np.random.Generator) -> Normalisation:
-    """Statistics of augmented training windows: per feature (time domain) or per DCT coefficient."""
-    mode = cfg.model.normalise
-    if mode == "none":
-        return Normalisation.identity(features)
+                          rng: np.random.Generator) -> tuple[Normalisation, Normalisation]:
+    """Statistics of augmented training windows, per feature (time domain) or per DCT coefficient: of the
+    diffusion target (the window, or its residual) and of the condition (the padded observation)."""
     windows = augment(sampler.sample(4096, rng), skeleton, rng, cfg.optim.rotate, cfg.optim.mirror)
     feats = maker.features(windows)
-    if mode == "dct":
-        coeffs = to_dct(feats, maker.basis).numpy()  # [W, L, D]
-        return Normalisation(coeffs.mean(0).astype(np.float32), np.maximum(coeffs.std(0), 1e-3).astype(np.float32))
-    flat = feats.reshape(-1, features).numpy()
-    return Normalisation(flat.mean(0).astype(np.float32), np.maximum(flat.std(0), 1e-3).astype(np.float32))
+    reference = maker.codec.reference(feats[:, : maker.cfg.observed])
+    target = feats - reference if cfg.model.target == "residual" else feats
+    mode = cfg.model.normalise
+    return _statistics(target, mode, maker.basis, features), _statistics(reference, mode, maker.basis, features)
 
 
 def learning_rate(cfg: TrainConfig, it: int) -> float:
@@ -131,9 +146,11 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames)
     sampler = WindowSampler(train_set, list(train_set.clips), mcfg.frames)
     rng = np.random.default_rng(cfg.run.seed)
-    norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(mcfg.features)),
-                                 sampler, cfg, dataset.skeleton, mcfg.features, rng)
-    maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+    heading, skeleton, target = cfg.model.heading, dataset.skeleton, cfg.model.target
+    norm, cond_norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(
+        mcfg.features), heading, skeleton, target), sampler, cfg, skeleton, mcfg.features, rng)
+    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, heading, skeleton, target, c)  # noqa: E731
+    maker = make(norm, cond_norm)
     schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
 
     torch.manual_seed(cfg.run.seed)  # same initial weights on every rank
@@ -148,9 +165,12 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
             raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} holds a different model "
                               f"({base.model}, {base.coordinates}) than this configuration's model section")
+        if base.target != target or base.heading != heading:
+            raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} was trained with target "
+                              f"{base.target!r} and heading {base.heading!r}, not {target!r} and {heading!r}")
         net.load_state_dict(base.state)
-        norm = base.normalisation
-        maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+        norm, cond_norm = base.normalisation, base.condition_normalisation
+        maker = make(norm, cond_norm)
         log.info("fine-tuning from %s", cfg.run.init_from)
     ema = copy.deepcopy(net).eval()
     for p in ema.parameters():
@@ -164,7 +184,8 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["opt"])
         norm = Normalisation(state["norm_mean"].numpy(), state["norm_std"].numpy())
-        maker = BatchMaker(mcfg, cfg.model.coordinates, norm)
+        cond_norm = Normalisation(state["cond_mean"].numpy(), state["cond_std"].numpy())
+        maker = make(norm, cond_norm)
         start, elapsed_before = int(state["iteration"]), float(state["elapsed"])
         log.info("resumed %s at iteration %d", state_path, start)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
@@ -192,12 +213,14 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
             return
         info = {"trained_by": "trainer train", "config": cfg.source, "iterations": it, "minutes": elapsed / 60,
                 "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
-                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror}}
+                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror},
+                "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v)}
         ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
-                          {k: v.cpu() for k, v in ema.state_dict().items()}, info)
+                          {k: v.cpu() for k, v in ema.state_dict().items()}, info, heading, target, cond_norm)
         save_checkpoint(out / "model.safetensors", ckpt)
         _atomic_torch_save({"net": net.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
                             "norm_mean": torch.as_tensor(norm.mean), "norm_std": torch.as_tensor(norm.std),
+                            "cond_mean": torch.as_tensor(cond_norm.mean), "cond_std": torch.as_tensor(cond_norm.std),
                             "iteration": it, "elapsed": elapsed}, state_path)
         record = {"iteration": it, "event": "checkpoint", "path": str(out / "model.safetensors")}
         if in_step is not None:

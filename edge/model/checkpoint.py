@@ -18,7 +18,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from .motion import COORDINATES, Normalisation, Skeleton, feature_count
+from .codec import TARGETS
+from .motion import COORDINATES, HEADINGS, Normalisation, Skeleton, feature_count
 from .network import ModelConfig, TransFusion
 
 FORMAT = "transfusion-edge/1"
@@ -37,6 +38,9 @@ class Checkpoint:
     normalisation: Normalisation
     state: dict[str, torch.Tensor]
     info: dict = field(default_factory=dict)
+    heading: str = "none"  # "canonical": windows are turned to face a fixed way before the model sees them
+    target: str = "window"  # "residual": the diffusion runs on the departure from the padded observation
+    condition_normalisation: Normalisation | None = None  # default: the same as ``normalisation``
 
     def build(self) -> TransFusion:
         net = TransFusion(self.model)
@@ -51,12 +55,17 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     tensors = {f"net.{k}": v.detach().float().contiguous().cpu() for k, v in ckpt.state.items()}
     tensors["normalisation.mean"] = torch.as_tensor(np.asarray(ckpt.normalisation.mean, np.float32))
     tensors["normalisation.std"] = torch.as_tensor(np.asarray(ckpt.normalisation.std, np.float32))
+    cond = ckpt.condition_normalisation or ckpt.normalisation
+    tensors["condition_normalisation.mean"] = torch.tensor(np.asarray(cond.mean, np.float32))
+    tensors["condition_normalisation.std"] = torch.tensor(np.asarray(cond.std, np.float32))
     meta = {
         "format": FORMAT,
         "model": json.dumps(ckpt.model.to_dict()),
         "skeleton": json.dumps(ckpt.skeleton.to_dict()),
         "rate": repr(float(ckpt.rate)),
         "coordinates": ckpt.coordinates,
+        "heading": ckpt.heading,
+        "target": ckpt.target,
         "info": json.dumps(ckpt.info),
     }
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
@@ -91,11 +100,17 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         skeleton = Skeleton.from_dict(json.loads(meta["skeleton"]))
         rate = float(meta["rate"])
         coordinates = meta["coordinates"]
+        heading = meta.get("heading", "none")
+        target = meta.get("target", "window")
         info = json.loads(meta.get("info", "{}"))
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad metadata: {exc}") from exc
     if coordinates not in COORDINATES:
         raise CheckpointError(f"{path}: coordinates {coordinates!r} not one of {COORDINATES}")
+    if heading not in HEADINGS:
+        raise CheckpointError(f"{path}: heading {heading!r} not one of {HEADINGS}")
+    if target not in TARGETS:
+        raise CheckpointError(f"{path}: target {target!r} not one of {TARGETS}")
     expected = feature_count(skeleton.joints, coordinates)
     if model.features != expected:
         raise CheckpointError(f"{path}: model has {model.features} features but a {skeleton.joints}-joint skeleton "
@@ -112,12 +127,18 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     for k, v in state.items():
         if not torch.isfinite(v).all():
             raise CheckpointError(f"{path}: weight {k} holds NaN or infinite values")
-    try:
-        norm = Normalisation(tensors["normalisation.mean"].numpy(), tensors["normalisation.std"].numpy())
-    except KeyError as exc:
-        raise CheckpointError(f"{path}: missing tensor {exc}") from exc
-    shapes = ((model.features,), (model.dct_rows, model.features))
-    if norm.mean.shape not in shapes or norm.std.shape != norm.mean.shape or (norm.std <= 0).any():
-        raise CheckpointError(f"{path}: normalisation must be means and positive deviations of shape {shapes[0]} "
-                              f"or {shapes[1]}, got {norm.mean.shape} and {norm.std.shape}")
-    return Checkpoint(model, skeleton, rate, coordinates, norm, state, info)
+    norms = []
+    for name in ("normalisation", "condition_normalisation"):
+        if f"{name}.mean" not in tensors and name == "condition_normalisation":
+            norms.append(norms[0])
+            continue
+        try:
+            norm = Normalisation(tensors[f"{name}.mean"].numpy(), tensors[f"{name}.std"].numpy())
+        except KeyError as exc:
+            raise CheckpointError(f"{path}: missing tensor {exc}") from exc
+        shapes = ((model.features,), (model.dct_rows, model.features))
+        if norm.mean.shape not in shapes or norm.std.shape != norm.mean.shape or (norm.std <= 0).any():
+            raise CheckpointError(f"{path}: {name} must be means and positive deviations of shape {shapes[0]} "
+                                  f"or {shapes[1]}, got {norm.mean.shape} and {norm.std.shape}")
+        norms.append(norm)
+    return Checkpoint(model, skeleton, rate, coordinates, norms[0], state, info, heading, target, norms[1])

@@ -1,9 +1,16 @@
-"""Motion windows <-> the network's space: coordinate features, DCT rows, normalisation, in one place.
+"""Motion windows <-> the network's space: DCT rows, normalisation and the diffusion target, in one place.
 
-``encode`` takes feature frames ``[..., N, D]`` (see :mod:`edge.model.motion`) to the normalised DCT
-rows ``[..., L, D]`` the diffusion runs in; ``decode`` is its inverse (a low-pass reconstruction).
-Normalisation is per feature in the time domain (``mean``/``std`` of shape ``[D]``), per DCT
-coefficient (``[L, D]``), or none (identity).
+Feature frames ``[..., N, D]`` (see :mod:`edge.model.motion`) become normalised DCT rows
+``[..., L, D]``. Two targets:
+
+- ``window`` (the paper's): the diffusion runs on the whole window's DCT; the condition is the DCT of
+  the observation padded with its last frame.
+- ``residual``: the diffusion runs on the window *minus* that padded observation (zero on the observed
+  frames; the future's departure from the last observed pose). Standing still is then the origin of
+  the space, so every sample continues from the current pose; the condition is unchanged.
+
+Normalisation is per feature in the time domain (``[D]``), per DCT coefficient (``[L, D]``), or
+none; the condition has its own.
 """
 
 from __future__ import annotations
@@ -15,27 +22,68 @@ from .dct import dct_basis, from_dct, pad_observation, to_dct
 from .motion import Normalisation
 from .network import ModelConfig
 
+TARGETS = ("window", "residual")
 
-class MotionCodec:
-    def __init__(self, cfg: ModelConfig, norm: Normalisation):
-        self.cfg = cfg
-        self.basis = dct_basis(cfg.frames, cfg.dct_rows)
+
+class _Affine:
+    def __init__(self, norm: Normalisation, basis: torch.Tensor):
         self.mean = torch.as_tensor(np.asarray(norm.mean, np.float32))
         self.std = torch.as_tensor(np.asarray(norm.std, np.float32))
+        self.basis = basis
         self.per_coefficient = self.mean.dim() == 2
 
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
-        """Feature frames ``[..., N, D]`` (N = observed + horizon) -> normalised DCT rows ``[..., L, D]``."""
         if self.per_coefficient:
             return (to_dct(frames, self.basis) - self.mean) / self.std
         return to_dct((frames - self.mean) / self.std, self.basis)
 
     def decode(self, coeffs: torch.Tensor) -> torch.Tensor:
-        """Normalised DCT rows -> feature frames ``[..., N, D]``."""
         if self.per_coefficient:
             return from_dct(coeffs * self.std + self.mean, self.basis)
         return from_dct(coeffs, self.basis) * self.std + self.mean
 
-    def encode_observation(self, observed: torch.Tensor) -> torch.Tensor:
-        """Observed feature frames ``[..., H, D]``, padded with the last one (the paper's condition)."""
-        return self.encode(pad_observation(observed, self.cfg.frames))
+
+class MotionCodec:
+    def __init__(self, cfg: ModelConfig, norm: Normalisation, target: str = "window",
+                 condition_norm: Normalisation | None = None):
+        if target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+        self.cfg, self.target = cfg, target
+        self.basis = dct_basis(cfg.frames, cfg.dct_rows)
+        self.x = _Affine(norm, self.basis)
+        self.c = _Affine(condition_norm or norm, self.basis)
+
+    # the diffusion space (what guidance replaces in): encode/decode of target frames
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.x.encode(frames)
+
+    def decode(self, coeffs: torch.Tensor) -> torch.Tensor:
+        return self.x.decode(coeffs)
+
+    def reference(self, observed: torch.Tensor) -> torch.Tensor:
+        """The observation padded with its last frame: ``[..., N, D]`` (the zero of the residual target)."""
+        return pad_observation(observed, self.cfg.frames)
+
+    def encode_window(self, frames: torch.Tensor) -> torch.Tensor:
+        """Whole feature windows ``[..., N, D]`` -> the clean diffusion sample ``x0``."""
+        if self.target == "residual":
+            frames = frames - self.reference(frames[..., : self.cfg.observed, :])
+        return self.encode(frames)
+
+    def decode_window(self, coeffs: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+        """Diffusion samples ``[..., K?, L, D]`` -> feature windows, given the observed frames ``[..., H, D]``."""
+        frames = self.decode(coeffs)
+        if self.target == "residual":
+            ref = self.reference(observed)
+            frames = frames + (ref.unsqueeze(-3) if frames.dim() > ref.dim() else ref)
+        return frames
+
+    def condition(self, observed: torch.Tensor) -> torch.Tensor:
+        """The network's condition: DCT rows of the padded observation ``[..., L, D]``."""
+        return self.c.encode(self.reference(observed))
+
+    def known(self, observed: torch.Tensor) -> torch.Tensor:
+        """What the observation guidance pins the observed frames to, in the diffusion space."""
+        if self.target == "residual":
+            return self.encode(torch.zeros(observed.shape[:-2] + (self.cfg.frames, observed.shape[-1])))
+        return self.encode(self.reference(observed))

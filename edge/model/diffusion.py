@@ -148,22 +148,25 @@ class Sampler:
 
     @torch.no_grad()
     def sample(self, net, observed_dct: torch.Tensor, hypotheses: int, generator: torch.Generator | None = None,
-               init: torch.Tensor | None = None, start_step: int | None = None) -> torch.Tensor:
-        b, l, d = observed_dct.shape
+               init: torch.Tensor | None = None, start_step: int | None = None,
+               known: torch.Tensor | None = None) -> torch.Tensor:
+        """``observed_dct`` is the network's condition; ``known`` (default: the same) is what the observation
+        guidance writes into the observed frames."""
+        b, rows, d = observed_dct.shape
         cond_row = net.embed_observation(observed_dct)  # [B, W]: once per window, not per hypothesis
         cond = cond_row.repeat_interleave(hypotheses, dim=0)
         uncond = None
         if self.guidance_scale != 1.0:
             uncond = net.embed_observation(observed_dct, torch.zeros(b)).repeat_interleave(hypotheses, dim=0)
-        obs = observed_dct.repeat_interleave(hypotheses, dim=0)
+        obs = (observed_dct if known is None else known).repeat_interleave(hypotheses, dim=0)
         steps = self.timesteps(start_step)
         if init is None:
-            x = torch.randn((b * hypotheses, l, d), generator=generator, dtype=observed_dct.dtype)
+            x = torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
         else:  # warm start: a previous estimate of the clean sample, noised to the first step
-            noise = torch.randn((b * hypotheses, l, d), generator=generator, dtype=observed_dct.dtype)
-            x = self.schedule.add_noise(init.reshape(b * hypotheses, l, d), steps[0], noise)
+            noise = torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
+            x = self.schedule.add_noise(init.reshape(b * hypotheses, rows, d), steps[0], noise)
         x = self.run(net, x, steps, cond, uncond, obs, generator)
-        return x.view(b, hypotheses, l, d)
+        return x.view(b, hypotheses, rows, d)
 
     def run(self, net, x, steps, cond, uncond, obs, generator):  # pragma: no cover - abstract
         raise NotImplementedError

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 COORDINATES = ("root_relative", "global")
+HEADINGS = ("none", "canonical")
 AXES = "xyz"
 
 
@@ -84,6 +85,17 @@ class Skeleton:
             parents.append(keep.index(p) if p >= 0 else -1)
         return Skeleton(tuple(names), tuple(parents), self.up_axis), np.asarray(keep)
 
+    def hip_pair(self) -> tuple[int, int]:
+        """(right, left) children of the root that are left/right twins: they define the facing direction."""
+        perm = self.mirror_permutation()
+        for j, p in enumerate(self.parents):
+            if p == 0 and perm[j] != j:
+                a, b = sorted((j, int(perm[j])))
+                name = self.joint_names[a]
+                right_first = name.startswith(("R", "r")) or "Right" in name or "right" in name
+                return (a, b) if right_first else (b, a)
+        raise ValueError("no left/right pair of root children to define the heading (see joint names)")
+
     def bone_lengths(self, positions: np.ndarray) -> np.ndarray:
         """``[..., J, 3]`` -> ``[..., J - 1]`` lengths of the bones to each non-root joint."""
         child = np.arange(1, self.joints)
@@ -135,6 +147,27 @@ def from_features(features, anchor, coordinates: str):
         root = f[..., :1, :] + a
         cat = [root, f[..., 1:, :] + root]
     return xp.concatenate(cat, axis=-2) if xp is np else xp.cat(cat, dim=-2)
+
+
+def canonicalise(positions, observed: int, skeleton: Skeleton):
+    """Rotate ``[..., N, J, 3]`` windows about the up axis so that, at the last observed frame, the
+    right-to-left hip vector points along the first horizontal axis (the person faces a fixed way).
+    Returns (rotated positions, ``R`` ``[..., 3, 3]``); undo with ``rotated @ R``."""
+    xp = _namespace(positions)
+    right, left = skeleton.hip_pair()
+    up = skeleton.up_index
+    h1, h2 = [a for a in range(3) if a != up]
+    r = positions[..., observed - 1, left, :] - positions[..., observed - 1, right, :]
+    theta = xp.arctan2(r[..., h2], r[..., h1]) if xp is np else xp.atan2(r[..., h2], r[..., h1])
+    c, s = xp.cos(theta), xp.sin(theta)
+    R = xp.zeros(theta.shape + (3, 3), dtype=positions.dtype) if xp is np else \
+        xp.zeros(theta.shape + (3, 3), dtype=positions.dtype)
+    R[..., up, up] = 1.0
+    R[..., h1, h1], R[..., h1, h2] = c, s  # new h1 =  c a + s b
+    R[..., h2, h1], R[..., h2, h2] = -s, c  # new h2 = -s a + c b
+    rotated = positions @ xp.swapaxes(R, -1, -2)[..., None, :, :] if xp is np else \
+        positions @ R.transpose(-1, -2)[..., None, :, :]
+    return rotated, R
 
 
 def pose_features(positions):

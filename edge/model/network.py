@@ -5,7 +5,8 @@ followed by the ``dct_rows`` noisy DCT rows of the motion window, each embedded 
 plus a learned positional embedding. ``depth`` SE-Transformer blocks (squeeze-and-excitation
 across the token axis, pre-norm self-attention, pre-norm feed-forward, each residual) with *long
 skip connections* from block ``i`` of the first half to its mirror in the second half (concat +
-linear). A zero-initialised output projection maps the motion tokens back to ``features``.
+linear). A zero-initialised output projection maps the motion tokens back to ``features`` (no norm before it,
+so the output keeps the scale of the residual stream, which an x0 target in DCT space needs).
 
 What the output means (noise, clean sample or velocity) is decided by ``ModelConfig.prediction``
 and interpreted by the samplers in :mod:`edge.model.diffusion`; this module knows nothing of it.
@@ -106,6 +107,8 @@ class SETransformerBlock(nn.Module):
         self.norm_ff = nn.LayerNorm(cfg.width)
         self.ff = nn.Sequential(nn.Linear(cfg.width, cfg.ff_width), nn.GELU(), nn.Dropout(cfg.dropout),
                                 nn.Linear(cfg.ff_width, cfg.width))
+        nn.init.zeros_(self.ff[-1].weight)  # each block starts as the identity on the residual stream
+        nn.init.zeros_(self.ff[-1].bias)
         self.drop = nn.Dropout(cfg.dropout)
         self.heads, self.dropout = cfg.heads, cfg.dropout
 
@@ -131,8 +134,7 @@ class TransFusion(nn.Module):
         self.pos_embedding = nn.Parameter(torch.randn(1, tokens, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(SETransformerBlock(cfg, tokens) for _ in range(cfg.depth))
         self.long_skips = nn.ModuleList(nn.Linear(2 * cfg.width, cfg.width) for _ in range(cfg.depth // 2))
-        self.norm_out = nn.LayerNorm(cfg.width)
-        self.motion_out = nn.Linear(cfg.width, cfg.features)
+        self.motion_out = nn.Linear(cfg.width, cfg.features)  # no final norm: the output keeps its scale
         nn.init.zeros_(self.motion_out.weight)
         nn.init.zeros_(self.motion_out.bias)
 
@@ -157,4 +159,4 @@ class TransFusion(nn.Module):
             x = block(x)
             if i < half:
                 skips.append(x)
-        return self.motion_out(self.norm_out(x[:, 1:]))
+        return self.motion_out(x[:, 1:])

@@ -15,7 +15,7 @@ import torch
 from .checkpoint import Checkpoint
 from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, make_sampler
-from .motion import from_features, to_features
+from .motion import canonicalise, from_features, to_features
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ class MotionPredictor:
         if self.sampling.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.sampling.precision!r}")
         self.net = _prepare(ckpt.build(), self.sampling.precision)
-        self.codec = MotionCodec(self.cfg, ckpt.normalisation)
+        self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
         self.sampler = make_sampler(self.sampling.sampler, self.schedule, self.cfg.prediction,
@@ -81,26 +81,34 @@ class MotionPredictor:
         obs = torch.as_tensor(np.asarray(observed, np.float32))
         if obs.dim() != 4 or obs.shape[1] != self.cfg.observed or obs.shape[-1] != 3:
             raise ValueError(f"observed must be [B, {self.cfg.observed}, J, 3], got {tuple(obs.shape)}")
+        R = None
+        if self.ckpt.heading == "canonical":
+            obs, R = canonicalise(obs, self.cfg.observed, self.ckpt.skeleton)
         feats, anchor = self._window_features(obs)
-        observed_dct = self.codec.encode_observation(feats)
+        condition, known = self.codec.condition(feats), self.codec.known(feats)
         init, start = None, None
         if previous is not None and self.sampling.warm_start_step > 0:
-            init, start = self._warm_init(obs, np.asarray(previous, np.float32), shift), self.sampling.warm_start_step
-        coeffs = self.sampler.sample(self.net, observed_dct, hypotheses, generator, init=init, start_step=start)
-        future = self.codec.decode(coeffs)[..., self.cfg.observed:, :]
+            prev = torch.as_tensor(np.asarray(previous, np.float32))
+            if R is not None:
+                prev = prev @ R.transpose(-1, -2)[:, None, None]
+            init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
+        coeffs = self.sampler.sample(self.net, condition, hypotheses, generator, init=init, start_step=start,
+                                     known=known)
+        future = self.codec.decode_window(coeffs, feats)[..., self.cfg.observed:, :]
         positions = from_features(future, anchor[:, None, :], self.ckpt.coordinates)
+        if R is not None:
+            positions = positions @ R[:, None, None]
         return positions.numpy()
 
-    def _warm_init(self, obs: torch.Tensor, previous: np.ndarray, shift) -> torch.Tensor:
+    def _warm_init(self, obs: torch.Tensor, prev: torch.Tensor, shift) -> torch.Tensor:
         """Previous hypotheses moved forward by ``shift`` frames (one per window), joined to the new observation."""
-        b, k = previous.shape[:2]
-        prev = torch.as_tensor(previous)
+        b, k = prev.shape[:2]
         shifts = np.clip(np.broadcast_to(np.asarray(shift, int), (b,)), 0, self.cfg.horizon - 1)
         moved = torch.stack([torch.cat([prev[i, :, s:], prev[i, :, -1:].expand(-1, int(s), -1, -1)], dim=1)
                              for i, s in enumerate(shifts)])
         window = torch.cat([obs[:, None].expand(-1, k, -1, -1, -1), moved], dim=2)  # [B, K, N, J, 3]
         feats, _ = self._window_features(window.reshape(b * k, *window.shape[2:]))
-        return self.codec.encode(feats).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
+        return self.codec.encode_window(feats).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
 
 
 def _prepare(net: torch.nn.Module, precision: str) -> torch.nn.Module:
