@@ -173,3 +173,17 @@ def test_predictor_with_canonical_heading_is_rotation_equivariant(tmp_path):
     b = p.predict(turn, 3, torch.Generator().manual_seed(1))
     _, R = canonicalise(obs, 5, sk)
     np.testing.assert_allclose(a @ R[0].T, b, atol=1e-4)
+
+
+def test_condition_rows_variant_conditions_every_motion_token():
+    cfg = small(condition_rows=True)
+    net = TransFusion(cfg)
+    net.motion_out.weight.data.normal_()
+    obs = torch.randn(2, 8, 12)
+    cond = net.embed_observation(obs)
+    assert cond.shape == (2, 1 + 8, 32)
+    x = torch.randn(2, 8, 12)
+    a = net(x, torch.tensor([5]), cond)
+    b = net(x, torch.tensor([5]), net.embed_observation(obs, torch.zeros(2)))  # dropped (classifier-free)
+    assert not torch.allclose(a, b)
+    assert torch.count_nonzero(net.embed_observation(obs, torch.zeros(2))) == 0

@@ -33,6 +33,7 @@ class ModelSection:
     dropout: float = 0.2
     se_reduction: int = 4
     prediction: Literal["eps", "x0", "v"] = "eps"
+    condition_rows: bool = False  # beyond the paper: each observation DCT row also conditions its motion token
     diffusion_steps: int = 1000
     schedule: Literal["cosine", "linear"] = "cosine"
     coordinates: Literal["root_relative", "global"] = "root_relative"
@@ -40,6 +41,7 @@ class ModelSection:
     target: Literal["window", "residual"] = "window"  # residual: diffuse the departure from the last pose
     rate: float | None = None  # model rate in Hz; default the dataset's
     normalise: Literal["none", "features", "dct"] = "none"  # standardise per feature, or per DCT coefficient
+    condition_normalise: Literal["none", "features", "dct"] | None = None  # the condition's; default: normalise
 
     def __post_init__(self):
         for name in ("observed", "horizon", "dct_rows", "width", "heads", "depth", "ff_width", "diffusion_steps"):

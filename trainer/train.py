@@ -38,6 +38,7 @@ def model_config(cfg: TrainConfig, joints: int) -> ModelConfig:
     return ModelConfig(observed=m.observed, horizon=m.horizon, dct_rows=m.dct_rows,
                        features=feature_count(joints, m.coordinates), width=m.width, heads=m.heads, depth=m.depth,
                        ff_width=m.ff_width, dropout=m.dropout, se_reduction=m.se_reduction, prediction=m.prediction,
+                       condition_rows=m.condition_rows,
                        diffusion_steps=m.diffusion_steps, schedule=m.schedule)
 
 
@@ -100,7 +101,8 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
     reference = maker.codec.reference(feats[:, : maker.cfg.observed])
     target = feats - reference if cfg.model.target == "residual" else feats
     mode = cfg.model.normalise
-    return _statistics(target, mode, maker.basis, features), _statistics(reference, mode, maker.basis, features)
+    cond_mode = cfg.model.condition_normalise or mode
+    return _statistics(target, mode, maker.basis, features), _statistics(reference, cond_mode, maker.basis, features)
 
 
 def learning_rate(cfg: TrainConfig, it: int) -> float:

@@ -37,6 +37,7 @@ class ModelConfig:
     dropout: float = 0.2
     se_reduction: int = 4
     prediction: str = "eps"  # eps | x0 | v
+    condition_rows: bool = False  # also add each observation DCT row's embedding to its motion token
     diffusion_steps: int = 1000
     schedule: str = "cosine"
 
@@ -131,6 +132,7 @@ class TransFusion(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
         self.observation_proj = nn.Linear(cfg.dct_rows * cfg.features, cfg.width)
         self.motion_in = nn.Linear(cfg.features, cfg.width)
+        self.observation_rows = nn.Linear(cfg.features, cfg.width) if cfg.condition_rows else None
         self.pos_embedding = nn.Parameter(torch.randn(1, tokens, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(SETransformerBlock(cfg, tokens) for _ in range(cfg.depth))
         self.long_skips = nn.ModuleList(nn.Linear(2 * cfg.width, cfg.width) for _ in range(cfg.depth // 2))
@@ -139,9 +141,13 @@ class TransFusion(nn.Module):
         nn.init.zeros_(self.motion_out.bias)
 
     def embed_observation(self, observed_dct: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
-        """DCT of the padded observation ``[B, L, D]`` -> ``[B, W]``; ``keep`` (0/1 per row) drops it (CFG)."""
+        """DCT of the padded observation ``[B, L, D]`` -> the condition: ``[B, W]`` (the condition token's
+        share), or ``[B, 1 + L, W]`` with ``condition_rows`` (token, then one embedding per DCT row).
+        ``keep`` (0/1 per sample) drops it (classifier-free guidance). Computed once per window."""
         emb = self.observation_proj(observed_dct.flatten(1))
-        return emb if keep is None else emb * keep.to(emb.dtype).unsqueeze(-1)
+        if self.observation_rows is not None:
+            emb = torch.cat([emb.unsqueeze(1), self.observation_rows(observed_dct)], dim=1)
+        return emb if keep is None else emb * keep.to(emb.dtype).view(-1, *([1] * (emb.dim() - 1)))
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None, *,
                 observed_dct: torch.Tensor | None = None, keep: torch.Tensor | None = None) -> torch.Tensor:
@@ -149,9 +155,13 @@ class TransFusion(nn.Module):
         :meth:`embed_observation` (samplers embed once per window), or ``observed_dct``/``keep`` (training)."""
         if condition is None:
             condition = self.embed_observation(observed_dct, keep)
+        motion = self.motion_in(x_t)
+        if condition.dim() == 3:  # condition_rows: per-row observation embeddings join the motion tokens
+            condition, rows = condition[:, 0], condition[:, 1:]
+            motion = motion + rows
         cond_token = self.time_mlp(timestep_embedding(t, self.cfg.width).to(x_t.dtype)) + condition
         cond_token = cond_token.expand(x_t.shape[0], -1).unsqueeze(1)
-        x = torch.cat([cond_token, self.motion_in(x_t)], dim=1) + self.pos_embedding
+        x = torch.cat([cond_token, motion], dim=1) + self.pos_embedding
         depth, half, skips = self.cfg.depth, self.cfg.depth // 2, []
         for i, block in enumerate(self.blocks):
             if i >= depth - half:  # second half: fuse the mirrored block's output
