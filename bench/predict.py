@@ -93,12 +93,14 @@ def accuracy(checkpoint: str, data: str, sampling: dict, samples: int, threads: 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worker", help=argparse.SUPPRESS)
-    p.add_argument("--teacher", default=str(ROOT / "runs/cmu/model.safetensors"),
+    p.add_argument("--teacher", default=str(ROOT / "edge/assets/transfusion-cmu-teacher.safetensors"),
                    help="the best model (sampled with 100 steps for the accuracy reference)")
     p.add_argument("--edge", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"),
                    help="the shipped edge default checkpoint")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
     p.add_argument("--reference-json", help="a 'trainer eval --json' of the teacher at 100 steps, to reuse")
+    p.add_argument("--temperature", type=float, default=1.0,
+                   help="initial-noise scale for the best model's rows (the edge default records its own)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=100)
@@ -115,18 +117,23 @@ def main(argv=None) -> int:
                 "repeats": repeats or args.repeats, "warmup": 3, "max_seconds": max_seconds} | extra
 
     T, E = args.teacher, args.edge
+    tau = args.temperature
+
+    def teacher(steps: int, **extra) -> dict:
+        return {"ddim_steps": steps, "temperature": tau} | extra
+
     configs = {
         "baseline: paper size, 100 DDIM, fp32 eager": (spec("paper-baseline", {"ddim_steps": 100}, 5, 1, warmup=1),
                                                        None),
-        "best model, 100 DDIM (the paper's way)": (spec(T, {"ddim_steps": 100}, 10), {"ddim_steps": 100}),
-        "best model, 20 DDIM": (spec(T, {"ddim_steps": 20}), {"ddim_steps": 20}),
-        "best model, 10 DDIM": (spec(T, {"ddim_steps": 10}), {"ddim_steps": 10}),
-        "best model, 5 DDIM": (spec(T, {"ddim_steps": 5}), {"ddim_steps": 5}),
-        "best model, 2 DDIM": (spec(T, {"ddim_steps": 2}), {"ddim_steps": 2}),
-        "best model, 10 DPM-Solver++": (spec(T, {"ddim_steps": 10, "sampler": "dpmsolver"}),
-                                        {"ddim_steps": 10, "sampler": "dpmsolver"}),
-        "best model, 5 DPM-Solver++": (spec(T, {"ddim_steps": 5, "sampler": "dpmsolver"}),
-                                       {"ddim_steps": 5, "sampler": "dpmsolver"}),
+        "best model, 100 DDIM": (spec(T, teacher(100), 10), teacher(100)),
+        "best model, 20 DDIM": (spec(T, teacher(20)), teacher(20)),
+        "best model, 10 DDIM": (spec(T, teacher(10)), teacher(10)),
+        "best model, 5 DDIM": (spec(T, teacher(5)), teacher(5)),
+        "best model, 2 DDIM": (spec(T, teacher(2)), teacher(2)),
+        "best model, 10 DPM-Solver++": (spec(T, teacher(10, sampler="dpmsolver")),
+                                        teacher(10, sampler="dpmsolver")),
+        "best model, 5 DPM-Solver++": (spec(T, teacher(5, sampler="dpmsolver")),
+                                       teacher(5, sampler="dpmsolver")),
         "edge default (distilled, 1 step)": (spec(E, {}), {}),
         "edge default, 1 thread": (spec(E, {}) | {"threads": 1}, None),
         "edge default, int8 dynamic": (spec(E, {"precision": "int8"}), None),
@@ -150,7 +157,7 @@ def main(argv=None) -> int:
                 print(f"accuracy {name} ...", file=sys.stderr, flush=True)
                 rows[name] |= accuracy(timing["checkpoint"], args.data, acc, args.samples, args.threads)
     base = rows.get("baseline: paper size, 100 DDIM, fp32 eager")
-    ref = rows.get("best model, 100 DDIM (the paper's way)")
+    ref = rows.get("best model, 100 DDIM")
     head = ["configuration", "p50 ms", "p99 ms", "x faster (p99)", "peak MB"] + \
            [f"{k}" for k in ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M", "FDE-M")] + ["vs 100-step"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -166,7 +173,7 @@ def main(argv=None) -> int:
         lines.append("| " + " | ".join(cells) + " |")
     print("\n".join(lines))
     print(f"\n{args.samples} hypotheses x 100 frames, {args.threads} threads, {os.cpu_count()} CPUs; "
-          f"p99 over up to {args.repeats} predictions per configuration.")
+          f"p99 over up to {args.repeats} predictions per configuration; best model's temperature {tau:g}.")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

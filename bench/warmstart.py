@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     from trainer.data.dataset import load_dataset
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--teacher", default=str(ROOT / "runs/cmu/model.safetensors"))
+    p.add_argument("--teacher", default=str(ROOT / "edge/assets/transfusion-cmu-teacher.safetensors"))
     p.add_argument("--edge", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
     p.add_argument("--every", type=int, default=5)

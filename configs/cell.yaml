@@ -38,7 +38,7 @@ filter:
 
 predictor:
   checkpoint: ../edge/assets/transfusion-cmu.safetensors
-  hypotheses: 20
+  hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track
   threads: 2
 

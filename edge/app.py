@@ -75,7 +75,7 @@ class EdgeApp:
         torch.set_num_threads(p.threads)
         sampling = SamplingConfig.for_checkpoint(self.ckpt, ddim_steps=p.ddim_steps, sampler=p.sampler,
                                                  guidance_scale=p.guidance_scale, precision=p.precision,
-                                                 warm_start_step=p.warm_start_step)
+                                                 warm_start_step=p.warm_start_step, temperature=p.temperature)
         self.predictor = MotionPredictor(self.ckpt, sampling)
         self.model_id = f"{ckpt_path.name}@{_file_digest(ckpt_path)}"
         self.model_joints = list(self.ckpt.skeleton.joint_names)
@@ -104,7 +104,7 @@ class EdgeApp:
         self._declared = []
 
     # -- lifecycle --------------------------------------------------------------------------------------
-    def start(self) -> "EdgeApp":
+    def start(self) -> EdgeApp:
         cfg, base = self.cfg, self.cfg.zenoh.base
         if self.session is None:
             self.session = zenoh.open(zenoh_config(cfg))
@@ -133,7 +133,7 @@ class EdgeApp:
         return self
 
     def _start_replay(self) -> None:
-        from .replay import ReplayOptions, Replayer, load_mcap_frames, load_npz_clips, replay_recording
+        from .replay import Replayer, ReplayOptions, load_mcap_frames, load_npz_clips, replay_recording
 
         r = self.cfg.source.replay
         path = self.cfg.resolve(r.path)

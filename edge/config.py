@@ -102,6 +102,7 @@ class PredictorSection:
     ddim_steps: int | None = None  # default: the checkpoint's sampling
     sampler: Literal["ddim", "dpmsolver"] | None = None
     guidance_scale: float | None = None
+    temperature: float | None = None  # scale of the initial noise; default: the checkpoint's sampling
     precision: Literal["fp32", "bf16", "int8"] | None = None
     warm_start_step: int | None = None
     threads: int = 2
@@ -113,6 +114,7 @@ class PredictorSection:
         require(0 < self.rate_hz <= 100, "rate_hz", f"must be in (0, 100], got {self.rate_hz}")
         require(self.ddim_steps is None or self.ddim_steps >= 1, "ddim_steps", "must be at least 1")
         require(self.threads >= 1, "threads", "must be at least 1")
+        require(self.temperature is None or 0 < self.temperature <= 2, "temperature", "must be in (0, 2]")
         require(self.max_batch_tracks >= 1, "max_batch_tracks", "must be at least 1")
 
 

@@ -111,7 +111,7 @@ class Recorder:
         self._opened = 0.0
         self._error: Exception | None = None
 
-    def start(self) -> "Recorder":
+    def start(self) -> Recorder:
         self._open()
         self._thread.start()
         return self

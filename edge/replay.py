@@ -92,7 +92,7 @@ class Replayer:
         self._thread: threading.Thread | None = None
         self.gid = os.urandom(16)
 
-    def start(self) -> "Replayer":
+    def start(self) -> Replayer:
         self._thread = threading.Thread(target=self.run, name="replay", daemon=True)
         self._thread.start()
         return self

@@ -3,7 +3,7 @@ from pathlib import Path
 import pytest
 
 from edge.config import load_config
-from edge.typedconfig import ConfigError
+from edge.typedconfig import ConfigError, load_yaml
 from tests.conftest import ROOT
 
 CELL = ROOT / "configs" / "cell.yaml"
@@ -64,3 +64,13 @@ def test_replay_source_cannot_join_a_secured_session(tmp_path):
                            f"{ROOT}/edge/assets/demo_clips.npz\n")
     with pytest.raises(ConfigError, match="'source.kind'.*edge-replay --zenoh-config"):
         load_config(path)
+
+
+@pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml"])
+def test_shipped_trainer_configs_load(name):
+    from trainer.config import TrainConfig
+    from trainer.distill import DistillConfig
+
+    cfg = load_yaml(ROOT / "configs" / name, DistillConfig if name.startswith("distill") else TrainConfig)
+    if name == "train-cmu.yaml":  # the shipped model's recipe: the paper's network shape, our parameterisation
+        assert cfg.model.prediction == "x0" and cfg.model.heading == "canonical" and cfg.sampling.ddim_steps == 100

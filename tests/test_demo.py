@@ -38,9 +38,9 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     assert proc.returncode == 0, out.decode()[-3000:]
     rate = len(window) / 6.0
     msg = messages.decode(preds.samples[-1][1], messages.PREDICTION)
-    assert msg.hypotheses == 20 and msg.horizon == 100 and len(msg.joint_names) == 17
+    assert msg.hypotheses == 50 and msg.horizon == 100 and len(msg.joint_names) == 17
     assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
-    assert msg.positions.reshape(20, 100, 17, 3).shape == (20, 100, 17, 3)
+    assert msg.positions.reshape(50, 100, 17, 3).shape == (50, 100, 17, 3)
     assert rate >= 5.0, f"{rate:.1f} predictions/s"
     # 120 Hz input, and no valid frame lost: all that the independent subscriber saw is in the recording
     stamps = [messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp) for _, p, _, _ in

@@ -4,16 +4,23 @@ import pytest
 import torch
 
 from edge.model.codec import MotionCodec
+from edge.model.diffusion import (
+    DDIMSampler,
+    DPMSolverSampler,
+    Guidance,
+    NoiseSchedule,
+    sampling_steps,
+    split_prediction,
+    training_target,
+)
 from edge.model.motion import Normalisation
-from edge.model.diffusion import (DDIMSampler, DPMSolverSampler, Guidance, NoiseSchedule, sampling_steps,
-                                  split_prediction, training_target)
 from edge.model.network import ModelConfig, TransFusion
 
 
 def test_cosine_schedule_values():
     s = NoiseSchedule(1000, "cosine")
     ab = s.alpha_bar
-    f = lambda t: math.cos((t / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    f = lambda t: math.cos((t / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2
     assert ab[0].item() == pytest.approx(f(1) / f(0), rel=1e-9)
     assert ab[499].item() == pytest.approx(f(500) / f(0), rel=1e-6)
     assert (ab[1:] < ab[:-1]).all()
@@ -81,8 +88,8 @@ def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_check
     """The paper's setting (L < N): the observed frames of guided samples stay within centimetres of the observation."""
     from edge.model.checkpoint import load_checkpoint
     from edge.model.predictor import MotionPredictor, SamplingConfig
-    from trainer.data.dataset import load_dataset
     from tests.conftest import SAMPLE
+    from trainer.data.dataset import load_dataset
 
     ckpt = load_checkpoint(tiny_checkpoint)
     clip = load_dataset(SAMPLE).clips["S39"]["39_01"][None, :125]
@@ -115,3 +122,15 @@ def test_warm_start_starts_from_the_given_sample():
     assert sampler.timesteps(start_step=199) == [199, 99]
     out = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=init, start_step=199)
     assert out.shape == init.shape
+
+
+def test_temperature_scales_the_initial_noise():
+    # an eps-network that predicts zero noise makes DDIM a linear map of its start: the sample scales with it
+    cfg, net, codec, obs, obs_dct = _setup()
+    torch.nn.init.zeros_(net.motion_out.weight)
+    torch.nn.init.zeros_(net.motion_out.bias)
+    full = DDIMSampler(NoiseSchedule(), "eps", 4, None).sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    cool = DDIMSampler(NoiseSchedule(), "eps", 4, None, temperature=0.5).sample(net, obs_dct, 3,
+                                                                                torch.Generator().manual_seed(0))
+    assert full.abs().max() > 1.0
+    torch.testing.assert_close(cool, 0.5 * full)

@@ -5,8 +5,8 @@ import torch
 
 from edge.model.checkpoint import load_checkpoint
 from edge.model.predictor import MotionPredictor
-from trainer.cli import main
 from tests.conftest import SAMPLE
+from trainer.cli import main
 
 
 def test_distill_makes_a_one_step_student_that_follows_its_teacher(tiny_checkpoint, tmp_path):

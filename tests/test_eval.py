@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from edge.model.motion import pose_features
-from trainer.cli import main
-from trainer.data.dataset import load_dataset, evaluation_windows
-from trainer.metrics import METRICS
 from tests.conftest import SAMPLE
+from trainer.cli import main
+from trainer.data.dataset import evaluation_windows, load_dataset
+from trainer.metrics import METRICS
 
 
 def run_eval(ckpt, out, *extra):

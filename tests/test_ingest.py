@@ -98,7 +98,7 @@ def test_track_timing_rules():
     now = 1000.0
     out, faults = table.accept(_frame(now), now)
     assert out is not None and not faults
-    kinds = lambda r: [f.kind for f in r[1]]  # noqa: E731
+    kinds = lambda r: [f.kind for f in r[1]]
     assert kinds(table.accept(_frame(now), now)) == ["duplicate"]
     assert kinds(table.accept(_frame(now - 0.01), now)) == ["out_of_order"]
     assert kinds(table.accept(_frame(now + 5), now)) == ["future_timestamp"]

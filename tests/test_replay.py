@@ -5,7 +5,7 @@ import time
 import numpy as np
 
 from edge import messages
-from edge.replay import ReplayOptions, Replayer, load_npz_clips, load_mcap_frames, replay_recording
+from edge.replay import Replayer, ReplayOptions, load_mcap_frames, load_npz_clips, replay_recording
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, open_client
 

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
+from tests.conftest import ROOT, SAMPLE
 from trainer.cli import main
 from trainer.data.dataset import augment
-from tests.conftest import ROOT, SAMPLE
 
 
 def tiny_config(tmp_path, out, iterations=30, extra=""):
@@ -58,7 +58,7 @@ def test_augmentation_rotates_about_up_and_mirrors(sample_dataset):
     out = augment(many, sk, rng, rotate=True, mirror=False)
     np.testing.assert_allclose(out[..., 1], many[..., 1], atol=1e-6)  # y (up) untouched
     np.testing.assert_allclose(sk.bone_lengths(out), sk.bone_lengths(many), atol=1e-5)
-    radius = lambda x: np.linalg.norm(x[..., [0, 2]], axis=-1)  # noqa: E731
+    radius = lambda x: np.linalg.norm(x[..., [0, 2]], axis=-1)
     np.testing.assert_allclose(radius(out), radius(many), atol=1e-5)  # a rotation about the vertical
     assert np.abs(out - many).max() > 0.1
     mirrored = augment(w, sk, np.random.default_rng(1), rotate=False, mirror=True)

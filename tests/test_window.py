@@ -10,7 +10,7 @@ def test_window_resamples_jittered_input_to_model_rate(input_rate):
     n = int(2 * input_rate)
     times = 100.0 + np.arange(n) / input_rate + rng.normal(0, 0.1 / input_rate, n)
     times.sort()
-    signal = lambda t: np.stack([np.sin(t), np.cos(2 * t), t], -1)  # noqa: E731
+    signal = lambda t: np.stack([np.sin(t), np.cos(2 * t), t], -1)
     frames = np.repeat(signal(times)[:, None, :], 2, axis=1).astype(np.float32)  # 2 joints
     h = MotionHistory(joints=2, observed=25, rate=50.0)
     assert not h.ready()

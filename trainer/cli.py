@@ -43,6 +43,7 @@ def cmd_eval(args) -> int:
                       batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
                       progress=not args.no_progress, max_windows=args.max_windows, ddim_steps=args.ddim_steps,
                       sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
+                      temperature=args.temperature,
                       guidance=None if args.guidance is None else args.guidance == "on")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -103,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--sampler", choices=["ddim", "dpmsolver"])
     e.add_argument("--guidance", choices=["on", "off"], help="noisy-observation guidance (default: checkpoint's)")
     e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
+    e.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
     e.add_argument("--precision", choices=["fp32", "bf16", "int8"])
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--multimodal-threshold", type=float, default=0.5)

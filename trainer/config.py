@@ -87,9 +87,11 @@ class SamplingSection:
     guidance: bool = True
     guidance_scale: float = 1.0
     eta: float = 0.0
+    temperature: float = 1.0
 
     def __post_init__(self):
         require(self.ddim_steps > 0, "ddim_steps", "must be positive")
+        require(0 < self.temperature <= 2, "temperature", "must be in (0, 2]")
 
 
 @dataclass

@@ -37,6 +37,7 @@ class TeacherSampling:
     ddim_steps: int = 20
     guidance: bool = False  # the Eq. 11 replacement draws fresh noise each step: off keeps the map deterministic
     guidance_scale: float = 1.0
+    temperature: float = 1.0  # the teacher starts from temperature * z; the student learns z -> that future
 
 
 @dataclass
@@ -108,7 +109,7 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path) -> dict[s
         kn = known[start:start + per_batch]
         z = torch.randn((len(o) * k, mcfg.dct_rows, mcfg.features), generator=gen)
         # the teacher's sampler, started from our own z so that the pair is known
-        x = teacher_sampler.run(net, z.clone(), teacher_sampler.timesteps(),
+        x = teacher_sampler.run(net, ts.temperature * z, teacher_sampler.timesteps(),
                                 net.embed_observation(o).repeat_interleave(k, 0), None if ts.guidance_scale == 1
                                 else net.embed_observation(o, torch.zeros(len(o))).repeat_interleave(k, 0),
                                 kn.repeat_interleave(k, 0), gen)
@@ -153,7 +154,8 @@ def distill(cfg: DistillConfig) -> Path:
         info.update({"distilled_by": "trainer distill", "teacher": str(cfg.teacher),
                      "teacher_sampling": asdict(cfg.teacher_sampling), "distill_iterations": it,
                      "distill_pairs": n, "sampling": {"sampler": "ddim", "ddim_steps": 1, "guidance": True,
-                                                     "guidance_scale": 1.0, "eta": 0.0}})
+                                                     "guidance_scale": 1.0, "eta": 0.0,
+                                                     "temperature": 1.0}})
         path = out / "model.safetensors"
         save_checkpoint(path, Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
                                          teacher.normalisation, ema.state_dict(), info, teacher.heading,

@@ -39,7 +39,7 @@ def _extras(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray, pare
             out[f"E@{s:g}s-mean"] = float(err[:, i].mean())
     out["first-step"] = float(np.linalg.norm(hyp_pose[:, 0] - last_obs[None], axis=-1).mean())
     joints = d // 3 + 1
-    with_root = lambda x: np.concatenate([np.zeros(x.shape[:-1] + (1, 3)), x.reshape(*x.shape[:-1], joints - 1, 3)],  # noqa: E731
+    with_root = lambda x: np.concatenate([np.zeros(x.shape[:-1] + (1, 3)), x.reshape(*x.shape[:-1], joints - 1, 3)],
                                          axis=-2)
     out["bone-stretch"] = bone_stretch(with_root(hyp_pose), with_root(last_obs), parents)
     out["jitter"] = jitter(with_root(hyp_pose), rate)

@@ -28,7 +28,7 @@ from edge.model.motion import Normalisation, canonicalise, feature_count, to_fea
 from edge.model.network import ModelConfig, TransFusion
 
 from .config import TrainConfig
-from .data.dataset import MotionDataset, WindowSampler, augment, load_dataset, evaluation_windows
+from .data.dataset import MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def split_validation(dataset: MotionDataset, subjects: list[str], fraction: floa
     val = {}
     for s, c in held:
         val.setdefault(s, {})[c] = dataset.clips[s][c]
-    mk = lambda clips: MotionDataset(clips, dataset.skeleton, dataset.rate, {}, dataset.source)  # noqa: E731
+    mk = lambda clips: MotionDataset(clips, dataset.skeleton, dataset.rate, {}, dataset.source)
     return mk(train), mk(val)
 
 
@@ -151,7 +151,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     heading, skeleton, target = cfg.model.heading, dataset.skeleton, cfg.model.target
     norm, cond_norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(
         mcfg.features), heading, skeleton, target), sampler, cfg, skeleton, mcfg.features, rng)
-    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, heading, skeleton, target, c)  # noqa: E731
+    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, heading, skeleton, target, c)
     maker = make(norm, cond_norm)
     schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
 
@@ -163,7 +163,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         base = load_checkpoint(cfg.resolve(cfg.run.init_from))
         from edge.typedconfig import ConfigError
 
-        shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}  # noqa: E731
+        shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}
         if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
             raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} holds a different model "
                               f"({base.model}, {base.coordinates}) than this configuration's model section")

@@ -112,7 +112,7 @@ class Attachment:
         return struct.pack("<qqB", self.sequence_number, self.source_timestamp, 16) + self.source_gid
 
     @classmethod
-    def decode(cls, data: bytes | None) -> "Attachment | None":
+    def decode(cls, data: bytes | None) -> Attachment | None:
         if data is None or len(data) != 33 or data[16] != 16:
             return None
         seq, ts = struct.unpack_from("<qq", data)

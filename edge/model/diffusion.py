@@ -14,7 +14,6 @@ import torch
 import torch.nn.functional as F
 
 
-
 class NoiseSchedule:
     """Cumulative signal level ``alpha_bar[t]`` for ``t = 0..steps-1`` (``alpha_bar[-1] := 1``)."""
 
@@ -127,8 +126,9 @@ class Sampler:
     """
 
     def __init__(self, schedule: NoiseSchedule, prediction: str, steps: int = 100, guidance: Guidance | None = None,
-                 guidance_scale: float = 1.0, spacing: str = "auto"):
+                 guidance_scale: float = 1.0, spacing: str = "auto", temperature: float = 1.0):
         self.schedule, self.prediction, self.steps = schedule, prediction, steps
+        self.temperature = temperature  # scale of the initial noise: < 1 trades diversity for typicality
         self.guidance, self.guidance_scale = guidance, guidance_scale
         self.spacing = ("leading" if prediction == "eps" else "trailing") if spacing == "auto" else spacing
 
@@ -161,7 +161,7 @@ class Sampler:
         obs = (observed_dct if known is None else known).repeat_interleave(hypotheses, dim=0)
         steps = self.timesteps(start_step)
         if init is None:
-            x = torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
+            x = self.temperature * torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
         else:  # warm start: a previous estimate of the clean sample, noised to the first step
             noise = torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
             x = self.schedule.add_noise(init.reshape(b * hypotheses, rows, d), steps[0], noise)
@@ -226,9 +226,10 @@ SAMPLERS = {"ddim": DDIMSampler, "dpmsolver": DPMSolverSampler}
 
 
 def make_sampler(name: str, schedule: NoiseSchedule, prediction: str, steps: int, guidance: Guidance | None,
-                 guidance_scale: float = 1.0, eta: float = 0.0, spacing: str = "auto") -> Sampler:
+                 guidance_scale: float = 1.0, eta: float = 0.0, spacing: str = "auto",
+                 temperature: float = 1.0) -> Sampler:
     if name not in SAMPLERS:
         raise ValueError(f"unknown sampler {name!r} (expected one of {sorted(SAMPLERS)})")
     if name == "ddim":
-        return DDIMSampler(schedule, prediction, steps, guidance, guidance_scale, spacing, eta=eta)
-    return SAMPLERS[name](schedule, prediction, steps, guidance, guidance_scale, spacing)
+        return DDIMSampler(schedule, prediction, steps, guidance, guidance_scale, spacing, temperature, eta=eta)
+    return SAMPLERS[name](schedule, prediction, steps, guidance, guidance_scale, spacing, temperature)

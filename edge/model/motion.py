@@ -68,7 +68,7 @@ class Skeleton:
             raise ValueError("left/right joint pairing from the names is not symmetric")
         return perm
 
-    def subset(self, names: list[str]) -> tuple["Skeleton", np.ndarray]:
+    def subset(self, names: list[str]) -> tuple[Skeleton, np.ndarray]:
         """The skeleton restricted to ``names`` (root first); parents skip removed joints."""
         index = {n: i for i, n in enumerate(self.joint_names)}
         missing = [n for n in names if n not in index]
@@ -106,7 +106,7 @@ class Skeleton:
         return {"joint_names": list(self.joint_names), "parents": list(self.parents), "up_axis": self.up_axis}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Skeleton":
+    def from_dict(cls, d: dict) -> Skeleton:
         return cls(tuple(d["joint_names"]), tuple(int(p) for p in d["parents"]), d.get("up_axis", "y"))
 
 
@@ -192,7 +192,7 @@ class Normalisation:
     std: np.ndarray = field(default_factory=lambda: np.ones(0, np.float32))
 
     @classmethod
-    def identity(cls, features: int) -> "Normalisation":
+    def identity(cls, features: int) -> Normalisation:
         return cls(np.zeros(features, np.float32), np.ones(features, np.float32))
 
 

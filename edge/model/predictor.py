@@ -32,9 +32,10 @@ class SamplingConfig:
     precision: str = "fp32"  # fp32 | bf16 | int8
     warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
     spacing: str = "auto"  # trailing | leading | auto (leading for eps-prediction, as the published code)
+    temperature: float = 1.0  # scale of the initial noise (1.0: the paper); < 1 concentrates the hypotheses
 
     @classmethod
-    def for_checkpoint(cls, ckpt: Checkpoint, **overrides) -> "SamplingConfig":
+    def for_checkpoint(cls, ckpt: Checkpoint, **overrides) -> SamplingConfig:
         """The sampling a checkpoint was made for (a distilled student records its own), then overrides."""
         base = cls(**{k: v for k, v in ckpt.info.get("sampling", {}).items() if k in cls.__dataclass_fields__})
         return replace(base, **{k: v for k, v in overrides.items() if v is not None})
@@ -53,7 +54,7 @@ class MotionPredictor:
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
         self.sampler = make_sampler(self.sampling.sampler, self.schedule, self.cfg.prediction,
                                     self.sampling.ddim_steps, guidance, self.sampling.guidance_scale,
-                                    self.sampling.eta, self.sampling.spacing)
+                                    self.sampling.eta, self.sampling.spacing, self.sampling.temperature)
 
     @property
     def observed(self) -> int:

@@ -298,8 +298,8 @@ def parse_bvh(path: str | Path) -> Bvh:
         if lines[i].strip():
             header.append((i, lines[i].strip()))
         i += 1
-    m_frames = re.fullmatch(r"frames\s*:?\s*(\d+)", header[0][1], re.I) if header else None
-    m_time = re.fullmatch(r"frame\s+time\s*:?\s*(\S+)", header[1][1], re.I) if len(header) > 1 else None
+    m_frames = re.fullmatch(r"frames\s*:?\s*(\d+)", header[0][1], re.IGNORECASE) if header else None
+    m_time = re.fullmatch(r"frame\s+time\s*:?\s*(\S+)", header[1][1], re.IGNORECASE) if len(header) > 1 else None
     if not m_frames:
         raise BvhError(f"{path}: line {header[0][0] + 1 if header else motion_line + 2}: expected 'Frames: N'")
     if not m_time:
@@ -660,7 +660,7 @@ def import_bvh_folder(folder: str | Path, out: str | Path, rate: float = DEFAULT
                 "source": "bvh",
                 "source_path": str(path.relative_to(base)),
                 "source_file": str(path.resolve()),
-                "frames": int(len(piece.positions)),
+                "frames": len(piece.positions),
                 "seconds": round(len(piece.positions) / rate, 4),
                 "source_fps": conv.source_fps,
                 "source_frames": conv.source_frames,

@@ -1,0 +1,40 @@
+# The shipped CMU model: trains on 2 CPU cores in about an hour (19,000 iterations of batch 64 at ~5.8 it/s).
+# The data is the shared CMU motion capture in the benchmark layout (clips.npz + meta.json); point
+# data.path at your own copy. Relative paths are relative to this file.
+data:
+  path: ../../shared/data/cmu/clips.npz
+  validation_fraction: 0.05
+model:
+  observed: 25               # 0.5 s at 50 Hz
+  horizon: 100               # 2 s
+  dct_rows: 20
+  width: 128
+  heads: 8
+  depth: 4
+  ff_width: 256
+  dropout: 0.1
+  prediction: x0             # few-step sampling and distillation work better on x0 than on eps
+  coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
+  heading: canonical         # windows turned so the person faces +x at the last observed frame
+  target: residual           # diffuse the motion relative to the padded observation
+  normalise: features
+  condition_normalise: dct
+  condition_rows: true       # each observation DCT row is added to its motion token as well
+optim:
+  batch_size: 64
+  iterations: 19000
+  lr: 3.0e-4
+  lr_schedule: cosine
+  warmup: 200
+  ema: 0.995
+  condition_drop: 0.2
+  rotate: false              # heading is canonical: rotation about the up axis adds nothing
+  mirror: true
+sampling:                    # what the checkpoint records as its default sampling
+  ddim_steps: 100
+  temperature: 0.8           # initial-noise scale, chosen on the validation clips (1.0 is the paper's)
+run:
+  out: runs/cmu              # relative to the current directory
+  log_every: 500
+  validate_every: 2000
+  checkpoint_every: 1000
