@@ -125,11 +125,16 @@ log: {{status_line: false}}
     result = {
         "hypotheses": args.hypotheses, "target_rate_hz": args.rate, "tracks": args.tracks,
         "input_rate_hz": args.input_rate, "predictions": len(lat),
-        "predictions_per_s": (len(lat) - 1) / span if len(lat) > 1 else 0.0,
+        "predictions_per_s": (len(lat) - 1) / span if len(lat) > 1 else 0.0,  # including the pauses
         "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "latency_max_ms": float(lat.max()) if len(lat) else float("nan"),
-        "frames_published": published, "frames_seen_by_subscriber": len(frames),
+        "longest_gap_between_predictions_ms": float(np.diff(stamps).max() * 1e3) if len(stamps) > 1 else float("nan"),
+        "gaps_over_200ms": int((np.diff(stamps) > 0.2).sum()) if len(stamps) > 1 else 0,
+        # the replay pauses 1 s between clips (the person leaves; the track resets and refills its 0.5 s
+        # window): the rate while a track is there excludes gaps over 0.5 s
+        "predictions_per_s_while_tracked": (len(lat) - 1) / (span - _long_gaps(stamps)) if len(lat) > 1 else 0.0,
+        "frames_published": published,
         "frames_received_by_predictor": int(last.frames_received) if last else -1,
         "frames_accepted_by_predictor": int(last.frames_accepted) if last else -1,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
@@ -142,6 +147,11 @@ log: {{status_line: false}}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _long_gaps(stamps: list[float], longer_than: float = 0.5) -> float:
+    gaps = np.diff(stamps)
+    return float(gaps[gaps > longer_than].sum())
 
 
 if __name__ == "__main__":

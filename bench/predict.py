@@ -99,8 +99,8 @@ def main(argv=None) -> int:
                    help="the shipped edge default checkpoint")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
     p.add_argument("--reference-json", help="a 'trainer eval --json' of the teacher at 100 steps, to reuse")
-    p.add_argument("--temperature", type=float, default=1.0,
-                   help="initial-noise scale for the best model's rows (the edge default records its own)")
+    p.add_argument("--temperature", type=float,
+                   help="initial-noise scale for the best model's rows (default: what its checkpoint records)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=100)
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
     tau = args.temperature
 
     def teacher(steps: int, **extra) -> dict:
-        return {"ddim_steps": steps, "temperature": tau} | extra
+        return {"ddim_steps": steps} | ({} if tau is None else {"temperature": tau}) | extra
 
     configs = {
         "baseline: paper size, 100 DDIM, fp32 eager": (spec("paper-baseline", {"ddim_steps": 100}, 5, 1, warmup=1),
@@ -173,7 +173,8 @@ def main(argv=None) -> int:
         lines.append("| " + " | ".join(cells) + " |")
     print("\n".join(lines))
     print(f"\n{args.samples} hypotheses x 100 frames, {args.threads} threads, {os.cpu_count()} CPUs; "
-          f"p99 over up to {args.repeats} predictions per configuration; best model's temperature {tau:g}.")
+          f"p99 over up to {args.repeats} predictions per configuration; best model's temperature "
+          f"{'as its checkpoint records' if tau is None else tau}.")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

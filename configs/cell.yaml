@@ -37,7 +37,8 @@ filter:
   max_tracks: 16
 
 predictor:
-  checkpoint: ../edge/assets/transfusion-cmu.safetensors
+  checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled student (see README)
+  # ddim_steps, sampler, temperature, guidance_scale: default to what the checkpoint records
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track
   threads: 2

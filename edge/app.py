@@ -255,7 +255,10 @@ class EdgeApp:
         while self.running.is_set():
             now = time.monotonic()
             with self.lock:
-                ready = [t for t in self.tracks.tracks.values() if t.history.ready()]
+                # a track is ready with a full window and a frame newer than its last prediction's: a stalled
+                # input gets no repeated predictions from stale data (their stamps would only grow older)
+                ready = [t for t in self.tracks.tracks.values() if t.history.ready()
+                         and (t.previous_stamp is None or t.history.times[t.history.n - 1] > t.previous_stamp)]
                 due = []
                 if any(t.next_due <= now for t in ready):  # batch with it the tracks due within half a period
                     due = sorted((t for t in ready if t.next_due <= now + 0.5 * period), key=lambda t: t.next_due)
@@ -276,7 +279,10 @@ class EdgeApp:
             with self.lock:
                 for t in due:
                     late |= done > t.next_due + period  # we could not keep the rate for this track
-                    t.next_due = max(t.next_due + period, done) if t.next_due else done + period
+                    # fixed rate: one slow prediction is made up by starting the next at once; beyond one period
+                    # behind, the schedule restarts from now (never a queue of stale work)
+                    nxt = t.next_due + period
+                    t.next_due = (nxt if nxt > done - period else done) if t.next_due else done + period
             for r in results:
                 msg = prediction_message(r, self.model_joints, step, self.cfg.skeleton.frame_id, self.model_id)
                 payload = messages.encode(msg, messages.PREDICTION)
