@@ -138,7 +138,9 @@ class EdgeApp:
         r = self.cfg.source.replay
         path = self.cfg.resolve(r.path)
         conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
+        # a client of the predictor's own session, which then routes the frames to every subscriber connected
+        # to it (a second peer's data would not be forwarded to the other peers)
+        conf.insert_json5("mode", '"client"')
         endpoints = [e.replace("0.0.0.0", "127.0.0.1") for e in self.cfg.zenoh.listen]
         conf.insert_json5("connect/endpoints", json.dumps(endpoints))
         conf.insert_json5("listen/endpoints", "[]")

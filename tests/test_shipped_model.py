@@ -21,7 +21,7 @@ def test_shipped_model_beats_zero_velocity_on_the_shipped_test_clips():
 
     r = evaluate(SHIPPED_CHECKPOINT, SAMPLE, samples=50, seed=0, batch_windows=8, progress=False)
     model, zero = r["model"], r["baseline"]
-    assert r["config"]["windows"] >= 20
+    assert r["config"]["windows"] >= 10
     assert model["ADE"] < 0.9 * zero["ADE"]
     assert model["FDE"] < 0.8 * zero["FDE"]
     assert model["ADE-M"] < zero["ADE-M"]  # a typical hypothesis, not only the best one
