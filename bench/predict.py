@@ -137,6 +137,7 @@ def main(argv=None) -> int:
         "edge default (distilled, 1 step)": (spec(E, {}), {}),
         "edge default, 1 thread": (spec(E, {}) | {"threads": 1}, None),
         "edge default, int8 dynamic": (spec(E, {"precision": "int8"}), None),
+        "edge default, bf16 autocast": (spec(E, {"precision": "bf16"}), None),
         "edge default, torch.compile": (spec(E, {}, compile=True, warmup=5), None),
     }
     if args.configs:

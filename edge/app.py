@@ -260,7 +260,7 @@ class EdgeApp:
                 # a track is ready with a full window and a frame newer than its last prediction's: a stalled
                 # input gets no repeated predictions from stale data (their stamps would only grow older)
                 ready = [t for t in self.tracks.tracks.values() if t.history.ready()
-                         and (t.previous_stamp is None or t.history.times[t.history.n - 1] > t.previous_stamp)]
+                         and (t.previous_stamp is None or t.history.newest > t.previous_stamp)]
                 due = []
                 if any(t.next_due <= now for t in ready):  # batch with it the tracks due within half a period
                     due = sorted((t for t in ready if t.next_due <= now + 0.5 * period), key=lambda t: t.next_due)
