@@ -8,11 +8,12 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
-from .typedconfig import ConfigError, load_yaml, require
+from .model.sampling import SamplingOverrides
+from .typedconfig import ConfigError, ConfigFile, load_yaml, require
 
-KEY_CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
+KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
 
 
 @dataclass
@@ -28,7 +29,7 @@ class ZenohSection:
     def __post_init__(self):
         for name in ("prefix", "cell"):
             value = getattr(self, name)
-            require(all(KEY_CHUNK.match(c) for c in value.split("/")), name,
+            require(all(KEY_CHUNK.fullmatch(c) for c in value.split("/")), name,
                     f"must be '/'-separated chunks of letters, digits, '_' or '-', got {value!r}")
         for name in ("listen", "connect"):
             for e in getattr(self, name):
@@ -42,25 +43,41 @@ class ZenohSection:
 
 @dataclass
 class ReplaySection:
-    """The embedded source: a dataset clip (npz) or a recording (mcap) published through Zenoh in-process."""
+    """The embedded source: a dataset clip (npz) or a recording (mcap) published through Zenoh in-process.
+
+    The npz-only keys are null unless the file sets them (their npz defaults are in brackets), so that
+    :func:`load_config` can refuse them for a .mcap recording, which replays once what it recorded."""
 
     path: str = "../edge/assets/demo_clips.npz"
-    subject: str | None = None  # npz: default the first subject
-    clip: str | None = None  # npz: default every clip of the subject, one after another
-    rate_hz: float | None = None  # publish rate (interpolated); default the clip's own
+    subject: str | None = None  # npz: [the first subject]
+    clip: str | None = None  # npz: [every clip of the subject, one after another]
+    rate_hz: float | None = None  # npz: publish rate (interpolated) [the clip's own]
     speed: float = 1.0
-    loop: bool = True
-    tracks: int = 1  # publish this many people (the same clip, shifted in space and time)
+    loop: bool | None = None  # npz: [true]
+    tracks: int | None = None  # npz: publish this many people (the same clip, shifted in space and time) [1]
+
+    NPZ_ONLY: ClassVar[dict[str, str]] = {  # key -> why a .mcap recording does not use it
+        "subject": "a recording has no subjects; it replays what it recorded",
+        "clip": "a recording has no clips; it replays what it recorded",
+        "rate_hz": "it replays at the recorded rate; use speed",
+        "loop": "a recording is replayed once",
+        "tracks": "it replays the recorded tracks",
+    }
 
     def __post_init__(self):
         require(self.speed > 0, "speed", f"must be positive, got {self.speed}")
-        require(self.tracks >= 1, "tracks", "must be at least 1")
+        require(self.tracks is None or self.tracks >= 1, "tracks", "must be at least 1")
         require(self.rate_hz is None or 1 <= self.rate_hz <= 1000, "rate_hz", "must be in 1..1000 Hz")
+
+    @property
+    def is_recording(self) -> bool:
+        """An edge recording (.mcap) rather than a dataset (.npz)."""
+        return Path(self.path).suffix.lower() == ".mcap"
 
 
 @dataclass
 class SourceSection:
-    kind: Literal["zenoh", "replay"] = "replay"
+    kind: Literal["zenoh", "replay"] = "replay"  # replay: ReplaySection's file, published in-process
     replay: ReplaySection = field(default_factory=ReplaySection)
 
 
@@ -95,26 +112,22 @@ class FilterSection:
 
 
 @dataclass
-class PredictorSection:
+class PredictorSection(SamplingOverrides):
+    """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
+    ``precision`` and ``warm_start_step`` (each null: what the checkpoint records; checked there)."""
+
     checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track
-    ddim_steps: int | None = None  # default: the checkpoint's sampling
-    sampler: Literal["ddim", "dpmsolver"] | None = None
-    guidance_scale: float | None = None
-    temperature: float | None = None  # scale of the initial noise; default: the checkpoint's sampling
-    precision: Literal["fp32", "bf16", "int8"] | None = None
-    warm_start_step: int | None = None
     threads: int = 2
     max_batch_tracks: int = 8
     seed: int | None = None
 
     def __post_init__(self):
+        super().__post_init__()
         require(1 <= self.hypotheses <= 1000, "hypotheses", f"must be in 1..1000, got {self.hypotheses}")
         require(0 < self.rate_hz <= 100, "rate_hz", f"must be in (0, 100], got {self.rate_hz}")
-        require(self.ddim_steps is None or self.ddim_steps >= 1, "ddim_steps", "must be at least 1")
         require(self.threads >= 1, "threads", "must be at least 1")
-        require(self.temperature is None or 0 < self.temperature <= 2, "temperature", "must be in (0, 2]")
         require(self.max_batch_tracks >= 1, "max_batch_tracks", "must be at least 1")
 
 
@@ -139,6 +152,23 @@ class RecordingSection:
 
 
 @dataclass
+class IngestSection:
+    """Bounds on what arrives over the network, checked before anything is decoded."""
+
+    max_payload_bytes: int | None = None  # larger payloads are refused undecoded; null: derived from the joints
+    kept_payload_bytes: int = 4096  # of a refused oversized payload, this much is kept for the rejected record
+    backlog: int = 50_000  # messages queued for the ingest thread, all keys together
+    per_track_backlog: int = 1024  # of which one known track's key may hold (~8 s at 120 Hz)
+    untrusted_backlog: int = 4096  # of which all other keys together may hold (new tracks, floods)
+
+    def __post_init__(self):
+        require(self.max_payload_bytes is None or self.max_payload_bytes >= 64, "max_payload_bytes",
+                "must be at least 64 (or null: derived from the joints)")
+        for name in ("kept_payload_bytes", "backlog", "per_track_backlog", "untrusted_backlog"):
+            require(getattr(self, name) >= 1, name, f"must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass
 class LogSection:
     level: Literal["debug", "info", "warning", "error"] = "info"
     status_line: bool = True  # a compact live line on stderr
@@ -146,19 +176,15 @@ class LogSection:
 
 
 @dataclass
-class CellConfig:
+class CellConfig(ConfigFile):  # (its shape is that of TrainConfig: both are lists of sections; no shared logic)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     source: SourceSection = field(default_factory=SourceSection)
     skeleton: SkeletonSection = field(default_factory=SkeletonSection)
     filter: FilterSection = field(default_factory=FilterSection)
+    ingest: IngestSection = field(default_factory=IngestSection)
     predictor: PredictorSection = field(default_factory=PredictorSection)
     recording: RecordingSection = field(default_factory=RecordingSection)
     log: LogSection = field(default_factory=LogSection)
-    source_file: str = field(default="", init=False)
-
-    def resolve(self, path: str) -> Path:
-        p = Path(path).expanduser()
-        return p if p.is_absolute() or not self.source_file else (Path(self.source_file).parent / p).resolve()
 
 
 def load_config(path: str | Path) -> CellConfig:
@@ -169,6 +195,11 @@ def load_config(path: str | Path) -> CellConfig:
         checks.append(("zenoh.config_file", cfg.zenoh.config_file))
     if cfg.source.kind == "replay":
         checks.append(("source.replay.path", cfg.source.replay.path))
+        replay = cfg.source.replay
+        if replay.is_recording:
+            for key, why in ReplaySection.NPZ_ONLY.items():
+                if getattr(replay, key) is not None:
+                    raise ConfigError(str(path), f"source.replay.{key}", f"not used for a .mcap recording ({why})")
     if cfg.zenoh.config_file and cfg.source.kind == "replay":
         raise ConfigError(str(path), "source.kind", "the embedded replay opens its own session without credentials, so "
                           "it cannot join a session configured by zenoh.config_file; use source.kind: zenoh and run "

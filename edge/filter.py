@@ -57,10 +57,6 @@ class JointFilter:
         self.seen = np.zeros(joints, bool)
         self.rejections = np.zeros(joints, int)
 
-    @property
-    def initialised(self) -> bool:
-        return self.x is not None
-
     def _initial_cov(self, pos_var: np.ndarray) -> np.ndarray:
         n = len(pos_var)
         P = np.zeros((n, self.order, self.order))

@@ -1,9 +1,11 @@
 """Stage 1: raw Zenoh samples -> validated skeleton frames in the model's joint order, or faults.
 
-The Zenoh callback only appends ``(key, payload, attachment, receive time)`` to a queue
-(:class:`Inbox`); decoding and every check happen on the ingest thread, never in the callback.
-A frame with a few bad joints (NaN, absurd values) is kept with those joints marked missing; a frame
-that cannot be used at all is refused. Either way the fault is reported with what was wrong.
+The Zenoh callback only bounds and queues ``(key, payload, attachment, receive time)`` (:class:`Inbox`);
+decoding and every check happen on the ingest thread, never in the callback. Everything that arrives
+is untrusted, the key and the attachment as much as the payload: names are checked as whole strings
+(``fullmatch``), sizes are bounded before decoding, and untrusted text is only ever shown escaped
+(:func:`escape`). A frame with a few bad joints (NaN, absurd values) is kept with those joints marked
+missing; a frame that cannot be used at all is refused. Either way the fault says what was wrong.
 """
 
 from __future__ import annotations
@@ -11,13 +13,34 @@ from __future__ import annotations
 import collections
 import re
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import messages
 
-TRACK_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+TRACK_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")  # always with fullmatch: '$' would accept a final newline
+MAX_KEY_BYTES = 256  # a longer key cannot be ours; refused before anything else looks at it
+MAX_ATTACHMENT_BYTES = 64  # rmw_zenoh's attachment is 33 bytes
+KEPT_PAYLOAD_BYTES = 4096  # of a refused oversized payload, this much is kept for the record
+
+
+def escape(text: str, limit: int = 96) -> str:
+    """An untrusted string as it may be shown in a log line or a fault: quoted, control characters escaped,
+    cut to ``limit`` characters (so a key with a newline or a NUL can never forge or break a log line)."""
+    cut = text if len(text) <= limit else text[:limit]
+    return repr(cut) + ("..." if len(text) > limit else "")
+
+
+def frame_size_limit(joint_names: list[str], frame_id_bytes: int = 256) -> int:
+    """A generous upper bound for the CDR size of a SkeletonFrame with these joints: twice the largest
+    honest encoding (header with a ``frame_id`` up to 256 bytes, a 64-character track id, the names,
+    positions, valid flags and variances, with CDR's length prefixes and padding) plus 1 KiB."""
+    names = sum(4 + len(n.encode()) + 1 + 3 for n in joint_names) + 4
+    j = len(joint_names)
+    honest = 4 + 8 + 4 + frame_id_bytes + 4 + 4 + 64 + 4 + names + (4 + 12 * j) + (4 + j + 3) + (4 + 4 * j) + 16
+    return 2 * honest + 1024
 
 
 @dataclass
@@ -26,13 +49,18 @@ class RawMessage:
     payload: bytes
     attachment: bytes | None
     received: float  # local wall clock, seconds since the epoch
+    size: int = -1  # the payload's size on the wire (-1: len(payload)); larger when only a prefix was kept
+
+    def __post_init__(self):
+        if self.size < 0:
+            self.size = len(self.payload)
 
 
 @dataclass
 class Frame:
     track_id: str
     stamp: float  # capture time, seconds since the epoch
-    positions: np.ndarray  # [J, 3] in the model's joint order (cell frame)
+    positions: np.ndarray  # [J, 3] in the model's joint order (model frame)
     valid: np.ndarray  # [J] bool
     variance: np.ndarray | None  # [J] m^2 or None
     raw: RawMessage
@@ -41,41 +69,150 @@ class Frame:
 @dataclass
 class Fault:
     kind: str
-    detail: str
+    detail: str  # what was wrong; untrusted text in it is escaped
     raw: RawMessage | None = None
-    track_id: str | None = None
+    track_id: str | None = None  # as claimed by the key (untrusted: escape before showing it)
     refused: bool = True  # False: the frame was still used (e.g. a few joints masked)
 
 
 class Inbox:
-    """Unbounded-until-``capacity`` FIFO filled by the Zenoh callback; beyond capacity it counts a flood."""
+    """The queue between the Zenoh callback and the ingest thread, fair to the tracks it knows.
 
-    def __init__(self, capacity: int = 50_000):
-        self._items: collections.deque[RawMessage] = collections.deque()
-        self._ready = threading.Condition()
-        self.capacity = capacity
+    Two lanes. Keys of tracks the ingest stage has accepted frames from (:meth:`trust`) each get a queue of
+    their own (at most ``per_key`` messages) and are served round-robin, ``quantum`` messages a key per
+    round; every other key shares one queue of ``untrusted`` messages, of which each round serves at most
+    ``max(untrusted_quantum, trusted served)``. A publisher that floods therefore costs only its own
+    messages (refused here, counted as ``overflow``), never the rate or latency of a known track.
+    """
+
+    def __init__(self, capacity: int = 50_000, per_key: int = 1024, untrusted: int = 4096, quantum: int = 64,
+                 untrusted_quantum: int = 64):
+        self.capacity, self.per_key, self.untrusted_capacity = capacity, per_key, untrusted
+        self.quantum, self.untrusted_quantum = quantum, untrusted_quantum
+        self._trusted: dict[str, collections.deque[RawMessage]] = {}
+        self._untrusted: collections.deque[RawMessage] = collections.deque()
+        self._lock = threading.Condition()
+        self._size = 0
         self.overflow = 0
 
+    @classmethod
+    def from_config(cls, cfg) -> Inbox:
+        """From the cell's ``ingest`` section."""
+        return cls(cfg.backlog, cfg.per_track_backlog, cfg.untrusted_backlog)
+
+    def trust(self, key: str) -> None:
+        """Give ``key`` a queue of its own; what it already has queued in the shared lane moves there, in order
+        (a known track's frames are never served out of order)."""
+        if key in self._trusted:
+            return
+        with self._lock:
+            if key in self._trusted:
+                return
+            mine = collections.deque(m for m in self._untrusted if m.key == key)
+            if mine:
+                self._untrusted = collections.deque(m for m in self._untrusted if m.key != key)
+            self._trusted[key] = mine
+
+    def distrust(self, key: str) -> None:
+        """The track is gone: its key shares the untrusted lane again (queued messages keep their order)."""
+        with self._lock:
+            q = self._trusted.pop(key, None)
+            if q:
+                self._untrusted.extendleft(reversed(q))
+
     def put(self, item: RawMessage) -> bool:
-        if len(self._items) >= self.capacity:
-            self.overflow += 1
-            return False
-        self._items.append(item)  # deque.append is atomic; the notify is cheap
-        with self._ready:
-            self._ready.notify()
+        with self._lock:
+            q = self._trusted.get(item.key)
+            limit = self.per_key if q is not None else self.untrusted_capacity
+            if q is None:
+                q = self._untrusted
+            if len(q) >= limit or self._size >= self.capacity:
+                self.overflow += 1
+                return False
+            q.append(item)
+            self._size += 1
+            if self._size == 1:  # the ingest thread only ever waits on an empty inbox
+                self._lock.notify()
         return True
 
-    def get_all(self, timeout: float) -> list[RawMessage]:
-        with self._ready:
-            if not self._items:
-                self._ready.wait(timeout)
-        out = []
-        while self._items:
-            out.append(self._items.popleft())
+    def get_batch(self, timeout: float) -> list[RawMessage]:
+        """One round: up to ``quantum`` messages of every trusted key, then a bounded share of the rest."""
+        with self._lock:
+            if not self._size:
+                self._lock.wait(timeout)
+            out: list[RawMessage] = []
+            for q in self._trusted.values():
+                for _ in range(min(self.quantum, len(q))):
+                    out.append(q.popleft())
+            for _ in range(min(max(self.untrusted_quantum, len(out)), len(self._untrusted))):
+                out.append(self._untrusted.popleft())
+            self._size -= len(out)
         return out
 
+    def drain(self) -> list[RawMessage]:
+        """Everything still queued (at shutdown)."""
+        with self._lock:
+            out = [m for q in self._trusted.values() for m in q] + list(self._untrusted)
+            for q in self._trusted.values():
+                q.clear()
+            self._untrusted.clear()
+            self._size = 0
+        return out
+
+    @property
+    def trusted_keys(self) -> int:
+        with self._lock:
+            return len(self._trusted)
+
     def __len__(self) -> int:
-        return len(self._items)
+        return self._size
+
+
+def sample_queuer(inbox: Inbox, status, max_payload_bytes: int, kept_payload_bytes: int = KEPT_PAYLOAD_BYTES):
+    """The Zenoh subscriber callback: bounds what arrived and queues it, nothing more (decoding is the ingest
+    thread's). Of a payload over ``max_payload_bytes`` only a prefix is kept, for the record of its refusal."""
+    def on_sample(sample) -> None:
+        size, att = len(sample.payload), sample.attachment
+        payload = sample.payload.to_bytes()
+        if size > max_payload_bytes:
+            payload = payload[:kept_payload_bytes]
+        raw = RawMessage(str(sample.key_expr)[:1024], payload, att.to_bytes()[:1024] if att else None, time.time(),
+                         size)
+        if not inbox.put(raw):
+            status.fault("backlog", f"ingest queue full for {escape(raw.key)}: message dropped unrecorded (a flood "
+                         f"costs its own messages)")
+
+    return on_sample
+
+
+def parse_attachment(raw: RawMessage) -> tuple[messages.Attachment | None, Fault | None]:
+    """The rmw_zenoh attachment if it is one, with plausible values; otherwise None and a fault (the frame
+    itself is still used: the attachment only numbers messages and stamps their sending)."""
+    if raw.attachment is None:
+        return None, None
+    att = messages.Attachment.decode(raw.attachment) if len(raw.attachment) <= MAX_ATTACHMENT_BYTES else None
+    if att is None:
+        why = f"{len(raw.attachment)} bytes, not rmw_zenoh's 33-byte layout"
+    elif att.sequence_number < 0 or att.source_timestamp <= 0:
+        why = f"sequence number {att.sequence_number}, source timestamp {att.source_timestamp} ns"
+        att = None
+    else:
+        return att, None
+    return None, Fault("attachment", f"attachment on {escape(raw.key)} ignored: {why}", raw, refused=False)
+
+
+class CellRotation:
+    """The one place that turns positions between the cell's frame and the model's (90 degrees about the
+    remaining axis when their up axes differ; the identity, at no cost, when they agree)."""
+
+    def __init__(self, cell_up: str, model_up: str):
+        self.matrix = up_rotation(cell_up, model_up)
+
+    def to_model(self, x: np.ndarray) -> np.ndarray:
+        return x if self.matrix is None else x @ self.matrix.T
+
+    def to_cell(self, x: np.ndarray) -> np.ndarray:
+        return x if self.matrix is None else x @ self.matrix
 
 
 @dataclass
@@ -87,10 +224,10 @@ class FrameDecoder:
     input_joints: list[str]  # the names (and order) every input frame must carry
     mapping: dict[str, str] = field(default_factory=dict)  # input name -> model name
     max_abs_coordinate: float = 50.0
-    up_rotation: np.ndarray | None = None  # 3x3: cell frame -> model frame (None: same up axis)
+    rotation: CellRotation | None = None  # cell frame -> model frame (None: the same up axis)
+    max_payload_bytes: int | None = None  # None: derived from the input joints (frame_size_limit)
 
     def __post_init__(self):
-        model_index = {n: i for i, n in enumerate(self.model_joints)}
         mapped = [self.mapping.get(n, n) for n in self.input_joints]
         missing = [n for n in self.model_joints if n not in mapped]
         if missing:
@@ -99,28 +236,55 @@ class FrameDecoder:
         self.take = np.array([mapped.index(n) for n in self.model_joints])
         self.prefix = f"{self.base}/skeleton/"
         self.expected = list(self.input_joints)
-        self._model_index = model_index
+        if self.max_payload_bytes is None:
+            self.max_payload_bytes = frame_size_limit(self.expected)
+
+    @classmethod
+    def from_config(cls, cfg, model_joints: list[str], rotation: CellRotation) -> FrameDecoder:
+        """For the cell's skeleton section (``cfg``: the CellConfig); a mismatch is a configuration error."""
+        from .typedconfig import ConfigError
+
+        inverse = {v: k for k, v in cfg.skeleton.mapping.items()}
+        input_joints = cfg.skeleton.joint_names or [inverse.get(n, n) for n in model_joints]
+        try:
+            return cls(cfg.zenoh.base, list(model_joints), input_joints, cfg.skeleton.mapping,
+                       cfg.filter.max_abs_coordinate, rotation, cfg.ingest.max_payload_bytes)
+        except ValueError as exc:
+            raise ConfigError(cfg.source_file, "skeleton", str(exc)) from None
+
+    def key_track(self, key: str) -> str | None:
+        """The track a key names, if the key is ``<base>/skeleton/<track id>`` as a whole."""
+        if len(key) > MAX_KEY_BYTES or not key.startswith(self.prefix):
+            return None
+        track = key[len(self.prefix):]
+        return track if TRACK_ID.fullmatch(track) else None
 
     def decode(self, raw: RawMessage) -> tuple[Frame | None, list[Fault]]:
         faults: list[Fault] = []
-        if not raw.key.startswith(self.prefix):
-            return None, [Fault("unknown_key", f"key {raw.key!r} is not under {self.prefix}", raw)]
-        key_track = raw.key[len(self.prefix):]
+        key_track = self.key_track(raw.key)
+        if key_track is None:
+            return None, [Fault("unknown_key", f"key {escape(raw.key)} is not {self.prefix}<track> with a track of "
+                                f"1-64 letters, digits, '_' or '-'", raw)]
+        if raw.size > self.max_payload_bytes:
+            return None, [Fault("oversized", f"{raw.size} bytes on {raw.key}, over the limit of "
+                                f"{self.max_payload_bytes} (ingest.max_payload_bytes); not decoded", raw, key_track)]
         try:
             msg = messages.decode(raw.payload, messages.SKELETON_FRAME)
         except messages.MessageError as exc:
-            return None, [Fault("malformed", f"{len(raw.payload)} bytes on {raw.key}: {exc}", raw, key_track)]
+            return None, [Fault("malformed", f"{len(raw.payload)} bytes on {raw.key}: {escape(str(exc), 200)}", raw,
+                                key_track)]
         track = msg.track_id
-        if not TRACK_ID.match(track) or track != key_track:
-            return None, [Fault("unknown_track", f"track_id {track!r} does not match the key's track {key_track!r}"
-                                f" (1-64 letters, digits, '_' or '-')", raw, key_track)]
+        if track != key_track:
+            return None, [Fault("unknown_track", f"track_id {escape(track)} does not match the key's track "
+                                f"{key_track!r}", raw, key_track)]
         names = list(msg.joint_names)
         j = len(self.expected)
         if len(names) != j:
             return None, [Fault("joint_count", f"{len(names)} joint names, expected {j}", raw, track)]
         if names != self.expected:
-            wrong = [f"{i}:{a}!={b}" for i, (a, b) in enumerate(zip(names, self.expected)) if a != b][:4]
-            return None, [Fault("joint_names", f"joint names differ from the configured ones at {wrong}", raw, track)]
+            wrong = [f"{i}:{escape(a, 32)}!={b!r}" for i, (a, b) in enumerate(zip(names, self.expected)) if a != b][:4]
+            return None, [Fault("joint_names", f"joint names differ from the configured ones at {', '.join(wrong)}",
+                                raw, track)]
         if len(msg.positions) != 3 * j:
             return None, [Fault("joint_count", f"{len(msg.positions)} coordinates for {j} joints (expected {3 * j})",
                                 raw, track)]
@@ -144,8 +308,8 @@ class FrameDecoder:
         if variance is not None and not np.isfinite(variance).all():
             faults.append(Fault("nan", "non-finite variance; ignored", raw, track, refused=False))
             variance = None
-        if self.up_rotation is not None:
-            pos = pos @ self.up_rotation.T
+        if self.rotation is not None:
+            pos = self.rotation.to_model(pos)
         return Frame(track, t, np.where(valid[:, None], pos, 0.0).astype(np.float32), valid, variance, raw), faults
 
     def _names(self, mask: np.ndarray) -> list[str]:

@@ -2,14 +2,29 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from .config import CellConfig
+from .ingest import CellRotation
+from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from .model.motion import envelope
-from .model.predictor import MotionPredictor
+from .model.predictor import MotionPredictor, SamplingConfig
+from .typedconfig import ConfigError
+
+
+def checkpoint_id(path: Path) -> str:
+    """How a prediction names the model that made it: the file name and a sha256 prefix of its content."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return f"{path.name}@{h.hexdigest()[:12]}"
 
 
 @dataclass
@@ -33,12 +48,35 @@ class PredictionResult:
 
 
 class PredictStage:
-    def __init__(self, predictor: MotionPredictor, hypotheses: int, up_rotation: np.ndarray | None = None,
+    def __init__(self, predictor: MotionPredictor, hypotheses: int, rotation: CellRotation,
                  seed: int | None = None):
         self.predictor, self.hypotheses = predictor, hypotheses
-        self.up_rotation = up_rotation
+        self.rotation = rotation
         self.generator = torch.Generator()
         self.generator.manual_seed(seed if seed is not None else int(time.time_ns() % 2**62))
+        self.checkpoint: Checkpoint = predictor.ckpt
+        self.model_id = ""
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> PredictStage:
+        """The cell's model: its checkpoint (an unusable one is a configuration error), its sampling with the
+        cell's overrides, and torch's thread count."""
+        p = cfg.predictor
+        path = cfg.resolve(p.checkpoint)
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as exc:
+            raise ConfigError(cfg.source_file, "predictor.checkpoint", str(exc)) from None
+        torch.set_num_threads(p.threads)
+        predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, p))  # p: the cell's overrides
+        stage = cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed)
+        stage.model_id = checkpoint_id(path)
+        return stage
+
+    def describe(self) -> str:
+        s = self.predictor.sampling
+        return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
+                f"{s.ddim_steps} steps)")
 
     def run(self, jobs: list[PredictionJob]) -> list[PredictionResult]:
         if not jobs:
@@ -49,7 +87,7 @@ class PredictStage:
         previous = np.stack([j.previous for j in jobs]) if warm else None
         shift = np.array([j.shift for j in jobs]) if warm else 0
         hyps = self.predictor.predict(observed, self.hypotheses, self.generator, previous=previous, shift=shift)
-        cell = hyps if self.up_rotation is None else hyps @ self.up_rotation  # model -> cell: R^T applied to rows
+        cell = self.rotation.to_cell(hyps)
         mean, radius = envelope(cell)
         dt = time.perf_counter() - t0
         return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt)

@@ -1,7 +1,13 @@
-"""Stage 5: predictions and status onto Zenoh, each put with an rmw_zenoh-style attachment."""
+"""Stage 5: predictions and status onto Zenoh, each put with an rmw_zenoh-style attachment.
+
+One Zenoh publisher is declared per key on first use and undeclared when its track expires
+(:meth:`Publisher.on_track_event`), so a cell that runs for weeks with people coming and going
+holds a bounded set of declared publishers.
+"""
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -11,6 +17,8 @@ import zenoh
 
 from . import messages
 from .predict import PredictionResult
+
+log = logging.getLogger(__name__)
 
 
 def prediction_message(result: PredictionResult, joint_names: list[str], step_s: float, frame_id: str,
@@ -24,33 +32,66 @@ def prediction_message(result: PredictionResult, joint_names: list[str], step_s:
         radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1), model=model_id)
 
 
+def status_message(s: dict, t: float, frame_id: str):
+    """The PredictorStatus message of a :meth:`Status.snapshot` (None figures become NaN on the wire)."""
+    def num(x):
+        return float("nan") if x is None else x
+
+    rec = s["recording"]
+    return messages.msg_class(messages.PREDICTOR_STATUS)(
+        header=messages.header(t, frame_id), input_rate_hz=s["input_rate_hz"],
+        predictions_per_s=s["predictions_per_s"], target_rate_hz=s["target_rate_hz"],
+        keeping_up=s["keeping_up"], latency_p50_ms=num(s["latency_p50_ms"]),
+        latency_p99_ms=num(s["latency_p99_ms"]), compute_p50_ms=num(s["compute_p50_ms"]),
+        active_tracks=s["active_tracks"], frames_received=s["frames_received"],
+        frames_accepted=s["frames_accepted"], predictions_published=s["predictions_published"],
+        fault_kinds=list(s["faults"]), fault_counts=np.array(list(s["faults"].values()), np.uint64),
+        recording_state=rec["state"], recording_error=rec["error"] or "",
+        recording_failed_since=num(rec["failed_since"]), recording_dropped=rec["dropped"],
+        publishers=s["publishers"], recording_channels=rec["channels"])
+
+
 class Publisher:
     """Declares one Zenoh publisher per key on first use; numbers each key's messages from 0."""
 
-    def __init__(self, session: zenoh.Session, gid: bytes | None = None):
-        self.session = session
+    def __init__(self, session: zenoh.Session, base: str, gid: bytes | None = None):
+        self.session, self.base = session, base
         self.gid = gid or os.urandom(16)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sequence: dict[str, int] = {}
         self._lock = threading.Lock()
+
+    def prediction_key(self, track_id: str) -> str:
+        return f"{self.base}/prediction/{track_id}"
 
     def put(self, key: str, payload: bytes) -> messages.Attachment:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
                 pub = self._publishers[key] = self.session.declare_publisher(
-                    key, encoding=zenoh.Encoding("application/cdr"), congestion_control=zenoh.CongestionControl.DROP)
+                    key, encoding=zenoh.Encoding.APPLICATION_CDR, congestion_control=zenoh.CongestionControl.DROP)
             seq = self._sequence.get(key, 0)
             self._sequence[key] = seq + 1
         att = messages.Attachment(seq, time.time_ns(), self.gid)
         pub.put(payload, attachment=att.encode())
         return att
 
+    def on_track_event(self, event: str, track_id: str) -> None:
+        if event == "expired":
+            self.forget(self.prediction_key(track_id))
+
     def forget(self, key: str) -> None:
         with self._lock:
             pub = self._publishers.pop(key, None)
+            self._sequence.pop(key, None)
         if pub is not None:
-            pub.undeclare()
+            try:
+                pub.undeclare()
+            except zenoh.ZError as exc:
+                log.warning("undeclaring the publisher of %s: %s", key, exc)
+
+    def __len__(self) -> int:
+        return len(self._publishers)
 
     def close(self) -> None:
         with self._lock:

@@ -1,59 +1,88 @@
 """The predictor's figures: counters, faults by kind, rates, latency percentiles; status line and JSON.
 
-A fault is logged (WARNING, with what was wrong) the first time its kind is seen for a track; every
-occurrence is counted. Thread-safe: stages report from their own threads.
+Faults are counted every time and logged sparingly: the first of a kind at once, then at most one line
+per kind every ``fault_log_period_s`` that says how many more there were (an attacker who invents a
+new track id per message cannot flood the log). Untrusted text reaches the log escaped only.
+Thread-safe: stages report from their own threads.
 """
 
 from __future__ import annotations
 
 import collections
+import json
 import logging
+import math
 import threading
 import time
 
 import numpy as np
 
-from . import messages
+from .ingest import escape
 
 log = logging.getLogger(__name__)
 
 
+def _figure(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
 class Status:
-    def __init__(self, target_rate_hz: float, window_s: float = 10.0):
+    def __init__(self, target_rate_hz: float, window_s: float = 10.0, fault_log_period_s: float = 60.0):
         self.target_rate_hz = target_rate_hz
         self.window_s = window_s
+        self.fault_log_period_s = fault_log_period_s
         self.started = time.time()
         self.frames_received = 0
         self.frames_accepted = 0
         self.predictions = 0
         self.faults: collections.Counter[str] = collections.Counter()
-        self.active_tracks = 0
-        self.keeping_up = True
-        self.recorder_dropped = 0
-        self._logged: set[tuple[str, str | None]] = set()
+        self._fault_logged: dict[str, float] = {}  # kind -> monotonic time of its last log line
+        self._fault_unlogged: collections.Counter[str] = collections.Counter()  # counted since that line
+        self._fault_last: dict[str, str] = {}  # kind -> the latest unlogged detail
         self._accepted_times: collections.deque[float] = collections.deque()
         self._predicted: collections.deque[tuple[float, float]] = collections.deque()  # (time, latency s)
         self._compute: collections.deque[tuple[float, float]] = collections.deque()
         self._lock = threading.Lock()
 
     def fault(self, kind: str, detail: str, track: str | None = None) -> None:
+        """Count a fault; ``detail`` is already escaped, ``track`` (as claimed by the key) is escaped here."""
+        what = (f" on track {escape(track, 64)}" if track else "") + f": {detail}"
+        now = time.monotonic()
         with self._lock:
             self.faults[kind] += 1
-            first = (kind, track) not in self._logged
-            if first:
-                self._logged.add((kind, track))
-        if first:
-            log.warning("fault %s%s: %s (further %s faults are counted in the status, not logged)", kind,
-                        f" on track {track}" if track else "", detail, kind)
+            last = self._fault_logged.get(kind)
+            if last is not None and now - last < self.fault_log_period_s:
+                self._fault_unlogged[kind] += 1
+                self._fault_last[kind] = what
+                return
+            self._fault_logged[kind] = now
+            more = self._fault_unlogged.pop(kind, 0)
+            self._fault_last.pop(kind, None)
+        if last is None:
+            log.warning("fault %s%s (further %s faults are counted, and logged at most once a minute)", kind, what,
+                        kind)
+        else:
+            log.warning("fault %s%s (%d more since the last %s line)", kind, what, more, kind)
 
-    def received(self, n: int = 1) -> None:
+    def flush_fault_log(self) -> None:
+        """Log the counts of faults held back for longer than the period (called once a second)."""
+        now = time.monotonic()
+        lines = []
         with self._lock:
-            self.frames_received += n
+            for kind, n in list(self._fault_unlogged.items()):
+                if now - self._fault_logged[kind] >= self.fault_log_period_s:
+                    lines.append((kind, n, self._fault_last.pop(kind, "")))
+                    del self._fault_unlogged[kind]
+                    self._fault_logged[kind] = now
+        for kind, n, what in lines:
+            log.warning("fault %s: %d in the last %.0f s, the latest%s", kind, n, self.fault_log_period_s, what)
 
-    def accepted(self, now: float) -> None:
+    def received(self, now: float, accepted: bool) -> None:
         with self._lock:
-            self.frames_accepted += 1
-            self._accepted_times.append(now)
+            self.frames_received += 1
+            if accepted:
+                self.frames_accepted += 1
+                self._accepted_times.append(now)
 
     def predicted(self, now: float, latency_s: float) -> None:
         with self._lock:
@@ -72,7 +101,9 @@ class Status:
             while dq and dq[0][0] < edge:
                 dq.popleft()
 
-    def snapshot(self, now: float | None = None) -> dict:
+    def snapshot(self, now: float | None = None, *, active_tracks: int = 0, keeping_up: bool = True,
+                 publishers: int = 0, recording: dict | None = None) -> dict:
+        """The figures as plain JSON values; a figure with no value (no prediction yet) is None."""
         now = time.time() if now is None else now
         with self._lock:
             self._trim(now)
@@ -83,33 +114,50 @@ class Status:
                 "input_rate_hz": len(self._accepted_times) / span,
                 "predictions_per_s": len(self._predicted) / span,
                 "target_rate_hz": self.target_rate_hz,
-                "keeping_up": bool(self.keeping_up),
-                "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
-                "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
-                "compute_p50_ms": float(np.percentile(comp, 50)) if len(comp) else float("nan"),
-                "active_tracks": self.active_tracks,
+                "keeping_up": bool(keeping_up),
+                "latency_p50_ms": _figure(np.percentile(lat, 50)) if len(lat) else None,
+                "latency_p99_ms": _figure(np.percentile(lat, 99)) if len(lat) else None,
+                "compute_p50_ms": _figure(np.percentile(comp, 50)) if len(comp) else None,
+                "active_tracks": active_tracks,
                 "frames_received": self.frames_received,
                 "frames_accepted": self.frames_accepted,
                 "predictions_published": self.predictions,
                 "faults": dict(self.faults),
-                "recorder_dropped": self.recorder_dropped,
+                "publishers": publishers,
+                "recording": recording or {"state": "off", "error": None, "failed_since": None, "dropped": 0,
+                                           "channels": 0, "files": 0},
                 "uptime_s": now - self.started,
             }
 
     @staticmethod
-    def line(s: dict) -> str:
-        faults = " ".join(f"{k}={v}" for k, v in sorted(s["faults"].items())) or "none"
-        return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s"
-                f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {s['latency_p50_ms']:5.1f} ms "
-                f"p99 {s['latency_p99_ms']:5.1f} ms | tracks {s['active_tracks']} | faults {faults}")
+    def json(s: dict) -> str:
+        """Strict JSON (no NaN or Infinity, which strict parsers refuse)."""
+        return json.dumps(s, allow_nan=False)
 
     @staticmethod
-    def message(s: dict, t: float, frame_id: str):
-        return messages.msg_class(messages.PREDICTOR_STATUS)(
-            header=messages.header(t, frame_id), input_rate_hz=s["input_rate_hz"],
-            predictions_per_s=s["predictions_per_s"], target_rate_hz=s["target_rate_hz"],
-            keeping_up=s["keeping_up"], latency_p50_ms=s["latency_p50_ms"], latency_p99_ms=s["latency_p99_ms"],
-            compute_p50_ms=s["compute_p50_ms"], active_tracks=s["active_tracks"],
-            frames_received=s["frames_received"], frames_accepted=s["frames_accepted"],
-            predictions_published=s["predictions_published"], fault_kinds=list(s["faults"]),
-            fault_counts=np.array(list(s["faults"].values()), np.uint64))
+    def line(s: dict) -> str:
+        def ms(x):
+            return "  n/a" if x is None else f"{x:5.1f}"
+
+        faults = " ".join(f"{k}={v}" for k, v in sorted(s["faults"].items())) or "none"
+        rec = s["recording"]
+        recording = {"ok": "rec ok", "off": "rec off"}.get(rec["state"], f"REC FAILED ({rec['error']})")
+        if rec["dropped"]:
+            recording += f" dropped {rec['dropped']}"
+        return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s"
+                f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {ms(s['latency_p50_ms'])} ms "
+                f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {recording} | faults {faults}")
+
+
+class EscapingFormatter(logging.Formatter):
+    """Log lines never hold a raw control character, whatever a message carries (tracebacks stay as they are)."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        text = super().formatMessage(record)
+        return text if text.isprintable() else "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    handler = logging.StreamHandler()
+    handler.setFormatter(EscapingFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=level, handlers=[handler])

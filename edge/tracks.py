@@ -4,12 +4,18 @@ Timing uses the capture stamps in the messages, never arrival time: a duplicate 
 than the track's last is refused (counted), a gap longer than ``max_gap_s`` resets the track, a
 stamp too far in the future or the past of the local clock is refused. Tracks appear on their first
 frame and expire after ``track_timeout_s`` without one.
+
+The table owns its tracks and the lock that guards them. Other stages read copies (:meth:`ready`,
+:meth:`windows`, :meth:`newest_pose`) and hear of changes as events (``appeared``, ``reset``,
+``expired``) through the listeners given to :meth:`listen`; nobody else writes into a track.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,6 +28,8 @@ log = logging.getLogger(__name__)
 
 MIN_FRAME_SPACING_S = 1e-3  # faster than 1 kHz in capture time is a flood, not mocap
 
+TrackListener = Callable[[str, str], None]  # (event, track id); event: "appeared" | "reset" | "expired"
+
 
 @dataclass
 class Track:
@@ -31,23 +39,36 @@ class Track:
     last_stamp: float | None = None
     last_received: float = 0.0
     resets: int = 0
-    frames: int = 0
-    previous: object = None  # the last prediction (for warm starts)
-    previous_stamp: float | None = None
-    next_due: float = 0.0  # local monotonic time of its next prediction
-    extra: dict = field(default_factory=dict)
 
 
 class TrackTable:
     def __init__(self, joints: int, observed: int, rate: float, cfg: FilterSection):
         self.joints, self.observed, self.rate, self.cfg = joints, observed, rate, cfg
         self.tracks: dict[str, Track] = {}
+        self._lock = threading.Lock()
+        self._listeners: list[TrackListener] = []
+
+    def listen(self, listener: TrackListener) -> None:
+        """``listener(event, track_id)`` is called (outside the table's lock) on every appear, reset and expiry."""
+        self._listeners.append(listener)
+
+    def _tell(self, events: list[tuple[str, str]]) -> None:
+        for event, track_id in events:
+            for listener in self._listeners:
+                listener(event, track_id)
 
     def _new(self, track_id: str) -> Track:
         return Track(track_id, JointFilter(self.joints, self.cfg), MotionHistory(self.joints, self.observed, self.rate))
 
     def accept(self, frame: Frame, now: float) -> tuple[FilterOutput | None, list[Fault]]:
         """Check the frame's timing, filter it and append it to its track's history."""
+        events: list[tuple[str, str]] = []
+        with self._lock:
+            out, faults = self._accept(frame, now, events)
+        self._tell(events)
+        return out, faults
+
+    def _accept(self, frame: Frame, now: float, events: list) -> tuple[FilterOutput | None, list[Fault]]:
         cfg = self.cfg
         if frame.stamp > now + cfg.future_tolerance_s:
             return None, [Fault("future_timestamp", f"capture stamp {frame.stamp - now:+.3f} s ahead of the local "
@@ -61,6 +82,7 @@ class TrackTable:
                 return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
                                     frame.track_id)]
             track = self.tracks[frame.track_id] = self._new(frame.track_id)
+            events.append(("appeared", frame.track_id))
             log.info("track %s appeared", frame.track_id)
         faults: list[Fault] = []
         if track.last_stamp is not None:
@@ -77,12 +99,11 @@ class TrackTable:
             if dt > cfg.max_gap_s:
                 track.filter = JointFilter(self.joints, cfg)
                 track.history.clear()
-                track.previous, track.previous_stamp = None, None
                 track.resets += 1
+                events.append(("reset", frame.track_id))
                 log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
         track.last_stamp = frame.stamp
         track.last_received = now
-        track.frames += 1
         out = track.filter.step(frame.stamp, frame.positions, frame.valid, frame.variance)
         if out.outliers.any():
             faults.append(Fault("outlier", f"joints {np.flatnonzero(out.outliers).tolist()} rejected by the "
@@ -92,8 +113,39 @@ class TrackTable:
         return out, faults
 
     def expire(self, now: float) -> list[str]:
-        gone = [k for k, t in self.tracks.items() if now - t.last_received > self.cfg.track_timeout_s]
-        for k in gone:
-            del self.tracks[k]
-            log.info("track %s expired", k)
+        with self._lock:
+            gone = [k for k, t in self.tracks.items() if now - t.last_received > self.cfg.track_timeout_s]
+            for k in gone:
+                del self.tracks[k]
+                log.info("track %s expired", k)
+        self._tell([("expired", k) for k in gone])
         return gone
+
+    # -- reading: copies, under the lock -----------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.tracks)
+
+    def __contains__(self, track_id: str) -> bool:
+        return track_id in self.tracks
+
+    def ready(self) -> dict[str, float]:
+        """Track id -> capture stamp of its newest frame, for every track with a full window."""
+        with self._lock:
+            return {k: t.history.newest for k, t in self.tracks.items() if t.history.ready()}
+
+    def windows(self, track_ids: list[str]) -> dict[str, tuple[float, np.ndarray]]:
+        """Track id -> (newest stamp, observed window at the model's rate), for those still ready."""
+        with self._lock:
+            return {k: self.tracks[k].history.window() for k in track_ids
+                    if k in self.tracks and self.tracks[k].history.ready()}
+
+    def newest_pose(self, track_id: str) -> np.ndarray | None:
+        """A copy of the track's newest filtered pose (model frame), if it has one."""
+        with self._lock:
+            t = self.tracks.get(track_id)
+            return None if t is None or t.history.newest is None else t.history.latest().copy()
+
+    def resets(self, track_id: str) -> int:
+        with self._lock:
+            t = self.tracks.get(track_id)
+            return 0 if t is None else t.resets

@@ -1,8 +1,9 @@
 """YAML -> typed dataclasses, validated, with errors that name the file and the key.
 
 Used by :mod:`edge.config` (the cell) and :mod:`trainer.config` (training). A dataclass checks its
-own values in ``__post_init__`` by raising :class:`Invalid` with the field name; the loader adds
-the file and the full key path (``predictor.ddim_steps``).
+own values in ``__post_init__`` by raising :class:`Invalid` (from :mod:`edge.model.validate`, so that
+the model's own settings use it too) with the field name; the loader adds the file and the full key
+path (``predictor.ddim_steps``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,9 @@ from typing import Any, Literal, Union
 
 import yaml
 
+from .files import resolve_path
+from .model.validate import Invalid, require  # noqa: F401  (re-exported: what sections raise)
+
 
 class ConfigError(ValueError):
     """A configuration that cannot be used; ``str()`` names the file, the key and what was expected."""
@@ -23,19 +27,6 @@ class ConfigError(ValueError):
         self.source, self.key = source, key
         where = f"{source}: " + (f"key '{key}': " if key else "")
         super().__init__(where + message)
-
-
-class Invalid(ValueError):
-    """Raised from a dataclass's ``__post_init__``: ``Invalid('field', 'must be > 0, got -1')``."""
-
-    def __init__(self, field: str, message: str):
-        self.field = field
-        super().__init__(message)
-
-
-def require(condition: bool, field: str, message: str) -> None:
-    if not condition:
-        raise Invalid(field, message)
 
 
 _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
@@ -116,6 +107,17 @@ def _convert(value: Any, tp, source: str, key: str):
     return value
 
 
+@dataclasses.dataclass
+class ConfigFile:
+    """Base of a configuration read from a file: :func:`load_yaml` records the file in ``source_file`` (not a
+    key), and :meth:`resolve` takes a path written in it relative to its folder (``~`` expanded)."""
+
+    source_file: str = dataclasses.field(default="", init=False)
+
+    def resolve(self, path: str) -> Path:
+        return resolve_path(path, self.source_file)
+
+
 def from_dict(cls, data: dict, source: str = "<config>", prefix: str = ""):
     """Build dataclass ``cls`` from ``data``; unknown keys, wrong types and invalid values raise ConfigError."""
     hints = typing.get_type_hints(cls)
@@ -155,8 +157,7 @@ def load_yaml(path: str | Path, cls):
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(source, "", f"top level must be a mapping, got {type(data).__name__}")
-    return from_dict(cls, data, source)
-
-
-def to_dict(obj) -> dict:
-    return dataclasses.asdict(obj)
+    cfg = from_dict(cls, data, source)
+    if isinstance(cfg, ConfigFile):
+        cfg.source_file = source
+    return cfg

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .model.motion import resample_at
+
 
 class MotionHistory:
     """Capture times and filtered positions of one track, oldest first, in a compacting buffer."""
@@ -26,6 +28,10 @@ class MotionHistory:
     @property
     def newest(self) -> float | None:
         return float(self.times[self.n - 1]) if self.n else None
+
+    def latest(self) -> np.ndarray:
+        """The newest frame ``[J, 3]`` (a view: copy it to keep it)."""
+        return self.frames[self.n - 1]
 
     def push(self, t: float, positions: np.ndarray) -> None:
         if self.n == len(self.times):  # drop what no window needs any more, or grow if everything is needed
@@ -49,12 +55,6 @@ class MotionHistory:
         """(capture time of the newest frame, ``[observed, J, 3]`` frames at the model's rate ending there)."""
         if not self.ready():
             raise ValueError("not enough history for a window")
-        times = self.times[: self.n]
-        end = times[-1]
+        end = self.times[self.n - 1]
         query = end - (self.observed - 1 - np.arange(self.observed)) / self.rate
-        i1 = np.clip(np.searchsorted(times, query, side="left"), 1, self.n - 1)
-        i0 = i1 - 1
-        t0, t1 = times[i0], times[i1]
-        w = np.clip((query - t0) / np.maximum(t1 - t0, 1e-9), 0.0, 1.0).astype(np.float32)[:, None, None]
-        frames = self.frames[: self.n]
-        return float(end), frames[i0] + w * (frames[i1] - frames[i0])
+        return float(end), resample_at(self.times[: self.n], self.frames[: self.n], query)

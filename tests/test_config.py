@@ -74,3 +74,52 @@ def test_shipped_trainer_configs_load(name):
     cfg = load_yaml(ROOT / "configs" / name, DistillConfig if name.startswith("distill") else TrainConfig)
     if name == "train-cmu.yaml":  # the shipped model's recipe: the paper's network shape, our parameterisation
         assert cfg.model.prediction == "x0" and cfg.model.heading == "canonical" and cfg.sampling.ddim_steps == 100
+
+
+@pytest.mark.parametrize("text, key, words", [
+    ("predictor:\n  ddim_steps: 0\n", "predictor.ddim_steps", "at least 1"),
+    ("predictor:\n  temperature: 3\n", "predictor.temperature", "(0, 2]"),
+    ("predictor:\n  sampler: euler\n", "predictor.sampler", "one of 'ddim', 'dpmsolver'"),
+    ("predictor:\n  warm_start_step: -1\n", "predictor.warm_start_step", "at least 0"),
+])
+def test_sampling_errors_name_the_predictor_key(tmp_path, text, key, words):
+    with pytest.raises(ConfigError) as info:
+        load_config(write(tmp_path, text))
+    assert f"'{key}'" in str(info.value) and words in str(info.value), str(info.value)
+
+
+def test_predictor_sampling_keys_are_overrides_for_the_checkpoint():
+    from edge.model.predictor import SamplingConfig
+
+    class Recorded:
+        info = {"sampling": {"ddim_steps": 20, "temperature": 0.8}}
+
+    cfg = load_config(CELL)
+    assert cfg.predictor.values() == {}  # every sampling key left out: the checkpoint's own
+    cfg.predictor.ddim_steps = 5
+    sampling = SamplingConfig.for_checkpoint(Recorded, cfg.predictor)
+    assert (sampling.ddim_steps, sampling.temperature) == (5, 0.8)
+    same = SamplingConfig.for_checkpoint(Recorded, ddim_steps=5, sampler=None, guidance_scale=None, precision=None,
+                                         warm_start_step=None, temperature=None)  # how edge/app.py calls it
+    assert same == sampling
+
+
+@pytest.mark.parametrize("cls, text, key, words", [
+    ("train", "model: {width: 30, heads: 4}\n", "model.width", "divisible by heads"),
+    ("train", "model: {dct_rows: 200}\n", "model.dct_rows", "cannot exceed"),
+    ("train", "model: {prediction: score}\n", "model.prediction", "one of 'eps'"),
+    ("train", "sampling: {ddim_steps: 0}\n", "sampling.ddim_steps", "at least 1"),
+    ("train", "optim: {weight_decay: -1}\n", "optim.weight_decay", "at least 0"),
+    ("train", "run: {device: tpu}\n", "run.device", "one of 'auto'"),
+    ("distill", "teacher_sampling: {temperature: 0}\n", "teacher_sampling.temperature", "(0, 2]"),
+])
+def test_trainer_errors_name_the_file_and_the_key(tmp_path, cls, text, key, words):
+    from trainer.config import TrainConfig
+    from trainer.distill import DistillConfig
+
+    path = tmp_path / "t.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_yaml(path, TrainConfig if cls == "train" else DistillConfig)
+    msg = str(info.value)
+    assert str(path) in msg and f"'{key}'" in msg and words in msg, msg

@@ -35,12 +35,18 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
+        client.close()
     assert proc.returncode == 0, out.decode()[-3000:]
     rate = len(window) / 6.0
     msg = messages.decode(preds.samples[-1][1], messages.PREDICTION)
     assert msg.hypotheses == 50 and msg.horizon == 100 and len(msg.joint_names) == 17
     assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
-    assert msg.positions.reshape(50, 100, 17, 3).shape == (50, 100, 17, 3)
+    hyps = msg.positions.reshape(50, 100, 17, 3)
+    assert np.isfinite(hyps).all() and hyps.std(axis=0).mean() > 0.01  # 50 different futures, not one copied
+    np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)  # the envelope is theirs
+    radius = msg.radius90.reshape(100, 17)
+    inside = (np.linalg.norm(hyps - msg.mean.reshape(100, 17, 3), axis=-1) <= radius + 1e-5).mean()
+    assert 0.85 <= inside <= 0.95  # radius90 holds 90% of the hypotheses
     assert rate >= 5.0, f"{rate:.1f} predictions/s"
     # 120 Hz input, and no valid frame lost: all that the independent subscriber saw is in the recording
     stamps = [messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp) for _, p, _, _ in
@@ -54,6 +60,6 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     seen = {p for _, p, _, _ in frames.samples}
     assert seen <= set(recorded)
     last = messages.decode(status.samples[-1][1], messages.PREDICTOR_STATUS)
-    assert last.frames_accepted == last.frames_received  # every frame the replay sent was accepted
+    faults = dict(zip(last.fault_kinds, last.fault_counts))
+    assert last.frames_accepted == last.frames_received, faults  # every frame the replay sent was accepted
     assert list(last.fault_kinds) in ([], ["outlier"])
-    client.close()

@@ -9,6 +9,7 @@ from edge.model.diffusion import (
     DPMSolverSampler,
     Guidance,
     NoiseSchedule,
+    diffusion_loss,
     sampling_steps,
     split_prediction,
     training_target,
@@ -116,12 +117,56 @@ def test_classifier_free_guidance_scale_changes_samples():
 
 
 def test_warm_start_starts_from_the_given_sample():
-    cfg, net, codec, obs, obs_dct = _setup("x0")
-    sampler = DDIMSampler(NoiseSchedule(), "x0", 2, None)
-    init = torch.randn(2, 3, cfg.dct_rows, cfg.features)
+    # an eps-network that predicts zero noise makes DDIM undo exactly the noise it added: from the given sample
+    # noised to start_step (alpha_bar a, noise n) it returns init + sqrt((1 - a) / a) * n
+    cfg, net, codec, obs, obs_dct = _setup()
+    torch.nn.init.zeros_(net.motion_out.weight)
+    torch.nn.init.zeros_(net.motion_out.bias)
+    schedule = NoiseSchedule()
+    sampler = DDIMSampler(schedule, "eps", 2, None)
     assert sampler.timesteps(start_step=199) == [199, 99]
+    init = torch.randn(2, 3, cfg.dct_rows, cfg.features, generator=torch.Generator().manual_seed(5))
     out = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=init, start_step=199)
-    assert out.shape == init.shape
+    noise = torch.randn((6, cfg.dct_rows, cfg.features), generator=torch.Generator().manual_seed(0))
+    a = schedule.level(199)
+    torch.testing.assert_close(out, init + ((1 - a) / a).sqrt() * noise.view_as(init))
+    assert ((1 - a) / a).sqrt() < 0.5  # so the output is near the given sample, not the noise
+
+    # any network: the same given sample and noise give the same output, another given sample another one
+    cfg, net, codec, obs, obs_dct = _setup("x0")
+    sampler = DDIMSampler(NoiseSchedule(), "x0", 2, Guidance(codec, cfg.observed))
+    run = lambda start: sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=start, start_step=199)
+    assert torch.equal(run(init), run(init))
+    assert (run(init) - run(init + 1.0)).abs().max() > 0.1
+    cold = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    assert (run(init) - cold).abs().max() > 0.1  # not ignored in favour of a fresh start
+
+
+def test_loss_and_samplers_make_every_tensor_on_the_data_device():
+    """Network and data on the meta device: a tensor made on the CPU beside them (what made the first CUDA step
+    fail) raises 'not on the expected device'."""
+    cfg = ModelConfig(observed=10, horizon=30, dct_rows=12, features=6, width=32, heads=4, depth=3, ff_width=64,
+                      dropout=0.0, prediction="eps", condition_rows=True)
+    net = TransFusion(cfg).to("meta")
+    x0 = torch.zeros(4, cfg.dct_rows, cfg.features, device="meta")
+    obs_dct = torch.zeros(4, cfg.dct_rows, cfg.features, device="meta")
+    loss = diffusion_loss(net, NoiseSchedule(), x0, obs_dct, "eps", condition_drop=0.2)
+    assert loss.device.type == "meta" and loss.dim() == 0
+    codec = MotionCodec(cfg, Normalisation.identity(cfg.features)).to("meta")
+    init = torch.zeros(4, 5, cfg.dct_rows, cfg.features, device="meta")
+    for sampler in (DDIMSampler(NoiseSchedule(), "eps", 3, Guidance(codec, cfg.observed), guidance_scale=2.0, eta=0.5),
+                    DPMSolverSampler(NoiseSchedule(), "eps", 3, Guidance(codec, cfg.observed), guidance_scale=2.0)):
+        for generator in (None, torch.Generator().manual_seed(0)):  # a CPU generator draws there, then moves
+            out = sampler.sample(net, obs_dct, 5, generator)
+            assert out.device.type == "meta" and out.shape == (4, 5, cfg.dct_rows, cfg.features)
+        assert sampler.sample(net, obs_dct, 5, init=init, start_step=300).device.type == "meta"
+
+
+def test_sampler_names_agree_with_the_settings():
+    from edge.model.diffusion import SAMPLERS
+    from edge.model.sampling import SAMPLERS as NAMES
+
+    assert sorted(SAMPLERS) == sorted(NAMES)
 
 
 def test_temperature_scales_the_initial_noise():

@@ -1,4 +1,6 @@
+import hashlib
 import json
+import logging
 
 import numpy as np
 import torch
@@ -9,23 +11,33 @@ from tests.conftest import SAMPLE
 from trainer.cli import main
 
 
-def test_distill_makes_a_one_step_student_that_follows_its_teacher(tiny_checkpoint, tmp_path):
-    out = tmp_path / "student"
+def _config(tmp_path, teacher, out, steps=4, iterations=150):
     cfg = tmp_path / "distill.yaml"
     cfg.write_text(f"""
-teacher: {tiny_checkpoint}
+teacher: {teacher}
 data: {SAMPLE}
-teacher_sampling: {{ddim_steps: 4}}
+teacher_sampling: {{ddim_steps: {steps}}}
 windows: 48
 noises_per_window: 4
 batch_size: 32
-iterations: 150
+iterations: {iterations}
 lr: 1.0e-3
 out: {out}
 log_every: 15
 validate_every: 75
 threads: 1
 """)
+    return cfg
+
+
+def _fingerprint(path):
+    st = path.stat()
+    return st.st_ino, st.st_mtime_ns, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_distill_makes_a_one_step_student_that_follows_its_teacher(tiny_checkpoint, tmp_path, monkeypatch, caplog):
+    out = tmp_path / "student"
+    cfg = _config(tmp_path, tiny_checkpoint, out)
     assert main(["distill", "--config", str(cfg)]) == 0
     lines = [json.loads(x) for x in (out / "distill_log.jsonl").read_text().splitlines()]
     val = [x["val_loss"] for x in lines if "val_loss" in x]
@@ -37,5 +49,20 @@ threads: 1
     obs = np.zeros((2, 25, 17, 3), np.float32) + np.linspace(0, 1, 17)[None, None, :, None]
     hyps = p.predict(obs, 5, torch.Generator().manual_seed(0))
     assert hyps.shape == (2, 5, 100, 17, 3) and np.isfinite(hyps).all()
-    assert (out / "pairs.pt").exists()  # reused on a re-run
-    assert main(["distill", "--config", str(cfg)]) == 0
+
+    # a rerun with the same settings reuses the pairs: the file is untouched and the teacher never sampled
+    pairs = out / "pairs.pt"
+    made = _fingerprint(pairs)
+    import trainer.distill
+
+    def no_teacher(*args, **kwargs):
+        raise AssertionError("the teacher was sampled again")
+
+    monkeypatch.setattr(trainer.distill, "make_sampler", no_teacher)
+    caplog.set_level(logging.INFO, logger="trainer.distill")
+    assert main(["distill", "--config", str(_config(tmp_path, tiny_checkpoint, out, iterations=1))]) == 0
+    assert _fingerprint(pairs) == made and "reusing 192 teacher pairs" in caplog.text
+    # other teacher settings make the pairs afresh
+    monkeypatch.undo()
+    assert main(["distill", "--config", str(_config(tmp_path, tiny_checkpoint, out, steps=3, iterations=1))]) == 0
+    assert _fingerprint(pairs)[2] != made[2] and "making it afresh" in caplog.text

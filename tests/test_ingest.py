@@ -84,7 +84,26 @@ def test_inbox_counts_a_flood():
     box = Inbox(capacity=3)
     assert all(box.put(raw(b"x")) for _ in range(3))
     assert not box.put(raw(b"x")) and box.overflow == 1
-    assert len(box.get_all(0)) == 3
+    assert len(box.drain()) == 3
+
+
+def test_inbox_serves_known_tracks_first_and_bounds_everyone_else():
+    box = Inbox(capacity=100_000, per_key=50, untrusted=1000, quantum=8, untrusted_quantum=4)
+    box.trust(f"{BASE}/skeleton/good")
+    for i in range(5000):  # a flood on other keys, most of it refused at the door
+        box.put(raw(b"f", track=f"flood{i % 100}"))
+    assert box.overflow == 4000
+    box.put(raw(b"g1", track="good"))
+    box.put(raw(b"g2", track="good"))
+    batch = box.get_batch(0)
+    assert [m.payload for m in batch[:2]] == [b"g1", b"g2"]  # the known track is not behind the flood
+    assert len(batch) == 2 + 4  # and the flood gets a bounded share of each round
+    for i in range(60):
+        box.put(raw(bytes([i]), track="good"))
+    assert box.overflow == 4010  # a known key floods only its own queue
+    box.distrust(f"{BASE}/skeleton/good")
+    rest = box.drain()
+    assert len(rest) == 50 + 996 and rest[0].payload == b"\x00"  # nothing queued is lost on distrust
 
 
 def _frame(t, track="p1", pos=None, now=None):
@@ -111,3 +130,13 @@ def test_track_timing_rules():
     assert kinds(table.accept(_frame(now, track="p3"), now)) == ["too_many_tracks"]
     assert table.expire(now + 2.0) == []
     assert sorted(table.expire(now + 3.5)) == ["p1", "p2"]
+
+
+def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():
+    box = Inbox(untrusted_quantum=1)
+    for i in range(3):
+        box.put(raw(bytes([i]), track="new"))
+    first = box.get_batch(0)
+    box.trust(f"{BASE}/skeleton/new")  # its first frame was accepted
+    box.put(raw(b"\x03", track="new"))
+    assert [m.payload for m in first + box.get_batch(0) + box.get_batch(0)] == [b"\x00", b"\x01", b"\x02", b"\x03"]

@@ -114,7 +114,8 @@ def test_predictions_have_the_documented_shape(run):
     t = messages.seconds(msg.header.stamp)
     assert t in sent
     last = messages.decode(sent[t], messages.SKELETON_FRAME).positions.reshape(17, 3)
-    assert np.linalg.norm(hyps[:, 0] - last, axis=-1).mean() < 0.25  # no jump from the newest frame
+    jump = np.linalg.norm(hyps[:, 0] - last, axis=-1).mean()
+    assert jump < 0.25, jump  # no jump from the newest frame
     # rmw_zenoh attachments: numbered from 0 without gaps, source time after the capture time
     seqs = [messages.Attachment.decode(a).sequence_number for _, a, _ in preds]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
@@ -161,15 +162,28 @@ def _read(files):
 def test_recording_holds_every_frame_byte_for_byte(run):
     records = _read(run["files"])
     raw = [(topic, m.data) for name, topic, m in records if "/skeleton/" in topic]
-    rejected = [m for name, topic, m in records if topic.endswith("/rejected")]
-    sent_valid = [(("/" + k), p) for k, p, _ in run["sent"] if not p.startswith(b"\x00\x01\x00\x00not")]
-    assert len(raw) == len(sent_valid)
-    assert sorted(raw) == sorted(sent_valid)
-    # and the malformed one is on the rejected channel, bytes included, with its reason
-    reasons = [messages.decode(m.data, messages.REJECTED_FRAME) for m in rejected]
-    malformed = [r for r in reasons if r.reason == "malformed"]
+    rejected = [messages.decode(m.data, messages.REJECTED_FRAME) for name, topic, m in records
+                if topic.endswith("/rejected")]
+    refused = [("/" + r.key, bytes(r.payload)) for r in rejected if "(frame used)" not in r.detail]
+    sent = sorted(("/" + k, p) for k, p, _ in run["sent"])
+    # every message is on its track's channel (accepted) or on the rejected one (refused), byte for byte; only
+    # what the flood pushed past its track's queue is dropped unrecorded, and counted
+    dropped = run["snapshot"]["faults"].get("backlog", 0)
+    assert len(raw) + len(refused) + dropped == len(sent)
+    recorded = sorted(raw + refused)
+    i = 0
+    for item in recorded:  # recorded is a sub-multiset of sent
+        while i < len(sent) and sent[i] < item:
+            i += 1
+        assert i < len(sent) and sent[i] == item
+        i += 1
+    # valid people lost nothing
+    for person in ("person1", "person2", "person3"):
+        mine = [p for k, p in sent if k.endswith("/" + person) and len(p) > 100]
+        assert sorted(p for k, p in raw + refused if k.endswith("/" + person)) == sorted(mine)
+    malformed = [r for r in rejected if r.reason == "malformed"]
     assert malformed and bytes(malformed[0].payload) == b"\x00\x01\x00\x00not cdr"
-    assert {r.reason for r in reasons} >= set(run["kinds"])
+    assert {r.reason for r in rejected} >= set(run["kinds"])
 
 
 def test_recording_decodes_without_this_project(run):

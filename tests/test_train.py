@@ -83,3 +83,63 @@ def test_ddp_two_cpu_ranks_stay_in_step(tmp_path):
     saves = [x for x in log_lines(out) if x.get("event") == "checkpoint"]
     assert len(saves) >= 2 and all("rank_checksum_spread" in x for x in saves)
     assert all(x["rank_checksum_spread"] == 0.0 for x in saves), saves
+
+
+def test_weight_decay_spares_norms_biases_and_the_positional_embedding():
+    import torch
+
+    from edge.model.network import ModelConfig, TransFusion
+    from trainer.optim import parameter_groups
+
+    net = TransFusion(ModelConfig(observed=5, horizon=10, dct_rows=8, features=12, width=32, heads=4, depth=3,
+                                  ff_width=64, condition_rows=True))
+    groups = parameter_groups(net, 0.5)
+    assert [g["weight_decay"] for g in groups] == [0.5, 0.0]
+    decayed = {id(p) for p in groups[0]["params"]}
+    names = {n for n, p in net.named_parameters() if id(p) in decayed}
+    linear = {f"{m}.weight" for m, mod in net.named_modules() if isinstance(mod, torch.nn.Linear)}
+    assert names == linear  # every linear layer's weight matrix, nothing else
+    assert not any("norm" in n or n.endswith(".bias") or "pos_embedding" in n for n in names)
+    assert sum(len(g["params"]) for g in groups) == len(list(net.parameters()))  # each parameter exactly once
+    # with zero gradients an AdamW step changes a parameter only by its decay
+    before = {n: p.detach().clone() for n, p in net.named_parameters()}
+    for p in net.parameters():
+        p.grad = torch.zeros_like(p)
+    torch.optim.AdamW(groups, lr=0.1).step()
+    for n, p in net.named_parameters():
+        expect = before[n] * (1 - 0.1 * 0.5) if n in names else before[n]
+        torch.testing.assert_close(p.detach(), expect, msg=n)
+
+
+def test_learning_rate_schedules_and_ema():
+    import torch
+
+    from trainer.optim import EMA, learning_rate
+
+    assert learning_rate(1.0, 0, 100, "cosine") == 1.0
+    assert learning_rate(1.0, 50, 100, "cosine") == pytest.approx(0.5)
+    assert learning_rate(1.0, 100, 100, "cosine") == pytest.approx(0.0)
+    assert learning_rate(1.0, 4, 100, "cosine", warmup=10) == pytest.approx(0.5 * (1 + np.cos(np.pi * 0.04)) / 2)
+    assert learning_rate(1.0, 25, 100, "step", decay=0.5, decay_every=10) == 0.25
+    assert learning_rate(2.0, 99, 100, "constant") == 2.0
+    net = torch.nn.Linear(2, 2)
+    ema = EMA(net)
+    assert not any(p.requires_grad for p in ema.model.parameters())
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    start = ema.model.weight.detach().clone()
+    ema.update(net, 0.75)
+    torch.testing.assert_close(ema.model.weight, start + 0.25 * (net.weight.detach() - start))
+
+
+def test_device_option():
+    import torch
+
+    from edge.typedconfig import ConfigError
+    from trainer.optim import pick_device
+
+    assert pick_device("cpu") == torch.device("cpu")
+    assert pick_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="t.yaml: key 'run.device': is 'cuda' but torch sees no CUDA device"):
+            pick_device("cuda", "t.yaml", "run.device")

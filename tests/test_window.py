@@ -43,3 +43,15 @@ def test_not_ready_until_the_window_is_covered():
     assert h.ready()
     h.clear()
     assert not h.ready()
+
+
+def test_resample_at_interpolates_stamped_frames_linearly():
+    from edge.model.motion import resample_at
+
+    times = np.array([0.0, 0.1, 0.25, 0.4])
+    frames = np.stack([np.full((2, 3), v, np.float32) for v in (0.0, 1.0, 4.0, 1.0)])
+    query = np.array([-1.0, 0.0, 0.05, 0.175, 0.4, 9.0])
+    out = resample_at(times, frames, query)
+    assert out.shape == (6, 2, 3) and out.dtype == np.float32
+    np.testing.assert_allclose(out[:, 0, 0], np.interp(query, times, frames[:, 0, 0]), atol=1e-6)
+    np.testing.assert_allclose(out[:, 1, 2], [0.0, 0.0, 0.5, 2.5, 1.0, 1.0], atol=1e-6)  # ends: the end frames

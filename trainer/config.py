@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from edge.typedconfig import load_yaml, require
+from edge.model.network import ModelHyperparameters
+from edge.model.sampling import RecordedSampling
+from edge.typedconfig import ConfigFile, load_yaml, require
 
 
 @dataclass
@@ -21,21 +23,11 @@ class DataConfig:
         require(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
 
 
-@dataclass
-class ModelSection:
-    observed: int = 25
-    horizon: int = 100
-    dct_rows: int = 20
-    width: int = 512
-    heads: int = 8
-    depth: int = 9
-    ff_width: int = 1024
-    dropout: float = 0.2
-    se_reduction: int = 4
-    prediction: Literal["eps", "x0", "v"] = "eps"
-    condition_rows: bool = False  # beyond the paper: each observation DCT row also conditions its motion token
-    diffusion_steps: int = 1000
-    schedule: Literal["cosine", "linear"] = "cosine"
+@dataclass(frozen=True)
+class ModelSection(ModelHyperparameters):
+    """The network's hyperparameters (:class:`edge.model.network.ModelHyperparameters`: their keys, defaults and
+    checks) and how the trainer feeds the network."""
+
     coordinates: Literal["root_relative", "global"] = "root_relative"
     heading: Literal["none", "canonical"] = "none"  # canonical: turn each window to face a fixed way first
     target: Literal["window", "residual"] = "window"  # residual: diffuse the departure from the last pose
@@ -44,11 +36,8 @@ class ModelSection:
     condition_normalise: Literal["none", "features", "dct"] | None = None  # the condition's; default: normalise
 
     def __post_init__(self):
-        for name in ("observed", "horizon", "dct_rows", "width", "heads", "depth", "ff_width", "diffusion_steps"):
-            require(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
-        require(self.dct_rows <= self.observed + self.horizon, "dct_rows", "cannot exceed observed + horizon")
-        require(self.width % self.heads == 0, "width", f"must be divisible by heads ({self.heads})")
-        require(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
+        super().__post_init__()
+        require(self.rate is None or self.rate > 0, "rate", f"must be positive, got {self.rate}")
 
 
 @dataclass
@@ -61,7 +50,7 @@ class OptimConfig:
     lr_decay: float = 0.8  # step schedule: multiply by this ...
     lr_decay_every: int = 10_000  # ... every this many iterations
     warmup: int = 0
-    weight_decay: float = 0.0
+    weight_decay: float = 0.0  # AdamW's, on the weight matrices of linear layers only (not norms, biases, embeddings)
     grad_clip: float | None = 1.0
     ema: float = 0.995
     ema_start: int = 0
@@ -76,22 +65,8 @@ class OptimConfig:
         require(0.0 <= self.ema < 1.0, "ema", "must be in [0, 1)")
         require(0.0 <= self.condition_drop < 1.0, "condition_drop", "must be in [0, 1)")
         require(self.lr_decay_every > 0, "lr_decay_every", "must be positive")
-
-
-@dataclass
-class SamplingSection:
-    """The sampling recorded in the checkpoint as its default (what ``trainer eval`` and the edge use)."""
-
-    sampler: Literal["ddim", "dpmsolver"] = "ddim"
-    ddim_steps: int = 100
-    guidance: bool = True
-    guidance_scale: float = 1.0
-    eta: float = 0.0
-    temperature: float = 1.0
-
-    def __post_init__(self):
-        require(self.ddim_steps > 0, "ddim_steps", "must be positive")
-        require(0 < self.temperature <= 2, "temperature", "must be in (0, 2]")
+        require(self.warmup >= 0, "warmup", "must be at least 0")
+        require(self.weight_decay >= 0, "weight_decay", "must be at least 0")
 
 
 @dataclass
@@ -100,6 +75,7 @@ class RunConfig:
     init_from: str | None = None  # fine-tune: start from this checkpoint's weights and normalisation
     seed: int = 0
     threads: int | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA if torch sees a GPU (each rank its LOCAL_RANK's)
     log_every: int = 100
     validate_every: int = 1000
     checkpoint_every: int = 1000
@@ -107,20 +83,15 @@ class RunConfig:
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(ConfigFile):
+    """``source_file``: the YAML file (relative data paths are relative to its folder)."""
+
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelSection = field(default_factory=ModelSection)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    sampling: SamplingSection = field(default_factory=SamplingSection)
+    sampling: RecordedSampling = field(default_factory=RecordedSampling)  # what the checkpoint records as its default
     run: RunConfig = field(default_factory=RunConfig)
-    source: str = field(default="", init=False)  # set by load_train_config: the file it came from
-
-    def resolve(self, path: str) -> Path:
-        p = Path(path)
-        return p if p.is_absolute() or not self.source else Path(self.source).parent / p
 
 
 def load_train_config(path: str | Path) -> TrainConfig:
-    cfg = load_yaml(path, TrainConfig)
-    cfg.source = str(path)
-    return cfg
+    return load_yaml(path, TrainConfig)

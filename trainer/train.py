@@ -1,16 +1,15 @@
 """``trainer train --config FILE.yaml``: DDPM training of TransFusion with EMA, resumable, DDP-ready.
 
-Under ``torchrun`` each rank draws its own batches; gradients are averaged by DDP (gloo on CPU,
-NCCL on GPUs) and rank 0 logs, validates and saves. Checkpoints are written atomically; ``state.pt``
-(weights, EMA, optimiser, random state; tensors and plain values only) lets a run resume.
+Runs on ``run.device`` (``auto``: the GPU if torch sees one). Under ``torchrun`` each rank draws its own
+batches; gradients are averaged by DDP (gloo on CPU, NCCL on GPUs) and rank 0 logs, validates and saves.
+Checkpoints are written atomically; ``state.pt`` (weights, EMA, optimiser, iteration; tensors and plain
+values only) lets a run resume.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import asdict
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from edge.files import atomic_write
 from edge.model.checkpoint import Checkpoint, save_checkpoint
 from edge.model.codec import MotionCodec
 from edge.model.dct import to_dct
@@ -29,17 +29,9 @@ from edge.model.network import ModelConfig, TransFusion
 
 from .config import TrainConfig
 from .data.dataset import MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset
+from .optim import EMA, learning_rate, parameter_groups, pick_device, set_learning_rate
 
 log = logging.getLogger(__name__)
-
-
-def model_config(cfg: TrainConfig, joints: int) -> ModelConfig:
-    m = cfg.model
-    return ModelConfig(observed=m.observed, horizon=m.horizon, dct_rows=m.dct_rows,
-                       features=feature_count(joints, m.coordinates), width=m.width, heads=m.heads, depth=m.depth,
-                       ff_width=m.ff_width, dropout=m.dropout, se_reduction=m.se_reduction, prediction=m.prediction,
-                       condition_rows=m.condition_rows,
-                       diffusion_steps=m.diffusion_steps, schedule=m.schedule)
 
 
 def split_validation(dataset: MotionDataset, subjects: list[str], fraction: float, frames: int):
@@ -105,34 +97,16 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
     return _statistics(target, mode, maker.basis, features), _statistics(reference, cond_mode, maker.basis, features)
 
 
-def learning_rate(cfg: TrainConfig, it: int) -> float:
-    o = cfg.optim
-    warm = min(1.0, (it + 1) / o.warmup) if o.warmup else 1.0
-    if o.lr_schedule == "step":
-        return o.lr * warm * o.lr_decay ** (it // o.lr_decay_every)
-    if o.lr_schedule == "cosine":
-        return o.lr * warm * 0.5 * (1 + math.cos(math.pi * min(it, o.iterations) / o.iterations))
-    return o.lr * warm
-
-
 def _checksum(net: torch.nn.Module) -> torch.Tensor:
     return torch.stack([p.detach().double().sum() for p in net.parameters()]).sum().reshape(1)
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def train(cfg: TrainConfig, resume: bool = True) -> Path:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
-    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() else \
-        torch.device("cpu")
+    device = pick_device(cfg.run.device, cfg.source_file, "run.device")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.run.threads:
@@ -144,7 +118,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     dataset = load_dataset(cfg.resolve(data.path), cfg.resolve(data.meta) if data.meta else None,
                            rate=cfg.model.rate, joints=data.joints)
     subjects = dataset.subjects(data.train_subjects or "train")
-    mcfg = model_config(cfg, dataset.skeleton.joints)
+    mcfg = ModelConfig.of(cfg.model, feature_count(dataset.skeleton.joints, cfg.model.coordinates))
     train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames)
     sampler = WindowSampler(train_set, list(train_set.clips), mcfg.frames)
     rng = np.random.default_rng(cfg.run.seed)
@@ -165,40 +139,42 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 
         shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}
         if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
-            raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} holds a different model "
+            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} holds a different model "
                               f"({base.model}, {base.coordinates}) than this configuration's model section")
         if base.target != target or base.heading != heading:
-            raise ConfigError(cfg.source, "run.init_from", f"{cfg.run.init_from} was trained with target "
+            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} was trained with target "
                               f"{base.target!r} and heading {base.heading!r}, not {target!r} and {heading!r}")
         net.load_state_dict(base.state)
         norm, cond_norm = base.normalisation, base.condition_normalisation
         maker = make(norm, cond_norm)
         log.info("fine-tuning from %s", cfg.run.init_from)
-    ema = copy.deepcopy(net).eval()
-    for p in ema.parameters():
-        p.requires_grad_(False)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    ema = EMA(net)
+    opt = torch.optim.AdamW(parameter_groups(net, cfg.optim.weight_decay), lr=cfg.optim.lr)
     start, elapsed_before = 0, 0.0
     state_path = out / "state.pt"
     if resume and state_path.exists():
         state = torch.load(state_path, map_location=device, weights_only=True)
         net.load_state_dict(state["net"])
-        ema.load_state_dict(state["ema"])
+        ema.model.load_state_dict(state["ema"])
         opt.load_state_dict(state["opt"])
-        norm = Normalisation(state["norm_mean"].numpy(), state["norm_std"].numpy())
-        cond_norm = Normalisation(state["cond_mean"].numpy(), state["cond_std"].numpy())
+        norm = Normalisation(state["norm_mean"].cpu().numpy(), state["norm_std"].cpu().numpy())
+        cond_norm = Normalisation(state["cond_mean"].cpu().numpy(), state["cond_std"].cpu().numpy())
         maker = make(norm, cond_norm)
         start, elapsed_before = int(state["iteration"]), float(state["elapsed"])
         log.info("resumed %s at iteration %d", state_path, start)
-    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda"
+                                                          else None)
+    else:
+        model = net
     rng = np.random.default_rng([cfg.run.seed, rank, start])  # each rank, each resume: its own stream
-    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))  # steps and noise, drawn there
 
     val_batch = None
     if val_set is not None and rank == 0:
         windows, _ = evaluation_windows(val_set, list(val_set.clips), mcfg.observed, mcfg.horizon)
         pick = np.random.default_rng(1234).permutation(len(windows))[: cfg.run.validation_windows]
-        val_batch = maker(windows[pick])
+        val_batch = tuple(x.to(device) for x in maker(windows[pick]))
     n_params = sum(p.numel() for p in net.parameters())
     if rank == 0:
         log.info("model %s: %.2fM parameters; %d training windows, %d ranks", mcfg, n_params / 1e6, len(sampler),
@@ -208,22 +184,23 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     def save(it: int, elapsed: float) -> None:
         in_step = None
         if world > 1:  # all ranks must hold identical weights
-            sums = [torch.zeros(1, dtype=torch.float64) for _ in range(world)]
-            dist.all_gather(sums, _checksum(net).cpu())
+            sums = [torch.zeros(1, dtype=torch.float64, device=device) for _ in range(world)]  # NCCL: on the GPU
+            dist.all_gather(sums, _checksum(net))
             in_step = float(max(s.item() for s in sums) - min(s.item() for s in sums))
         if rank != 0:
             return
-        info = {"trained_by": "trainer train", "config": cfg.source, "iterations": it, "minutes": elapsed / 60,
+        info = {"trained_by": "trainer train", "config": cfg.source_file, "iterations": it, "minutes": elapsed / 60,
                 "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
                 "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror},
                 "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v)}
         ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
-                          {k: v.cpu() for k, v in ema.state_dict().items()}, info, heading, target, cond_norm)
+                          {k: v.cpu() for k, v in ema.model.state_dict().items()}, info, heading, target, cond_norm)
         save_checkpoint(out / "model.safetensors", ckpt)
-        _atomic_torch_save({"net": net.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
-                            "norm_mean": torch.as_tensor(norm.mean), "norm_std": torch.as_tensor(norm.std),
-                            "cond_mean": torch.as_tensor(cond_norm.mean), "cond_std": torch.as_tensor(cond_norm.std),
-                            "iteration": it, "elapsed": elapsed}, state_path)
+        state = {"net": net.state_dict(), "ema": ema.model.state_dict(), "opt": opt.state_dict(),
+                 "norm_mean": torch.as_tensor(norm.mean), "norm_std": torch.as_tensor(norm.std),
+                 "cond_mean": torch.as_tensor(cond_norm.mean), "cond_std": torch.as_tensor(cond_norm.std),
+                 "iteration": it, "elapsed": elapsed}
+        atomic_write(state_path, lambda fh: torch.save(state, fh))
         record = {"iteration": it, "event": "checkpoint", "path": str(out / "model.safetensors")}
         if in_step is not None:
             record["rank_checksum_spread"] = in_step
@@ -235,16 +212,16 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     budget = cfg.optim.time_budget_minutes
     for it in range(start, cfg.optim.iterations):
         elapsed = elapsed_before + time.perf_counter() - t0
-        stop = torch.tensor([budget is not None and elapsed > budget * 60], dtype=torch.float32)
+        stop = torch.tensor([budget is not None and elapsed > budget * 60], dtype=torch.float32, device=device)
         if world > 1:
             dist.broadcast(stop, 0)
         if stop.item():
             log.info("time budget of %.1f min reached at iteration %d", budget, it)
             break
         net.train()
-        lr = learning_rate(cfg, it)
-        for group in opt.param_groups:
-            group["lr"] = lr
+        o = cfg.optim
+        lr = learning_rate(o.lr, it, o.iterations, o.lr_schedule, o.warmup, o.lr_decay, o.lr_decay_every)
+        set_learning_rate(opt, lr)
         windows = augment(sampler.sample(cfg.optim.batch_size, rng), dataset.skeleton, rng, cfg.optim.rotate,
                           cfg.optim.mirror)
         x0, obs = maker(windows)
@@ -255,10 +232,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         if cfg.optim.grad_clip:
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.optim.grad_clip)
         opt.step()
-        with torch.no_grad():
-            decay = cfg.optim.ema if it >= cfg.optim.ema_start else 0.0
-            for pe, p in zip(ema.parameters(), net.parameters()):
-                pe.lerp_(p, 1.0 - decay)
+        ema.update(net, cfg.optim.ema if it >= cfg.optim.ema_start else 0.0)
         running.append(loss.item())
         done = it + 1
         if rank == 0 and done % cfg.run.log_every == 0:
@@ -267,7 +241,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
                       "minutes": (elapsed_before + time.perf_counter() - t0) / 60}
             running = []
             if val_batch is not None and done % cfg.run.validate_every == 0:
-                record["val_loss"] = validation_loss(ema, schedule, val_batch, mcfg.prediction)
+                record["val_loss"] = validation_loss(ema.model, schedule, val_batch, mcfg.prediction)
             log.info(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
@@ -288,6 +262,6 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 def validation_loss(net, schedule: NoiseSchedule, batch, prediction: str) -> float:
     """Loss of the EMA network on fixed held-out windows, with fixed steps and noise (comparable over time)."""
     x0, obs = batch
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator(device=x0.device).manual_seed(0)
     losses = [diffusion_loss(net, schedule, x0, obs, prediction, 0.0, generator=gen).item() for _ in range(4)]
     return float(np.mean(losses))

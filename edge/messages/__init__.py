@@ -49,11 +49,6 @@ def schema_text(typename: str) -> str:
     return typestore().generate_msgdef(typename, ros_version=2)[0]
 
 
-def ros_type_name(typename: str) -> str:
-    """``transfusion_msgs/msg/Prediction`` (the MCAP schema name for ros2msg)."""
-    return typename
-
-
 def encode(msg, typename: str) -> bytes:
     return bytes(typestore().serialize_cdr(msg, typename))
 
@@ -65,21 +60,34 @@ def decode(data: bytes | bytearray | memoryview, typename: str):
         raise MessageError(f"not a CDR {typename.rsplit('/', 1)[-1]}: {type(exc).__name__}: {exc}") from None
 
 
-def stamp(seconds: float):
+NS_PER_S = 1_000_000_000
+
+
+def to_ns(seconds_: float) -> int:
+    """Float seconds -> integer nanoseconds (rounded): MCAP log times, attachment timestamps, stamps."""
+    return int(round(seconds_ * NS_PER_S))
+
+
+def from_ns(ns: int) -> float:
+    """Integer nanoseconds -> float seconds."""
+    return ns / NS_PER_S
+
+
+def stamp(seconds_: float):
     """builtin_interfaces/Time from float seconds."""
-    Time = msg_class("builtin_interfaces/msg/Time")
-    ns = int(round(seconds * 1e9))
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    sec, nanosec = divmod(to_ns(seconds_), NS_PER_S)
+    return msg_class("builtin_interfaces/msg/Time")(sec=sec, nanosec=nanosec)
 
 
 def seconds(t) -> float:
-    return t.sec + t.nanosec * 1e-9
+    """Float seconds of a builtin_interfaces/Time or Duration."""
+    return from_ns(t.sec * NS_PER_S + t.nanosec)
 
 
 def duration(seconds_: float):
-    Duration = msg_class("builtin_interfaces/msg/Duration")
-    ns = int(round(seconds_ * 1e9))
-    return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    """builtin_interfaces/Duration from float seconds."""
+    sec, nanosec = divmod(to_ns(seconds_), NS_PER_S)
+    return msg_class("builtin_interfaces/msg/Duration")(sec=sec, nanosec=nanosec)
 
 
 def header(t: float, frame_id: str):

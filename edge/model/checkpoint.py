@@ -8,16 +8,15 @@ it was made for).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
+from ..files import atomic_write
 from .codec import TARGETS
 from .motion import COORDINATES, HEADINGS, Normalisation, Skeleton, feature_count
 from .network import ModelConfig, TransFusion
@@ -49,9 +48,7 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
-    """Write atomically: a temporary file in the same folder, fsynced, then renamed over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write atomically (:func:`edge.files.atomic_write`): a reader never sees a partial checkpoint."""
     tensors = {f"net.{k}": v.detach().float().contiguous().cpu() for k, v in ckpt.state.items()}
     tensors["normalisation.mean"] = torch.as_tensor(np.asarray(ckpt.normalisation.mean, np.float32))
     tensors["normalisation.std"] = torch.as_tensor(np.asarray(ckpt.normalisation.std, np.float32))
@@ -68,17 +65,7 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
         "target": ckpt.target,
         "info": json.dumps(ckpt.info),
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.chmod(tmp, 0o644)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, save(tensors, metadata=meta))
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:

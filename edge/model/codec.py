@@ -15,6 +15,8 @@ none; the condition has its own.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -31,6 +33,11 @@ class _Affine:
         self.std = torch.as_tensor(np.asarray(norm.std, np.float32))
         self.basis = basis
         self.per_coefficient = self.mean.dim() == 2
+
+    def to(self, device) -> _Affine:
+        moved = copy.copy(self)
+        moved.mean, moved.std, moved.basis = self.mean.to(device), self.std.to(device), self.basis.to(device)
+        return moved
 
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
         if self.per_coefficient:
@@ -52,6 +59,12 @@ class MotionCodec:
         self.basis = dct_basis(cfg.frames, cfg.dct_rows)
         self.x = _Affine(norm, self.basis)
         self.c = _Affine(condition_norm or norm, self.basis)
+
+    def to(self, device) -> MotionCodec:
+        """A copy whose basis and normalisation live on ``device`` (for sampling with the network on a GPU)."""
+        moved = copy.copy(self)
+        moved.basis, moved.x, moved.c = self.basis.to(device), self.x.to(device), self.c.to(device)
+        return moved
 
     # the diffusion space (what guidance replaces in): encode/decode of target frames
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
@@ -85,5 +98,5 @@ class MotionCodec:
     def known(self, observed: torch.Tensor) -> torch.Tensor:
         """What the observation guidance pins the observed frames to, in the diffusion space."""
         if self.target == "residual":
-            return self.encode(torch.zeros(observed.shape[:-2] + (self.cfg.frames, observed.shape[-1])))
+            return self.encode(observed.new_zeros(observed.shape[:-2] + (self.cfg.frames, observed.shape[-1])))
         return self.encode(self.reference(observed))

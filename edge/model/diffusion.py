@@ -2,13 +2,15 @@
 
 Everything here takes the network as an argument and only calls ``net.embed_observation(...)``
 and ``net(x_t, t, condition)``; the samplers know nothing else about it. All tensors are in DCT
-space: ``[..., dct_rows, features]``.
+space: ``[..., dct_rows, features]``. Every tensor made here is made on the device of the data it
+joins (random draws on the generator's device, then moved), so the network may live on a GPU.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -30,12 +32,12 @@ class NoiseSchedule:
         self.steps, self.kind = steps, kind
         self.betas = betas
         self.alpha_bar = torch.cumprod(1 - betas, dim=0)
+        self._padded = torch.cat([self.alpha_bar, torch.ones(1, dtype=torch.float64)])  # [-1]: clean data
 
     def level(self, t: torch.Tensor | int) -> torch.Tensor:
-        """``alpha_bar`` at step(s) ``t`` as float32; ``t = -1`` means clean data (1.0)."""
+        """``alpha_bar`` at step(s) ``t`` as float32, on ``t``'s device; ``t = -1`` means clean data (1.0)."""
         t = torch.as_tensor(t)
-        padded = torch.cat([self.alpha_bar, torch.ones(1, dtype=torch.float64)])
-        return padded[t.long()].float()
+        return self._padded.to(t.device)[t.long()].float()
 
     def add_noise(self, x0: torch.Tensor, t: torch.Tensor | int, noise: torch.Tensor) -> torch.Tensor:
         a = _expand(self.level(t), x0)
@@ -44,6 +46,13 @@ class NoiseSchedule:
 
 def _expand(a: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return a.reshape(a.shape + (1,) * (like.dim() - a.dim())) if a.dim() else a
+
+
+def _random(draw, shape, like: torch.Tensor, generator: torch.Generator | None, **kwargs) -> torch.Tensor:
+    """``draw`` (``torch.randn``, ``torch.rand``, ...) of ``shape`` on ``generator``'s device (the same numbers
+    whatever the data's device), moved to ``like``'s device."""
+    device = generator.device if generator is not None else like.device
+    return draw(tuple(shape), generator=generator, device=device, **kwargs).to(like.device)
 
 
 def split_prediction(out: torch.Tensor, x_t: torch.Tensor, alpha_bar: torch.Tensor, prediction: str):
@@ -75,21 +84,24 @@ def diffusion_loss(net, schedule: NoiseSchedule, x0: torch.Tensor, observed_dct:
                    generator: torch.Generator | None = None) -> torch.Tensor:
     """DDPM training loss: MSE between the network output and the target of ``prediction``."""
     b = x0.shape[0]
-    t = torch.randint(0, schedule.steps, (b,), generator=generator)
-    noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
+    t = _random(partial(torch.randint, 0, schedule.steps), (b,), x0, generator)
+    noise = _random(torch.randn, x0.shape, x0, generator, dtype=x0.dtype)
     x_t = schedule.add_noise(x0, t, noise)
-    keep = (torch.rand(b, generator=generator) >= condition_drop).float()
+    keep = (_random(torch.rand, (b,), x0, generator) >= condition_drop).float()
     out = net(x_t, t, observed_dct=observed_dct, keep=keep)
     return F.mse_loss(out, training_target(x0, noise, schedule.level(t), prediction))
 
 
 def sampling_steps(total: int, steps: int, spacing: str = "trailing") -> list[int]:
-    """``steps`` diffusion steps, evenly spaced, highest first.
+    """``steps`` diffusion steps, evenly spaced, highest first; the samplers then step to clean data.
 
     ``trailing`` starts at ``total - 1`` (pure noise; what x0- and v-prediction need for few steps).
-    ``leading`` is the published TransFusion/HumanMAC code's ``range(0, total, total // steps)``
-    reversed (990, 980, ..., 0 for 100 steps): with eps-prediction the first x0 estimate divides by
-    ``sqrt(alpha_bar)``, about 5e-5 at step 999 of the cosine schedule, so eps models must not start there.
+    ``leading`` is ``range(0, total, total // steps)`` reversed: 990, 980, ..., 0 for 100 steps of 1000.
+    The published TransFusion and HumanMAC code (``models/diffusion.py``) uses that grid plus one,
+    991, 981, ..., 1, and its last step lands on ``alpha_bar[0]`` rather than on clean data; ``leading``
+    keeps its spacing and start (not pure noise) one step lower. With eps-prediction the first x0 estimate
+    divides by ``sqrt(alpha_bar)``, about 5e-5 at step 999 of the cosine schedule, so eps models must not
+    start there.
     """
     if not 1 <= steps <= total:
         raise ValueError(f"sampling steps must be in 1..{total}, got {steps}")
@@ -112,7 +124,7 @@ class Guidance:
     def apply(self, x: torch.Tensor, observed_dct: torch.Tensor, alpha_bar: torch.Tensor,
               generator: torch.Generator | None) -> torch.Tensor:
         """Replace the observed frames of ``x`` by the observation noised to ``alpha_bar``."""
-        noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        noise = _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
         known = alpha_bar.sqrt() * observed_dct + (1 - alpha_bar).sqrt() * noise
         frames = self.codec.decode(x)
         frames[..., : self.observed, :] = self.codec.decode(known)[..., : self.observed, :]
@@ -140,7 +152,7 @@ class Sampler:
 
     def denoise(self, net, x: torch.Tensor, t: int, cond: torch.Tensor, uncond: torch.Tensor | None):
         """(x0, eps) estimates at step ``t``; ``cond``/``uncond`` already expanded to ``x``'s batch."""
-        t_batch = torch.full((1,), t, dtype=torch.long)
+        t_batch = torch.full((1,), t, dtype=torch.long, device=x.device)
         out = net(x, t_batch, cond)
         if uncond is not None:
             out = out + (self.guidance_scale - 1.0) * (out - net(x, t_batch, uncond))
@@ -149,21 +161,24 @@ class Sampler:
     @torch.no_grad()
     def sample(self, net, observed_dct: torch.Tensor, hypotheses: int, generator: torch.Generator | None = None,
                init: torch.Tensor | None = None, start_step: int | None = None,
-               known: torch.Tensor | None = None) -> torch.Tensor:
+               known: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         """``observed_dct`` is the network's condition; ``known`` (default: the same) is what the observation
-        guidance writes into the observed frames."""
+        guidance writes into the observed frames. The start is ``temperature * noise`` (``noise`` drawn here
+        unless given, ``[B * K, L, D]``), or, for a warm start, ``init`` ``[B, K, L, D]`` noised to ``start_step``."""
         b, rows, d = observed_dct.shape
         cond_row = net.embed_observation(observed_dct)  # [B, W]: once per window, not per hypothesis
         cond = cond_row.repeat_interleave(hypotheses, dim=0)
         uncond = None
         if self.guidance_scale != 1.0:
-            uncond = net.embed_observation(observed_dct, torch.zeros(b)).repeat_interleave(hypotheses, dim=0)
+            off = torch.zeros(b, device=observed_dct.device)
+            uncond = net.embed_observation(observed_dct, off).repeat_interleave(hypotheses, dim=0)
         obs = (observed_dct if known is None else known).repeat_interleave(hypotheses, dim=0)
         steps = self.timesteps(start_step)
+        if noise is None:
+            noise = _random(torch.randn, (b * hypotheses, rows, d), observed_dct, generator, dtype=observed_dct.dtype)
         if init is None:
-            x = self.temperature * torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
+            x = self.temperature * noise
         else:  # warm start: a previous estimate of the clean sample, noised to the first step
-            noise = torch.randn((b * hypotheses, rows, d), generator=generator, dtype=observed_dct.dtype)
             x = self.schedule.add_noise(init.reshape(b * hypotheses, rows, d), steps[0], noise)
         x = self.run(net, x, steps, cond, uncond, obs, generator)
         return x.view(b, hypotheses, rows, d)
@@ -187,7 +202,7 @@ class DDIMSampler(Sampler):
             sigma = self.eta * ((1 - a_prev) / (1 - a) * (1 - a / a_prev)).clamp_min(0).sqrt()
             x = a_prev.sqrt() * x0 + (1 - a_prev - sigma**2).clamp_min(0).sqrt() * eps
             if self.eta > 0 and t_prev >= 0:
-                x = x + sigma * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+                x = x + sigma * _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
             if self.guidance is not None:
                 x = self.guidance.apply(x, obs, a_prev, generator)
         return x

@@ -203,6 +203,20 @@ def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
     return mean, radius
 
 
+def resample_at(times: np.ndarray, frames: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Linear interpolation of frames ``[T, ...]`` stamped at increasing ``times`` ``[T]`` (T >= 2) at the
+    times ``query`` ``[Q]`` -> ``[Q, ...]``; a query outside ``times`` takes the nearest end frame. Frames
+    keep their dtype. For jittered capture times (the edge's history, recordings); evenly spaced clips
+    use :func:`resample`."""
+    times, query = np.asarray(times, np.float64), np.asarray(query, np.float64)
+    i1 = np.clip(np.searchsorted(times, query, side="left"), 1, len(times) - 1)
+    i0 = i1 - 1
+    t0, t1 = times[i0], times[i1]
+    w = np.clip((query - t0) / np.maximum(t1 - t0, 1e-9), 0.0, 1.0).astype(frames.dtype)
+    w = w.reshape(-1, *([1] * (frames.ndim - 1)))
+    return frames[i0] + w * (frames[i1] - frames[i0])
+
+
 def resample(clip: np.ndarray, src_rate: float, dst_rate: float) -> np.ndarray:
     """Linear interpolation in time of ``[T, ...]`` frames from ``src_rate`` to ``dst_rate`` (identity if equal)."""
     if abs(src_rate - dst_rate) < 1e-9 or len(clip) < 2:

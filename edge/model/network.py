@@ -16,53 +16,68 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .validate import require
+
 PREDICTIONS = ("eps", "x0", "v")
+SCHEDULES = ("cosine", "linear")
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelHyperparameters:
+    """What a configuration chooses about the network, checked here once; the trainer's ``model:`` section
+    extends it. :class:`ModelConfig` adds ``features``, which the data decides."""
+
     observed: int = 25  # H: observed frames
     horizon: int = 100  # F: predicted frames
     dct_rows: int = 20  # L: DCT coefficients kept per feature
-    features: int = 48  # D: 3 x modelled joints
     width: int = 512
     heads: int = 8
     depth: int = 9
     ff_width: int = 1024
     dropout: float = 0.2
     se_reduction: int = 4
-    prediction: str = "eps"  # eps | x0 | v
+    prediction: Literal["eps", "x0", "v"] = "eps"
     condition_rows: bool = False  # also add each observation DCT row's embedding to its motion token
     diffusion_steps: int = 1000
-    schedule: str = "cosine"
+    schedule: Literal["cosine", "linear"] = "cosine"
 
     def __post_init__(self) -> None:
-        problems = []
-        for name in ("observed", "horizon", "dct_rows", "features", "width", "heads", "depth", "ff_width",
-                     "se_reduction", "diffusion_steps"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                problems.append(f"{name} must be a positive integer, got {value!r}")
-        if not problems:
-            if self.dct_rows > self.observed + self.horizon:
-                problems.append(f"dct_rows ({self.dct_rows}) cannot exceed observed + horizon ({self.frames})")
-            if self.width % self.heads:
-                problems.append(f"width ({self.width}) must be divisible by heads ({self.heads})")
-        if not 0.0 <= self.dropout < 1.0:
-            problems.append(f"dropout must be in [0, 1), got {self.dropout!r}")
-        if self.prediction not in PREDICTIONS:
-            problems.append(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
-        if problems:
-            raise ValueError("; ".join(problems))
+        for name in ("observed", "horizon", "dct_rows", "width", "heads", "depth", "ff_width", "se_reduction",
+                     "diffusion_steps"):
+            _require_positive_int(self, name)
+        require(self.dct_rows <= self.frames, "dct_rows",
+                f"dct_rows ({self.dct_rows}) cannot exceed observed + horizon ({self.frames})")
+        require(self.width % self.heads == 0, "width",
+                f"width ({self.width}) must be divisible by heads ({self.heads})")
+        require(0.0 <= self.dropout < 1.0, "dropout", f"dropout must be in [0, 1), got {self.dropout!r}")
+        require(self.prediction in PREDICTIONS, "prediction",
+                f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        require(self.schedule in SCHEDULES, "schedule", f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
 
     @property
     def frames(self) -> int:
         return self.observed + self.horizon
+
+
+@dataclass(frozen=True)
+class ModelConfig(ModelHyperparameters):
+    features: int = 48  # D: 3 x modelled joints (3 x (joints - 1) root-relative)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _require_positive_int(self, "features")
+
+    @classmethod
+    def of(cls, hyperparameters: ModelHyperparameters, features: int) -> ModelConfig:
+        """The network of ``hyperparameters`` (or a section that extends them) for ``features`` features."""
+        return cls(**{f.name: getattr(hyperparameters, f.name) for f in fields(ModelHyperparameters)},
+                   features=features)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -76,11 +91,17 @@ class ModelConfig:
         return cls(**values)
 
 
+def _require_positive_int(cfg, name: str) -> None:
+    value = getattr(cfg, name)
+    require(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
+            f"{name} must be a positive integer, got {value!r}")
+
+
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
-    """Sinusoidal embedding of diffusion steps ``t`` ([B] or scalar) -> ``[B, dim]``."""
+    """Sinusoidal embedding of diffusion steps ``t`` ([B] or scalar) -> ``[B, dim]``, on ``t``'s device."""
     t = torch.as_tensor(t, dtype=torch.float32).reshape(-1)
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t[:, None] * freqs[None, :]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     return F.pad(emb, (0, dim % 2))
@@ -159,6 +180,7 @@ class TransFusion(nn.Module):
         if condition.dim() == 3:  # condition_rows: per-row observation embeddings join the motion tokens
             condition, rows = condition[:, 0], condition[:, 1:]
             motion = motion + rows
+        t = torch.as_tensor(t, device=x_t.device)
         cond_token = self.time_mlp(timestep_embedding(t, self.cfg.width).to(x_t.dtype)) + condition
         cond_token = cond_token.expand(x_t.shape[0], -1).unsqueeze(1)
         x = torch.cat([cond_token, motion], dim=1) + self.pos_embedding

@@ -1,13 +1,13 @@
 """From observed skeletons to hypotheses: the one code path used by the edge runtime, eval and bench.
 
 ``MotionPredictor(checkpoint, sampling).predict(observed [B, H, J, 3], K) -> [B, K, F, J, 3]``
-(positions in the frame of the input, metres). Pure torch/numpy, no I/O.
+(positions in the frame of the input, metres). Pure torch/numpy, no I/O. Its settings,
+:class:`SamplingConfig` and :class:`SamplingOverrides`, live in :mod:`edge.model.sampling`.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -16,29 +16,9 @@ from .checkpoint import Checkpoint
 from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, make_sampler
 from .motion import canonicalise, from_features, to_features
+from .sampling import SamplingConfig, SamplingOverrides  # noqa: F401  (re-exported: the predictor's settings)
 
 log = logging.getLogger(__name__)
-
-PRECISIONS = ("fp32", "bf16", "int8")
-
-
-@dataclass(frozen=True)
-class SamplingConfig:
-    sampler: str = "ddim"  # ddim | dpmsolver
-    ddim_steps: int = 100  # network evaluations (times two with classifier-free guidance != 1)
-    guidance: bool = True  # the paper's noisy-observation guidance (Eq. 11)
-    guidance_scale: float = 1.0  # classifier-free guidance; 1.0 reproduces the paper
-    eta: float = 0.0
-    precision: str = "fp32"  # fp32 | bf16 | int8
-    warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
-    spacing: str = "auto"  # trailing | leading | auto (leading for eps-prediction, as the published code)
-    temperature: float = 1.0  # scale of the initial noise (1.0: the paper); < 1 concentrates the hypotheses
-
-    @classmethod
-    def for_checkpoint(cls, ckpt: Checkpoint, **overrides) -> SamplingConfig:
-        """The sampling a checkpoint was made for (a distilled student records its own), then overrides."""
-        base = cls(**{k: v for k, v in ckpt.info.get("sampling", {}).items() if k in cls.__dataclass_fields__})
-        return replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
 
 class MotionPredictor:
@@ -46,8 +26,9 @@ class MotionPredictor:
         self.ckpt = ckpt
         self.cfg = ckpt.model
         self.sampling = sampling or SamplingConfig.for_checkpoint(ckpt)
-        if self.sampling.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.sampling.precision!r}")
+        if self.sampling.warm_start_step >= self.cfg.diffusion_steps:
+            raise ValueError(f"warm_start_step must be below the model's {self.cfg.diffusion_steps} diffusion steps, "
+                             f"got {self.sampling.warm_start_step}")
         self.net = _prepare(ckpt.build(), self.sampling.precision)
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)

@@ -28,13 +28,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from edge.files import atomic_write
 
 from .dataset import DatasetError
 
@@ -98,39 +98,43 @@ class SkeletonStyle:
     def required(self) -> set[str]:
         return set(self.joints.values()) | set(self.floor) | {r.joint for r in self.repairs}
 
+    @classmethod
+    def of(cls, name: str, joints: str, floor: str, repairs: tuple = (), note: str = "") -> SkeletonStyle:
+        """From the BVH names (space-separated) of the 17 joints, in :data:`JOINT_NAMES` order, and of the floor
+        joints."""
+        bvh = joints.split()
+        if len(bvh) != len(JOINT_NAMES):
+            raise ValueError(f"style {name}: {len(bvh)} joint names, expected {len(JOINT_NAMES)}")
+        return cls(name, dict(zip(JOINT_NAMES, bvh)), tuple(floor.split()), repairs, note)
+
 
 #: Name tables, found by matching the converted BVH files against ``clips.npz`` (bone lengths and
-#: root-relative positions agree within float precision for ``mb``; see tests/test_bvh.py).
+#: root-relative positions agree within float precision for ``mb``; see tests/test_bvh.py). The rows share
+#: their shape because they are one table (``duplicates`` lists them as a pair: deliberate).
 STYLES = (
-    SkeletonStyle(
+    SkeletonStyle.of(
         "mb",
-        {"Hip": "Hips", "RHip": "RightUpLeg", "RKnee": "RightLeg", "RAnkle": "RightFoot",
-         "LHip": "LeftUpLeg", "LKnee": "LeftLeg", "LAnkle": "LeftFoot", "Spine": "Spine1", "Thorax": "Neck",
-         "Neck": "Head", "Head": "Head_End", "LShoulder": "LeftArm", "LElbow": "LeftForeArm",
-         "LWrist": "LeftFingerBase", "RShoulder": "RightArm", "RElbow": "RightForeArm", "RWrist": "RightFingerBase"},
-        ("LeftToeBase", "RightToeBase", "LeftToeBase_End", "RightToeBase_End"),
+        "Hips RightUpLeg RightLeg RightFoot LeftUpLeg LeftLeg LeftFoot Spine1 Neck Head Head_End "
+        "LeftArm LeftForeArm LeftFingerBase RightArm RightForeArm RightFingerBase",
+        "LeftToeBase RightToeBase LeftToeBase_End RightToeBase_End",
         (Repair("zero_children", "Spine1", 1.0), Repair("zero_children", "LeftHand", 0.5),
          Repair("zero_children", "RightHand", 0.5)),
         "cgspeed 'MotionBuilder-friendly' conversion of CMU ASF/AMC (the subject's own skeleton)",
     ),
-    SkeletonStyle(
+    SkeletonStyle.of(
         "max",
-        {"Hip": "Hips", "RHip": "RightHip", "RKnee": "RightKnee", "RAnkle": "RightAnkle",
-         "LHip": "LeftHip", "LKnee": "LeftKnee", "LAnkle": "LeftAnkle", "Spine": "Chest2", "Thorax": "lowerneck",
-         "Neck": "Head", "Head": "Head_End", "LShoulder": "LeftShoulder", "LElbow": "LeftElbow",
-         "LWrist": "LeftWrist", "RShoulder": "RightShoulder", "RElbow": "RightElbow", "RWrist": "RightWrist"},
-        ("LeftToe", "RightToe", "LeftToe_End", "RightToe_End"),
+        "Hips RightHip RightKnee RightAnkle LeftHip LeftKnee LeftAnkle Chest2 lowerneck Head Head_End "
+        "LeftShoulder LeftElbow LeftWrist RightShoulder RightElbow RightWrist",
+        "LeftToe RightToe LeftToe_End RightToe_End",
         (Repair("extend", "LeftWrist", 1.5, "lhand"), Repair("extend", "RightWrist", 1.5, "rhand"),
          Repair("zero_children", "Chest2", 1.0)),
         "cgspeed '3dsMax-friendly' conversion of CMU ASF/AMC (the subject's own skeleton)",
     ),
-    SkeletonStyle(  # from meta.json's 'daz' source (asfbvh); same bone layout as mb, not tested on a file here
+    SkeletonStyle.of(  # from meta.json's 'daz' source (asfbvh); same bone layout as mb, not tested on a file here
         "asfbvh",
-        {"Hip": "hip", "RHip": "rfemur", "RKnee": "rtibia", "RAnkle": "rfoot",
-         "LHip": "lfemur", "LKnee": "ltibia", "LAnkle": "lfoot", "Spine": "thorax", "Thorax": "lowerneck",
-         "Neck": "head", "Head": "head_End", "LShoulder": "lhumerus", "LElbow": "lradius",
-         "LWrist": "lhand", "RShoulder": "rhumerus", "RElbow": "rradius", "RWrist": "rhand"},
-        ("ltoes", "rtoes", "ltoes_End", "rtoes_End"),
+        "hip rfemur rtibia rfoot lfemur ltibia lfoot thorax lowerneck head head_End "
+        "lhumerus lradius lhand rhumerus rradius rhand",
+        "ltoes rtoes ltoes_End rtoes_End",
         (Repair("zero_children", "thorax", 1.0), Repair("zero_children", "lwrist", 0.5),
          Repair("zero_children", "rwrist", 0.5)),
         "BVH with CMU ASF bone names (the subject's own skeleton)",
@@ -603,27 +607,6 @@ def subject_of(stem: str, path: Path) -> str:
     return f"S{m.group(1)}"
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write via a temporary file in the same folder and ``os.replace``: readers never see a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 -> the usual mode of a new file
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def import_bvh_folder(folder: str | Path, out: str | Path, rate: float = DEFAULT_RATE, subject: str | None = None,
                       *, max_speed: float = MAX_SPEED_M_S, min_seconds: float = MIN_SECONDS,
                       scale: float | None = None) -> dict:
@@ -716,14 +699,14 @@ def import_bvh_folder(folder: str | Path, out: str | Path, rate: float = DEFAULT
     }
     payload = np.empty((), dtype=object)
     payload[()] = positions
-    _atomic_write(out, lambda fh: np.savez(fh, positions_3d=payload))
+    atomic_write(out, lambda fh: np.savez(fh, positions_3d=payload))
     text = (json.dumps(meta, indent=1) + "\n").encode()
     meta_path = out.with_name("meta.json")
-    _atomic_write(meta_path, lambda fh: fh.write(text))
+    atomic_write(meta_path, text)
     # load_dataset prefers '<stem>.meta.json' when it exists: never leave a stale one shadowing ours
     own = out.with_name(out.stem + ".meta.json")
     if own.exists():
-        _atomic_write(own, lambda fh: fh.write(text))
+        atomic_write(own, text)
         log.info("also updated %s, which load_dataset would read before %s", own, meta_path.name)
     log.info("wrote %s (%d clips, %d frames) and %s", out, meta["n_clips"], meta["n_frames"], meta_path)
     return meta

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.files import atomic_write, dataset_meta_path
 from edge.model.motion import Skeleton, resample
 
 log = logging.getLogger(__name__)
@@ -48,12 +49,6 @@ class MotionDataset:
         return [(s, c, self.clips[s][c]) for s in subjects for c in sorted(self.clips[s])]
 
 
-def default_meta_path(npz_path: Path) -> Path:
-    """``<stem>.meta.json`` beside the npz if it exists, else ``meta.json`` beside it."""
-    own = npz_path.with_name(npz_path.stem + ".meta.json")
-    return own if own.exists() else npz_path.with_name("meta.json")
-
-
 def load_meta(path: Path) -> dict:
     try:
         meta = json.loads(path.read_text())
@@ -71,7 +66,7 @@ def load_dataset(npz_path: str | Path, meta_path: str | Path | None = None, rate
                  joints: list[str] | None = None) -> MotionDataset:
     """Read the npz + metadata; resample to ``rate`` and keep ``joints`` (names, root first) if given."""
     npz_path = Path(npz_path)
-    meta_path = Path(meta_path) if meta_path else default_meta_path(npz_path)
+    meta_path = dataset_meta_path(npz_path, meta_path)
     meta = load_meta(meta_path)
     try:
         skeleton = Skeleton(tuple(meta["joint_names"]), tuple(int(p) for p in meta["parents"]),
@@ -173,28 +168,17 @@ def augment(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, r
 
 def save_dataset(path: str | Path, clips: dict[str, dict[str, np.ndarray]], meta: dict) -> None:
     """Write ``path`` (npz, compressed) and ``<stem>.meta.json`` beside it, each atomically."""
-    import os
-    import tempfile
-
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     obj = np.empty((), dtype=object)
     obj[()] = {s: {c: np.asarray(x, np.float32) for c, x in v.items()} for s, v in clips.items()}
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent)
-    os.close(fd)
-    np.savez_compressed(tmp, positions_3d=obj)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-    meta_path = path.with_name(path.stem + ".meta.json")
-    tmp = meta_path.with_name(meta_path.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=1) + "\n")
-    os.replace(tmp, meta_path)
+    atomic_write(path, lambda fh: np.savez_compressed(fh, positions_3d=obj))
+    atomic_write(path.with_name(path.stem + ".meta.json"), (json.dumps(meta, indent=1) + "\n").encode())
 
 
 def subset_dataset(src: str | Path, out: str | Path, picks: list[str], meta_path: str | Path | None = None) -> dict:
     """Copy clips ``SUBJECT/CLIP`` (or whole ``SUBJECT``) of a dataset into a new, smaller one."""
     src = Path(src)
-    meta = load_meta(Path(meta_path) if meta_path else default_meta_path(src))
+    meta = load_meta(dataset_meta_path(src, meta_path))
     with np.load(src, allow_pickle=True) as data:
         positions = data["positions_3d"].item()
     clips: dict[str, dict[str, np.ndarray]] = {}

@@ -17,6 +17,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from edge import messages
+from edge.model.motion import resample_at
 
 from .dataset import DatasetError, save_dataset
 
@@ -36,10 +37,7 @@ def _files(paths: list[str]) -> list[Path]:
 def resample_stamped(times: np.ndarray, frames: np.ndarray, rate: float) -> np.ndarray:
     """Frames ``[T, J, 3]`` at (increasing) capture ``times`` -> evenly spaced at ``rate`` over the same span."""
     grid = times[0] + np.arange(0.0, times[-1] - times[0] + 1e-9, 1.0 / rate)
-    i1 = np.clip(np.searchsorted(times, grid, side="left"), 1, len(times) - 1)
-    i0 = i1 - 1
-    w = np.clip((grid - times[i0]) / np.maximum(times[i1] - times[i0], 1e-9), 0, 1)[:, None, None]
-    return ((1 - w) * frames[i0] + w * frames[i1]).astype(np.float32)
+    return resample_at(times, np.asarray(frames, np.float32), grid)
 
 
 def import_recordings(paths: list[str], out: str | Path, subject: str = "cell", min_seconds: float = 2.5,

@@ -13,3 +13,9 @@ uint64 frames_accepted
 uint64 predictions_published
 string[] fault_kinds          # counted faults since start, by kind
 uint64[] fault_counts
+string recording_state        # ok, failed or off
+string recording_error        # why it failed (empty while ok)
+float64 recording_failed_since  # seconds since the epoch when it failed; NaN while ok
+uint64 recording_dropped      # records that could not be written (queue full, failed disk, invalid record)
+uint32 publishers             # Zenoh publishers declared now (bounded: one per active track and a few)
+uint32 recording_channels     # MCAP channels of the open segment

@@ -1,0 +1,133 @@
+"""The three threads of ``edge-predict``: how data flows between the stages, one way.
+
+    Zenoh callback -> Inbox -> [ingest]  decode/validate -> tracks (Kalman filter, history) -> tap
+    [predict]  scheduler: who is due -> tracks' windows -> model -> publisher -> tap
+    [status]   once a second: track expiry (events to the listeners), status message and line, fault log
+
+Each loop only hands objects from one stage to the next; every stage keeps its own state.
+A loop survives any one record: an exception is counted as an ``internal`` fault and logged, and the
+loop goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+
+from . import messages
+from .ingest import FrameDecoder, Inbox, RawMessage, escape, parse_attachment
+from .predict import PredictStage
+from .publish import Publisher, prediction_message, status_message
+from .record import RecordTap
+from .schedule import PredictionScheduler
+from .status import Status
+from .tracks import TrackTable
+
+log = logging.getLogger("edge")
+
+
+def _internal(status: Status, where: str, exc: BaseException) -> None:
+    status.fault("internal", f"{where}: {type(exc).__name__}: {escape(str(exc), 200)}")
+    log.debug("internal error in %s", where, exc_info=True)
+
+
+def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, tracks: TrackTable, tap: RecordTap,
+                status: Status) -> None:
+    def handle(raw: RawMessage) -> None:
+        frame, faults = decoder.decode(raw)
+        att, att_fault = parse_attachment(raw)
+        if att_fault:
+            faults.append(att_fault)
+        out, now = None, time.time()
+        if frame is not None:
+            out, more = tracks.accept(frame, now)
+            faults += more
+            if out is not None:
+                inbox.trust(raw.key)
+                tap.frame(raw, att)
+                tap.filtered(frame.track_id, frame.stamp, out.positions, out.variance, now)
+        status.received(now, accepted=out is not None)  # both counts in one step: a snapshot never splits them
+        for fault in faults:
+            status.fault(fault.kind, fault.detail, fault.track_id)
+            tap.rejected(fault, raw.received)
+
+    def guarded(raw: RawMessage) -> None:
+        try:
+            handle(raw)
+        except Exception as exc:  # never let one record stop the thread
+            status.received(time.time(), accepted=False)
+            _internal(status, "ingest", exc)
+
+    while running.is_set():
+        for raw in inbox.get_batch(timeout=0.05):
+            guarded(raw)
+    for raw in inbox.drain():  # on shutdown: what was received is still checked and recorded
+        guarded(raw)
+
+
+def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, stage: PredictStage,
+                 publisher: Publisher, tap: RecordTap, status: Status, joint_names: list[str], frame_id: str,
+                 model_id: str) -> None:
+    step = scheduler.step
+    while running.is_set():
+        try:
+            due = scheduler.due(time.monotonic(), tracks.ready())
+            jobs = scheduler.jobs(tracks.windows(due)) if due else []
+            if not jobs:
+                time.sleep(0.002)
+                continue
+            results = stage.run(jobs)
+            done, wall = time.monotonic(), time.time()
+            status.computed(wall, results[0].compute_s)
+            for r in results:
+                key = publisher.prediction_key(r.track_id)
+                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, model_id),
+                                          messages.PREDICTION)
+                att = publisher.put(key, payload)
+                sent = messages.from_ns(att.source_timestamp)
+                status.predicted(sent, sent - r.stamp)
+                tap.prediction(key, payload, att)
+                if tap.wants_scene(r.track_id, wall):
+                    newest = tracks.newest_pose(r.track_id)
+                    if newest is not None:
+                        tap.scene(r.track_id, r.stamp, newest, r.hypotheses, wall)
+            scheduler.finished(results, done)
+        except Exception as exc:
+            _internal(status, "predict", exc)
+            time.sleep(0.1)
+
+
+def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
+                publisher: Publisher, recorder, tap: RecordTap, status: Status, key: str, frame_id: str,
+                status_line: bool) -> None:
+    interactive = status_line and sys.stderr.isatty()
+    while not stopped.wait(period):
+        try:
+            now = time.time()
+            tracks.expire(now)
+            snap = snapshot(status, tracks, scheduler, publisher, recorder, now)
+            payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
+            att = publisher.put(key, payload)
+            tap.status(key, payload, att, now)
+            status.flush_fault_log()
+            if status_line:
+                line = Status.line(snap)
+                if interactive:
+                    sys.stderr.write("\r\033[K" + line)
+                    sys.stderr.flush()
+                else:
+                    log.info("%s", line)
+        except Exception as exc:
+            _internal(status, "status", exc)
+    if interactive:
+        sys.stderr.write("\n")
+
+
+def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,
+             recorder, now: float | None = None) -> dict:
+    """The status figures with what the other stages say of themselves (recorder: None when not recording)."""
+    return status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
+                           publishers=len(publisher) if publisher else 0,
+                           recording=recorder.status() if recorder else None)

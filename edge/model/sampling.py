@@ -1,0 +1,103 @@
+"""How a checkpoint is sampled: the settings, their defaults and their checks, said once. Pure Python.
+
+- :class:`RecordedSampling`: what a checkpoint records as its default sampling. The trainer's
+  ``sampling:`` section is one, distill's ``teacher_sampling:`` one with other defaults.
+- :class:`SamplingConfig`: that, plus how this process runs it (precision, warm start, step spacing):
+  what :class:`edge.model.predictor.MotionPredictor` uses.
+- :class:`SamplingOverrides`: changes to a checkpoint's recorded sampling, each ``None`` to keep it. The
+  cell's ``predictor:`` keys (``edge.config.PredictorSection`` extends it).
+
+Every check is in :func:`check_sampling` and raises :class:`~edge.model.validate.Invalid` naming the
+field, so a configuration file's error names its key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Literal, get_args
+
+from .validate import require
+
+SamplerName = Literal["ddim", "dpmsolver"]  # the keys of edge.model.diffusion.SAMPLERS (a test checks)
+PrecisionName = Literal["fp32", "bf16", "int8"]
+SpacingName = Literal["auto", "trailing", "leading"]  # auto: leading for eps-prediction, else trailing
+SAMPLERS: tuple[str, ...] = get_args(SamplerName)
+PRECISIONS: tuple[str, ...] = get_args(PrecisionName)
+SPACINGS: tuple[str, ...] = get_args(SpacingName)
+
+_IN = {"sampler": SAMPLERS, "precision": PRECISIONS, "spacing": SPACINGS}
+_AT_LEAST = {"ddim_steps": 1, "warm_start_step": 0, "guidance_scale": 0.0, "eta": 0.0}
+
+
+def check_sampling(settings) -> None:
+    """Check every sampling field of the dataclass ``settings`` that is not ``None`` (other fields are ignored)."""
+    for f in fields(settings):
+        value = getattr(settings, f.name)
+        if value is None:
+            continue
+        if f.name in _IN:
+            require(value in _IN[f.name], f.name, f"{f.name} must be one of {', '.join(_IN[f.name])}, got {value!r}")
+        elif f.name in ("ddim_steps", "warm_start_step"):
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= _AT_LEAST[f.name], f.name,
+                    f"{f.name} must be an integer of at least {_AT_LEAST[f.name]}, got {value!r}")
+        elif f.name in _AT_LEAST:
+            require(value >= _AT_LEAST[f.name], f.name,
+                    f"{f.name} must be at least {_AT_LEAST[f.name]:g}, got {value!r}")
+        elif f.name == "temperature":
+            require(0 < value <= 2, f.name, f"temperature must be in (0, 2], got {value!r}")
+        elif f.name == "guidance":
+            require(isinstance(value, bool), f.name, f"guidance must be true or false, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RecordedSampling:
+    """The default sampling a checkpoint records in its ``info["sampling"]``."""
+
+    sampler: SamplerName = "ddim"
+    ddim_steps: int = 100  # network evaluations (times two with classifier-free guidance != 1)
+    guidance: bool = True  # the paper's noisy-observation guidance (Eq. 11)
+    guidance_scale: float = 1.0  # classifier-free guidance; 1.0 reproduces the paper
+    eta: float = 0.0  # DDIM's stochasticity; 0 is deterministic
+    temperature: float = 1.0  # scale of the initial noise (1.0: the paper); < 1 concentrates the hypotheses
+
+    def __post_init__(self) -> None:
+        check_sampling(self)
+
+
+@dataclass(frozen=True)
+class SamplingConfig(RecordedSampling):
+    """A checkpoint's recorded sampling as this process runs it."""
+
+    precision: PrecisionName = "fp32"
+    warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
+    spacing: SpacingName = "auto"
+
+    @classmethod
+    def for_checkpoint(cls, ckpt, overrides: SamplingOverrides | None = None, **changes) -> SamplingConfig:
+        """The sampling ``ckpt`` records (a distilled student records its own), then ``overrides`` and then
+        ``changes`` (any field of this class by keyword, e.g. ``ddim_steps=10``); ``None`` keeps a value."""
+        recorded = ckpt.info.get("sampling", {})
+        base = cls(**{k: v for k, v in recorded.items() if k in cls.__dataclass_fields__})
+        values = overrides.values() if overrides is not None else {}
+        values |= {k: v for k, v in changes.items() if v is not None}
+        return replace(base, **values)
+
+
+@dataclass
+class SamplingOverrides:
+    """Changes to a checkpoint's recorded sampling; ``None`` (the default of each) keeps what it records."""
+
+    ddim_steps: int | None = None
+    sampler: SamplerName | None = None
+    guidance_scale: float | None = None
+    temperature: float | None = None
+    precision: PrecisionName | None = None
+    warm_start_step: int | None = None
+
+    def __post_init__(self) -> None:
+        check_sampling(self)
+
+    def values(self) -> dict:
+        """The overrides that are set (a subclass's own fields are not sampling and are left out)."""
+        names = [f.name for f in fields(SamplingOverrides)]
+        return {k: getattr(self, k) for k in names if getattr(self, k) is not None}
