@@ -57,10 +57,12 @@ put("log_injection", f"{base}/skeleton/x\n2026-12-15 00:00:00,000 ERROR edge: pr
 put("log_injection", f"{base}/skeleton/nul\x00byte", b"\x00\x01junk")
 for j in range(200):  # more tracks than max_tracks, each a new id
     put("many_tracks", f"{base}/skeleton/many{int(t0)}x{j}", frame(f"many{int(t0)}x{j}", time.time()))
+time.sleep(2.0)  # the timed attacks' tracks expire
 payload = frame("flood", time.time())
 for k in range(100):
     for j in range(200):
         put("flood", f"{base}/skeleton/flood{j}", payload)
+time.sleep(2.0)  # the flood drains first, so that the oversized payload is counted as such
 put("oversized", f"{base}/skeleton/huge", frame("huge", time.time()) + bytes(20_000_000),
     congestion_control=zenoh.CongestionControl.BLOCK)
 time.sleep(2.0)
@@ -108,10 +110,11 @@ log: {{status_line: false}}
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()
+    print(f"predictor's recording and log: {tmp}", flush=True)
     robot_port = free_port()
     session = open_client(port, listen_port=robot_port)  # the replay connects here too: peers do not relay
     lock = threading.Lock()
-    seen_valid: list[int] = []  # hashes of every frame the replay published, as this subscriber saw them
+    seen_valid: list[tuple[int, float]] = []  # (hash, time seen) of every frame the replay published
     replay_keys = set()
     latencies: list[float] = []
 
@@ -119,7 +122,7 @@ log: {{status_line: false}}
         key = str(s.key_expr)
         if key.rsplit("/", 1)[-1].startswith("person"):
             with lock:
-                seen_valid.append(hash(s.payload.to_bytes()))
+                seen_valid.append((hash(s.payload.to_bytes()), time.time()))
                 replay_keys.add(key)
 
     def on_pred(s):
@@ -147,7 +150,7 @@ log: {{status_line: false}}
                                "--noise", "0.003", "--jitter", "0.001", "--duration", str(seconds)],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     start = time.time()
-    samples, attacks_sent = [], {}
+    samples, attacks_sent, attack_times = [], {}, []
     next_attack = start + 30.0
     while replay.poll() is None:
         time.sleep(5.0)
@@ -160,6 +163,7 @@ log: {{status_line: false}}
                             "faults": h["faults"], "recording": h["recording"]})
         if now >= next_attack and now - start < seconds - 20:
             next_attack = now + args.attack_every
+            attack_times.append(now - start)
             out = subprocess.run([sys.executable, "-c", ATTACKER, str(port), "hrc/soak", ",".join(joints)], cwd=ROOT,
                                  capture_output=True, text=True, timeout=300)
             for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items():
@@ -170,6 +174,7 @@ log: {{status_line: false}}
     rss_end = rss_mb(edge.pid)
     edge.send_signal(signal.SIGINT)
     edge.wait(120)
+    (tmp / "edge.log").write_text("".join(log_lines))
     for s in subs:
         s.undeclare()
     session.close()
@@ -196,7 +201,9 @@ log: {{status_line: false}}
         "publishers_max": max(s["publishers"] for s in samples), "publishers_end": final["publishers"],
         "mcap_channels_max_per_segment": max(channels_per_segment), "segments": len(channels_per_segment),
         "valid_frames_seen_by_subscriber": len(seen_valid),
-        "valid_frames_lost": sum(1 for h in seen_valid if h not in recorded),
+        "valid_frames_lost": sum(1 for h, _ in seen_valid if h not in recorded),
+        "lost_at_s": sorted({round(t - start) for h, t in seen_valid if h not in recorded}),
+        "attacks_at_s": [round(t) for t in attack_times],
         "prediction_latency_p50_ms": round(float(np.percentile(lat, 50)), 1),
         "prediction_latency_p99_ms": round(float(np.percentile(lat, 99)), 1),
         "recording": final["recording"]["state"], "recording_dropped": final["recording"]["dropped"],
@@ -204,6 +211,8 @@ log: {{status_line: false}}
         "log_lines": len(log_lines), "raw_control_chars_in_log": sum(1 for line in log_lines
                                                                      if not line.rstrip("\n").isprintable()),
     }
+    result["rss_by_minute_mb"] = [round(max(s["rss_mb"] for s in samples if m * 60 <= s["t"] < (m + 1) * 60))
+                                  for m in range(int(samples[-1]["t"] // 60) + 1)]
     faults_at = [(round(s["t"]), s["faults"]) for s in samples]
     result["first_faults"] = {k: next(t for t, f in faults_at if k in f) for k in final["faults"]}
     for k, v in result.items():

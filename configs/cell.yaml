@@ -36,6 +36,11 @@ filter:
   track_timeout_s: 3.0
   max_tracks: 16
 
+ingest:                            # bounds on what arrives, checked before anything is decoded
+  max_payload_bytes: null          # null: twice the largest honest frame of the configured joints + 1 KiB
+  per_track_backlog: 1024          # messages a known track may have queued (~8 s at 120 Hz)
+  untrusted_backlog: 4096          # messages all other keys (new people, floods) may have queued together
+
 predictor:
   checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled student (see README)
   # ddim_steps, sampler, temperature, guidance_scale: default to what the checkpoint records

@@ -55,10 +55,9 @@ class EdgeApp:
 
     def _start(self) -> EdgeApp:
         cfg, base = self.cfg, self.cfg.zenoh.base
-        if self.session is None:
-            self.session = open_session(cfg)
-        if cfg.recording.enabled:
-            self.recorder = open_recorder(cfg, self.ckpt, self.model_id)
+        log.info("model warmed up at its largest batch in %.2f s", self.stage.warm_up())
+        self.session = self.session or open_session(cfg)
+        self.recorder = open_recorder(cfg, self.ckpt, self.model_id) if cfg.recording.enabled else None
         self.publisher = Publisher(self.session, base)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
                              self.ckpt.skeleton.parents, self.stage.rotation)
@@ -76,7 +75,8 @@ class EdgeApp:
                  cfg.skeleton.frame_id, cfg.log.status_line)):
             self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
             self.threads[-1].start()
-        on_sample = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes, cfg.ingest.kept_payload_bytes)
+        on_sample = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes,
+                                  cfg.ingest.kept_payload_bytes)
         self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_sample),
                            self.session.declare_queryable(f"{base}/predictor/health", self._on_health),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]

@@ -76,21 +76,26 @@ class Fault:
 
 
 class Inbox:
-    """The queue between the Zenoh callback and the ingest thread, fair to the tracks it knows.
+    """The queue between the Zenoh callback and the ingest thread, fair to every key.
 
-    Two lanes. Keys of tracks the ingest stage has accepted frames from (:meth:`trust`) each get a queue of
-    their own (at most ``per_key`` messages) and are served round-robin, ``quantum`` messages a key per
-    round; every other key shares one queue of ``untrusted`` messages, of which each round serves at most
-    ``max(untrusted_quantum, trusted served)``. A publisher that floods therefore costs only its own
-    messages (refused here, counted as ``overflow``), never the rate or latency of a known track.
+    Keys of tracks the ingest stage has accepted frames from (:meth:`trust`) each have a queue of their
+    own (at most ``per_key`` messages), served first, round-robin, ``quantum`` messages a key per round.
+    Every other key (a new person, or a flood) has a queue of its own in a shared lane of ``untrusted``
+    messages (at most ``untrusted_per_key`` a key), served round-robin one message a key, ``max(
+    untrusted_quantum, trusted served)`` messages a round. When that lane is full, the oldest message of
+    its longest queue makes room, so a flood costs only its own messages: a known track keeps its rate
+    and latency, and a person who appears during a flood still gets in. What is dropped is returned by
+    :meth:`put` (to be counted); the ingest thread never sees it.
     """
 
     def __init__(self, capacity: int = 50_000, per_key: int = 1024, untrusted: int = 4096, quantum: int = 64,
-                 untrusted_quantum: int = 64):
+                 untrusted_quantum: int = 64, untrusted_per_key: int = 256):
         self.capacity, self.per_key, self.untrusted_capacity = capacity, per_key, untrusted
-        self.quantum, self.untrusted_quantum = quantum, untrusted_quantum
+        self.quantum, self.untrusted_quantum, self.untrusted_per_key = quantum, untrusted_quantum, untrusted_per_key
         self._trusted: dict[str, collections.deque[RawMessage]] = {}
-        self._untrusted: collections.deque[RawMessage] = collections.deque()
+        self._untrusted: dict[str, collections.deque[RawMessage]] = {}  # in service order (round-robin)
+        self._untrusted_size = 0
+        self._longest: str | None = None  # the untrusted key with the most queued (kept up on arrival)
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
@@ -101,42 +106,63 @@ class Inbox:
         return cls(cfg.backlog, cfg.per_track_backlog, cfg.untrusted_backlog)
 
     def trust(self, key: str) -> None:
-        """Give ``key`` a queue of its own; what it already has queued in the shared lane moves there, in order
-        (a known track's frames are never served out of order)."""
+        """Give ``key`` a queue of its own among the known tracks, with what it has queued, in order."""
         if key in self._trusted:
             return
         with self._lock:
-            if key in self._trusted:
-                return
-            mine = collections.deque(m for m in self._untrusted if m.key == key)
-            if mine:
-                self._untrusted = collections.deque(m for m in self._untrusted if m.key != key)
-            self._trusted[key] = mine
+            if key not in self._trusted:
+                mine = self._untrusted.pop(key, None) or collections.deque()
+                self._untrusted_size -= len(mine)
+                self._trusted[key] = mine
 
     def distrust(self, key: str) -> None:
-        """The track is gone: its key shares the untrusted lane again (queued messages keep their order)."""
+        """The track is gone: its key is one of the others again (queued messages keep their order)."""
         with self._lock:
             q = self._trusted.pop(key, None)
             if q:
-                self._untrusted.extendleft(reversed(q))
+                self._untrusted[key] = q
+                self._untrusted_size += len(q)
 
-    def put(self, item: RawMessage) -> bool:
+    def put(self, item: RawMessage) -> RawMessage | None:
+        """Queue ``item``; returns the message dropped to keep the bounds (``item`` itself, or the oldest of the
+        longest untrusted queue), or None."""
         with self._lock:
             q = self._trusted.get(item.key)
-            limit = self.per_key if q is not None else self.untrusted_capacity
-            if q is None:
-                q = self._untrusted
-            if len(q) >= limit or self._size >= self.capacity:
-                self.overflow += 1
-                return False
+            if q is not None:
+                if len(q) >= self.per_key or self._size >= self.capacity:
+                    self.overflow += 1
+                    return item
+                dropped = None
+            else:
+                q = self._untrusted.get(item.key)
+                mine = len(q) if q is not None else 0
+                dropped = None
+                if mine >= self.untrusted_per_key:
+                    self.overflow += 1
+                    return item
+                if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
+                    victim = self._untrusted.get(self._longest) if self._longest else None
+                    if victim is None or len(victim) <= mine + 1:
+                        self.overflow += 1
+                        return item
+                    dropped = victim.popleft()
+                    self._untrusted_size -= 1
+                    self._size -= 1
+                    self.overflow += 1
+                if q is None:
+                    q = self._untrusted[item.key] = collections.deque()
+                self._untrusted_size += 1
+                longest = self._untrusted.get(self._longest) if self._longest else None
+                if longest is None or len(q) + 1 > len(longest):
+                    self._longest = item.key
             q.append(item)
             self._size += 1
             if self._size == 1:  # the ingest thread only ever waits on an empty inbox
                 self._lock.notify()
-        return True
+        return dropped
 
     def get_batch(self, timeout: float) -> list[RawMessage]:
-        """One round: up to ``quantum`` messages of every trusted key, then a bounded share of the rest."""
+        """One round: up to ``quantum`` messages of every known track, then a bounded share of the others."""
         with self._lock:
             if not self._size:
                 self._lock.wait(timeout)
@@ -144,25 +170,26 @@ class Inbox:
             for q in self._trusted.values():
                 for _ in range(min(self.quantum, len(q))):
                     out.append(q.popleft())
-            for _ in range(min(max(self.untrusted_quantum, len(out)), len(self._untrusted))):
-                out.append(self._untrusted.popleft())
+            budget = min(max(self.untrusted_quantum, len(out)), self._untrusted_size)
+            for _ in range(budget):
+                key = next(iter(self._untrusted))
+                q = self._untrusted.pop(key)
+                out.append(q.popleft())
+                if q:
+                    self._untrusted[key] = q  # to the end of the rotation
+            self._untrusted_size -= budget
             self._size -= len(out)
         return out
 
     def drain(self) -> list[RawMessage]:
         """Everything still queued (at shutdown)."""
         with self._lock:
-            out = [m for q in self._trusted.values() for m in q] + list(self._untrusted)
+            out = [m for q in self._trusted.values() for m in q] + [m for q in self._untrusted.values() for m in q]
             for q in self._trusted.values():
                 q.clear()
             self._untrusted.clear()
-            self._size = 0
+            self._size = self._untrusted_size = 0
         return out
-
-    @property
-    def trusted_keys(self) -> int:
-        with self._lock:
-            return len(self._trusted)
 
     def __len__(self) -> int:
         return self._size
@@ -178,9 +205,10 @@ def sample_queuer(inbox: Inbox, status, max_payload_bytes: int, kept_payload_byt
             payload = payload[:kept_payload_bytes]
         raw = RawMessage(str(sample.key_expr)[:1024], payload, att.to_bytes()[:1024] if att else None, time.time(),
                          size)
-        if not inbox.put(raw):
-            status.fault("backlog", f"ingest queue full for {escape(raw.key)}: message dropped unrecorded (a flood "
-                         f"costs its own messages)")
+        dropped = inbox.put(raw)
+        if dropped is not None:
+            status.fault("backlog", f"ingest queue full for {escape(dropped.key)}: message dropped unrecorded (a "
+                         f"flood costs its own messages)")
 
     return on_sample
 

@@ -11,6 +11,7 @@ loop goes on.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import sys
 import threading
@@ -103,10 +104,14 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
                 publisher: Publisher, recorder, tap: RecordTap, status: Status, key: str, frame_id: str,
                 status_line: bool) -> None:
     interactive = status_line and sys.stderr.isatty()
+    trimmed = time.monotonic()
     while not stopped.wait(period):
         try:
             now = time.time()
             tracks.expire(now)
+            if time.monotonic() - trimmed > 60.0:  # hand freed heap back to the OS (a flood's buffers, say)
+                trimmed = time.monotonic()
+                release_memory()
             snap = snapshot(status, tracks, scheduler, publisher, recorder, now)
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
             att = publisher.put(key, payload)
@@ -123,6 +128,15 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
             _internal(status, "status", exc)
     if interactive:
         sys.stderr.write("\n")
+
+
+def release_memory() -> None:
+    """glibc's ``malloc_trim(0)`` where there is one: a long session's resident memory follows what it uses,
+    not the high-water mark of a burst (elsewhere: nothing)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,

@@ -56,6 +56,7 @@ class PredictStage:
         self.generator.manual_seed(seed if seed is not None else int(time.time_ns() % 2**62))
         self.checkpoint: Checkpoint = predictor.ckpt
         self.model_id = ""
+        self.max_batch = 1  # the most windows one call will get (the scheduler's batch)
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PredictStage:
@@ -71,12 +72,22 @@ class PredictStage:
         predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, p))  # p: the cell's overrides
         stage = cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed)
         stage.model_id = checkpoint_id(path)
+        stage.max_batch = min(p.max_batch_tracks, cfg.filter.max_tracks)
         return stage
 
     def describe(self) -> str:
         s = self.predictor.sampling
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
                 f"{s.ddim_steps} steps)")
+
+    def warm_up(self, batch: int | None = None) -> float:
+        """One call at the largest batch the scheduler will make: the allocator reaches its working set at
+        start-up, not in the middle of a session (flat memory, no first-time latency spike). Seconds taken."""
+        t0, batch = time.perf_counter(), batch or self.max_batch
+        joints = len(self.checkpoint.skeleton.joint_names)
+        window = np.random.default_rng(0).normal(0.0, 0.3, (batch, self.predictor.observed, joints, 3))
+        self.predictor.predict(window.astype(np.float32), self.hypotheses, torch.Generator().manual_seed(0))
+        return time.perf_counter() - t0
 
     def run(self, jobs: list[PredictionJob]) -> list[PredictionResult]:
         if not jobs:

@@ -136,6 +136,16 @@ def load_mcap_frames(path: str | Path) -> list[tuple[int, str, bytes]]:
     return out
 
 
+def declare_frame_publisher(session, key: str):
+    """A mocap-like publisher that blocks rather than drops when a subscriber's link is congested (Zenoh's
+    default for put is to drop): a replay is a measurement source, and a frame it loses is a frame no
+    subscriber could have recorded."""
+    import zenoh
+
+    return session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_CDR,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 class _Threaded:
     """``start()`` runs :meth:`run` on a daemon thread and returns self; ``stop()`` stops and joins it
     (idempotent, also before start); ``published`` counts the frames sent."""
@@ -256,7 +266,7 @@ class Replayer(_Threaded):
         def publisher(track: str):
             pub = pubs.get(track)
             if pub is None:
-                pub = pubs[track] = self.session.declare_publisher(f"{self.base}/skeleton/{track}")
+                pub = pubs[track] = declare_frame_publisher(self.session, f"{self.base}/skeleton/{track}")
                 seq[track] = 0
             return pub
 
@@ -423,7 +433,7 @@ class RecordingReplayer(_Threaded):
         seq: dict[str, int] = {}
         for p in self.frames:  # declared before the clock starts
             if p.key not in pubs:
-                pubs[p.key] = self.session.declare_publisher(p.key)
+                pubs[p.key] = declare_frame_publisher(self.session, p.key)
                 seq[p.key] = 0
         # the origin of both clocks, read together: frame i leaves at mono0 + due and carries wall0 + stamp
         mono0, wall0 = time.monotonic_ns(), time.time_ns()

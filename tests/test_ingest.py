@@ -82,28 +82,39 @@ def test_up_axis_rotation_is_proper():
 
 def test_inbox_counts_a_flood():
     box = Inbox(capacity=3)
-    assert all(box.put(raw(b"x")) for _ in range(3))
-    assert not box.put(raw(b"x")) and box.overflow == 1
+    assert all(box.put(raw(b"x")) is None for _ in range(3))
+    extra = raw(b"y")
+    assert box.put(extra) is extra and box.overflow == 1
     assert len(box.drain()) == 3
 
 
 def test_inbox_serves_known_tracks_first_and_bounds_everyone_else():
-    box = Inbox(capacity=100_000, per_key=50, untrusted=1000, quantum=8, untrusted_quantum=4)
+    box = Inbox(capacity=100_000, per_key=50, untrusted=1000, quantum=8, untrusted_quantum=4, untrusted_per_key=20)
     box.trust(f"{BASE}/skeleton/good")
-    for i in range(5000):  # a flood on other keys, most of it refused at the door
+    for i in range(5000):  # a flood on 100 other keys, most of it refused at the door
         box.put(raw(b"f", track=f"flood{i % 100}"))
     assert box.overflow == 4000
     box.put(raw(b"g1", track="good"))
     box.put(raw(b"g2", track="good"))
     batch = box.get_batch(0)
     assert [m.payload for m in batch[:2]] == [b"g1", b"g2"]  # the known track is not behind the flood
-    assert len(batch) == 2 + 4  # and the flood gets a bounded share of each round
+    assert len({m.key for m in batch[2:]}) == 4  # the others share a bounded part of each round, a key each
     for i in range(60):
         box.put(raw(bytes([i]), track="good"))
     assert box.overflow == 4010  # a known key floods only its own queue
     box.distrust(f"{BASE}/skeleton/good")
     rest = box.drain()
-    assert len(rest) == 50 + 996 and rest[0].payload == b"\x00"  # nothing queued is lost on distrust
+    good = [m.payload for m in rest if m.key.endswith("/good")]
+    assert len(rest) == 50 + 996 and good == [bytes([i]) for i in range(50)]  # nothing lost on distrust, in order
+
+
+def test_a_person_who_appears_during_a_flood_still_gets_in():
+    box = Inbox(untrusted=100, untrusted_quantum=4, untrusted_per_key=1000)
+    for i in range(1000):
+        box.put(raw(b"f", track=f"flood{i % 3}"))  # the shared lane is full of three flooding keys
+    assert box.put(raw(b"new", track="newcomer")).key.endswith("/flood0")  # room made at a flooder's expense
+    served = [m.payload for _ in range(2) for m in box.get_batch(0)]
+    assert b"new" in served  # and it is served within the first rounds (round-robin over keys)
 
 
 def _frame(t, track="p1", pos=None, now=None):
@@ -126,10 +137,27 @@ def test_track_timing_rules():
     assert table.accept(_frame(now + 0.01), now)[0] is not None
     assert table.accept(_frame(now + 0.9), now)[0] is not None  # 0.89 s gap: the track is reset
     assert table.tracks["p1"].resets == 1 and table.tracks["p1"].history.n == 1
-    assert table.accept(_frame(now, track="p2"), now)[0] is not None
+    for k in range(1, 6):  # both tracks fill a window (5 frames at 50 Hz)
+        table.accept(_frame(now + 0.9 + 0.02 * k), now)
+        table.accept(_frame(now + 0.02 * (k - 1), track="p2"), now)
     assert kinds(table.accept(_frame(now, track="p3"), now)) == ["too_many_tracks"]
     assert table.expire(now + 2.0) == []
     assert sorted(table.expire(now + 3.5)) == ["p1", "p2"]
+
+
+def test_made_up_ids_cannot_lock_a_real_person_out():
+    cfg = FilterSection(max_tracks=3)
+    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    now, heard = 1000.0, []
+    table.listen(lambda event, track: heard.append((event, track)))
+    for k in range(5):  # a real person with a full window
+        table.accept(_frame(now + 0.02 * k, track="real"), now + 0.02 * k)
+    for j in range(50):  # a burst of made-up ids, one frame each
+        table.accept(_frame(now + 0.1, track=f"fake{j}"), now + 0.1 + 0.001 * j)
+    out, faults = table.accept(_frame(now + 0.2, track="newcomer"), now + 0.2)
+    assert out is not None and [f.kind for f in faults] == ["too_many_tracks"] and not faults[0].refused
+    assert "real" in table and "newcomer" in table and len(table) == 3
+    assert ("expired", "fake48") in heard  # the least recently heard of the made-up ones made room
 
 
 def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():
