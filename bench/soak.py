@@ -168,7 +168,7 @@ log: {{status_line: false}}
                                  capture_output=True, text=True, timeout=300)
             for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items():
                 attacks_sent[k] = attacks_sent.get(k, 0) + v
-    time.sleep(3.0)
+    time.sleep(6.0)  # the last tracks expire (track_timeout_s 3 s, checked once a second)
     final = json.loads([r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok][0]
                        .payload.to_string())
     rss_end = rss_mb(edge.pid)

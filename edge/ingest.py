@@ -83,8 +83,9 @@ class Inbox:
     Every other key (a new person, or a flood) has a queue of its own in a shared lane of ``untrusted``
     messages (at most ``untrusted_per_key`` a key), served round-robin one message a key, ``max(
     untrusted_quantum, trusted served)`` messages a round. When that lane is full, the oldest message of
-    its longest queue makes room, so a flood costs only its own messages: a known track keeps its rate
-    and latency, and a person who appears during a flood still gets in. What is dropped is returned by
+    the longest queue of a key already served makes room (a key not yet served is never the one to make
+    room: its first message decides whether it is a track), so a flood costs only its own messages: a
+    known track keeps its rate and latency, and a person who appears during a flood still gets in. What is dropped is returned by
     :meth:`put` (to be counted); the ingest thread never sees it.
     """
 
@@ -95,7 +96,8 @@ class Inbox:
         self._trusted: dict[str, collections.deque[RawMessage]] = {}
         self._untrusted: dict[str, collections.deque[RawMessage]] = {}  # in service order (round-robin)
         self._untrusted_size = 0
-        self._longest: str | None = None  # the untrusted key with the most queued (kept up on arrival)
+        self._longest: str | None = None  # of the untrusted keys served before, the one with the most queued
+        self._served: set[str] = set()  # untrusted keys with a queue that has been served at least once
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
@@ -112,6 +114,7 @@ class Inbox:
         with self._lock:
             if key not in self._trusted:
                 mine = self._untrusted.pop(key, None) or collections.deque()
+                self._served.discard(key)
                 self._untrusted_size -= len(mine)
                 self._trusted[key] = mine
 
@@ -141,7 +144,7 @@ class Inbox:
                     self.overflow += 1
                     return item
                 if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
-                    victim = self._untrusted.get(self._longest) if self._longest else None
+                    victim = self._untrusted.get(self._longest) if self._longest in self._served else None
                     if victim is None or len(victim) <= mine + 1:
                         self.overflow += 1
                         return item
@@ -152,9 +155,10 @@ class Inbox:
                 if q is None:
                     q = self._untrusted[item.key] = collections.deque()
                 self._untrusted_size += 1
-                longest = self._untrusted.get(self._longest) if self._longest else None
-                if longest is None or len(q) + 1 > len(longest):
-                    self._longest = item.key
+                if item.key in self._served:
+                    longest = self._untrusted.get(self._longest) if self._longest else None
+                    if longest is None or len(q) + 1 > len(longest):
+                        self._longest = item.key
             q.append(item)
             self._size += 1
             if self._size == 1:  # the ingest thread only ever waits on an empty inbox
@@ -177,6 +181,12 @@ class Inbox:
                 out.append(q.popleft())
                 if q:
                     self._untrusted[key] = q  # to the end of the rotation
+                    self._served.add(key)  # from now on it may have to make room
+                    longest = self._untrusted.get(self._longest) if self._longest in self._served else None
+                    if longest is None or len(q) > len(longest):
+                        self._longest = key
+                else:
+                    self._served.discard(key)
             self._untrusted_size -= budget
             self._size -= len(out)
         return out
@@ -188,6 +198,7 @@ class Inbox:
             for q in self._trusted.values():
                 q.clear()
             self._untrusted.clear()
+            self._served.clear()
             self._size = self._untrusted_size = 0
         return out
 

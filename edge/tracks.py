@@ -80,18 +80,8 @@ class TrackTable:
         faults: list[Fault] = []
         if track is None:
             if len(self.tracks) >= cfg.max_tracks:
-                # a full table gives way only to a track that has not filled a window yet, the one heard from
-                # least recently: a burst of made-up ids cannot lock a real person out, nor evict one
-                weakest = min((t for t in self.tracks.values() if not t.history.ready()),
-                              key=lambda t: t.last_received, default=None)
-                if weakest is None:
-                    return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks), each "
-                                        f"with a full window", frame.raw, frame.track_id)]
-                del self.tracks[weakest.track_id]
-                events.append(("expired", weakest.track_id))
-                faults.append(Fault("too_many_tracks", f"{len(self.tracks) + 1} tracks already (max_tracks): track "
-                                    f"{weakest.track_id!r}, without a full window, dropped to make room",
-                                    frame.raw, frame.track_id, refused=False))
+                return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
+                                    frame.track_id)]
             track = self.tracks[frame.track_id] = self._new(frame.track_id)
             events.append(("appeared", frame.track_id))
             log.info("track %s appeared", frame.track_id)

@@ -112,7 +112,10 @@ def test_a_person_who_appears_during_a_flood_still_gets_in():
     box = Inbox(untrusted=100, untrusted_quantum=4, untrusted_per_key=1000)
     for i in range(1000):
         box.put(raw(b"f", track=f"flood{i % 3}"))  # the shared lane is full of three flooding keys
-    assert box.put(raw(b"new", track="newcomer")).key.endswith("/flood0")  # room made at a flooder's expense
+        if i == 10:
+            box.get_batch(0)  # each has been served once (and refused, say)
+    for i in range(5):  # a newcomer is never the one to make room before its first message is looked at
+        assert "/flood" in box.put(raw(b"new", track="newcomer")).key  # room made at a flooder's expense
     served = [m.payload for _ in range(2) for m in box.get_batch(0)]
     assert b"new" in served  # and it is served within the first rounds (round-robin over keys)
 
@@ -143,21 +146,6 @@ def test_track_timing_rules():
     assert kinds(table.accept(_frame(now, track="p3"), now)) == ["too_many_tracks"]
     assert table.expire(now + 2.0) == []
     assert sorted(table.expire(now + 3.5)) == ["p1", "p2"]
-
-
-def test_made_up_ids_cannot_lock_a_real_person_out():
-    cfg = FilterSection(max_tracks=3)
-    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
-    now, heard = 1000.0, []
-    table.listen(lambda event, track: heard.append((event, track)))
-    for k in range(5):  # a real person with a full window
-        table.accept(_frame(now + 0.02 * k, track="real"), now + 0.02 * k)
-    for j in range(50):  # a burst of made-up ids, one frame each
-        table.accept(_frame(now + 0.1, track=f"fake{j}"), now + 0.1 + 0.001 * j)
-    out, faults = table.accept(_frame(now + 0.2, track="newcomer"), now + 0.2)
-    assert out is not None and [f.kind for f in faults] == ["too_many_tracks"] and not faults[0].refused
-    assert "real" in table and "newcomer" in table and len(table) == 3
-    assert ("expired", "fake48") in heard  # the least recently heard of the made-up ones made room
 
 
 def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():
