@@ -37,7 +37,10 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
         out, _ = proc.communicate(timeout=60)
         client.close()
     assert proc.returncode == 0, out.decode()[-3000:]
-    rate = len(window) / 6.0
+    # while the person is in view: the replay pauses 1 s between clips (the track resets and refills its
+    # 0.5 s window), which is no prediction to make
+    gaps = np.diff(window)
+    rate = (len(window) - 1) / (window[-1] - window[0] - gaps[gaps > 0.5].sum())
     msg = messages.decode(preds.samples[-1][1], messages.PREDICTION)
     assert msg.hypotheses == 50 and msg.horizon == 100 and len(msg.joint_names) == 17
     assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
