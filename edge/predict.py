@@ -49,14 +49,14 @@ class PredictionResult:
 
 class PredictStage:
     def __init__(self, predictor: MotionPredictor, hypotheses: int, rotation: CellRotation,
-                 seed: int | None = None):
+                 seed: int | None = None, model_id: str = "", max_batch: int = 1):
         self.predictor, self.hypotheses = predictor, hypotheses
         self.rotation = rotation
         self.generator = torch.Generator()
         self.generator.manual_seed(seed if seed is not None else int(time.time_ns() % 2**62))
         self.checkpoint: Checkpoint = predictor.ckpt
-        self.model_id = ""
-        self.max_batch = 1  # the most windows one call will get (the scheduler's batch)
+        self.model_id = model_id  # how predictions name the model (checkpoint_id)
+        self.max_batch = max_batch  # the most windows one call will get (the scheduler's batch)
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PredictStage:
@@ -70,10 +70,8 @@ class PredictStage:
             raise ConfigError(cfg.source_file, "predictor.checkpoint", str(exc)) from None
         torch.set_num_threads(p.threads)
         predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, p))  # p: the cell's overrides
-        stage = cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed)
-        stage.model_id = checkpoint_id(path)
-        stage.max_batch = min(p.max_batch_tracks, cfg.filter.max_tracks)
-        return stage
+        return cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed,
+                   checkpoint_id(path), min(p.max_batch_tracks, cfg.filter.max_tracks))
 
     def describe(self) -> str:
         s = self.predictor.sampling

@@ -83,6 +83,3 @@ class PredictionScheduler:
                 s.previous, s.previous_stamp = r.model_frame, r.stamp
             self._behind_since = (self._behind_since or done) if late else None
             self.keeping_up = self._behind_since is None or done - self._behind_since < 1.0
-
-    def __len__(self) -> int:
-        return len(self._state)

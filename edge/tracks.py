@@ -144,8 +144,3 @@ class TrackTable:
         with self._lock:
             t = self.tracks.get(track_id)
             return None if t is None or t.history.newest is None else t.history.latest().copy()
-
-    def resets(self, track_id: str) -> int:
-        with self._lock:
-            t = self.tracks.get(track_id)
-            return 0 if t is None else t.resets
