@@ -82,7 +82,8 @@ class Streamer:
 
     def stream(self, tracks: dict[str, np.ndarray], seconds: float, rate: float = 120.0, clip_rate: float = 50.0,
                valid_fn=None, between=None) -> None:
-        """``tracks``: track -> clip [T, J, 3] at ``clip_rate``; interpolated to ``rate`` and sent in real time."""
+        """``tracks``: track -> clip [T, J, 3] at ``clip_rate``; interpolated to ``rate`` and sent in real time,
+        forwards then backwards past the clip's end."""
         start = time.time()
         n = int(seconds * rate)
         for i in range(n):
@@ -92,9 +93,11 @@ class Streamer:
                 time.sleep(delay)
             t = due  # the capture time: a mocap clock ticks evenly even when this sender is late
             for track, clip in tracks.items():
-                x = (i / rate) * clip_rate
-                a = int(x) % (len(clip) - 1)
-                w = x - int(x)
+                # past the clip's end it plays backwards (and so on): a person never teleports
+                x = (i / rate) * clip_rate % (2 * (len(clip) - 1))
+                x = x if x <= len(clip) - 1 else 2 * (len(clip) - 1) - x
+                a = min(int(x), len(clip) - 2)
+                w = x - a
                 pos = (1 - w) * clip[a] + w * clip[a + 1]
                 valid = valid_fn(track, i) if valid_fn else None
                 self.put(track, self.frame(track, t, pos, valid))
