@@ -17,8 +17,9 @@ from .config import CellConfig, load_config
 from .ingest import FrameDecoder, Inbox, sample_queuer
 from .predict import PredictStage
 from .publish import Publisher
-from .record import RecordTap, Recorder, open_recorder
+from .record import Recorder, RecordTap, open_recorder
 from .schedule import PredictionScheduler
+from .score import SelfScorer
 from .session import open_session
 from .status import Status, setup_logging
 from .tracks import TrackTable
@@ -35,16 +36,15 @@ class EdgeApp:
         self.model_joints = list(self.ckpt.skeleton.joint_names)
         self.decoder = FrameDecoder.from_config(cfg, self.model_joints, self.stage.rotation)
         self.inbox = Inbox.from_config(cfg.ingest)
-        self.tracks = TrackTable(len(self.model_joints), self.predictor.observed, self.predictor.rate, cfg.filter)
-        self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, self.predictor.rate)
-        self.status = Status(cfg.predictor.rate_hz)
-        self.running, self.stopped = threading.Event(), threading.Event()
+        p, step = self.predictor, 1.0 / self.predictor.rate
+        self.tracks = TrackTable(len(self.model_joints), p.observed, p.rate, cfg.filter, p.horizon * step + 0.5)
+        self.scorer = SelfScorer(p.horizon, step, self.stage.envelope)  # the tracks retain its truth (a horizon)
+        self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, p.rate)
+        self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
         self.recorder: Recorder | None = None
-        self.publisher: Publisher | None = None
-        self.source = self.tap = None
-        self.threads: list[threading.Thread] = []
-        self._declared: list = []
+        self.publisher = self.source = self.tap = None  # Publisher, ReplaySource (a replay source), RecordTap
+        self.threads, self._declared = [], []
 
     def start(self) -> EdgeApp:
         try:
@@ -62,6 +62,7 @@ class EdgeApp:
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
                              self.ckpt.skeleton.parents, self.stage.rotation)
         for listener in (self.scheduler.on_track_event, self.publisher.on_track_event, self.tap.on_track_event,
+                         self.scorer.on_track_event,
                          lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track)):
             self.tracks.listen(listener)
         self.running.set()
@@ -69,9 +70,10 @@ class EdgeApp:
                 ("ingest", loops.ingest_loop, self.running, self.inbox, self.decoder, self.tracks, self.tap,
                  self.status),
                 ("predict", loops.predict_loop, self.running, self.scheduler, self.tracks, self.stage, self.publisher,
-                 self.tap, self.status, self.model_joints, cfg.skeleton.frame_id, self.model_id),
+                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.model_id),
+                ("score", loops.score_loop, self.running, self.scorer, self.tracks, self.status),
                 ("status", loops.status_loop, self.stopped, cfg.log.status_period_s, self.tracks, self.scheduler,
-                 self.publisher, self.recorder, self.tap, self.status, f"{base}/predictor/status",
+                 self.publisher, self.recorder, self.tap, self.status, self.scorer, f"{base}/predictor/status",
                  cfg.skeleton.frame_id, cfg.log.status_line)):
             self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
             self.threads[-1].start()
@@ -88,7 +90,7 @@ class EdgeApp:
         return self
 
     def snapshot(self) -> dict:
-        return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder)
+        return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder, self.scorer)
 
     def stop(self) -> None:
         if self.stopped.is_set():
@@ -99,15 +101,14 @@ class EdgeApp:
         for d in self._declared:
             try:
                 d.undeclare()
-            except zenoh.ZError as exc:
+            except zenoh.ZError as exc:  # the session is closing anyway
                 log.debug("undeclare: %s", exc)
         self.running.clear()
         for t in self.threads:
             t.join(10)
-        if self.publisher is not None:
-            self.publisher.close()
-        if self.recorder:
-            self.recorder.close()
+        for closing in (self.publisher, self.recorder):
+            if closing is not None:
+                closing.close()
         if self._own_session and self.session is not None:
             self.session.close()
         if self.publisher is not None:

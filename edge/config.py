@@ -99,13 +99,16 @@ class FilterSection:
     max_gap_s: float = 0.5  # a longer gap in a track's capture times resets the track
     track_timeout_s: float = 3.0  # a track with no frame for this long (receive time) expires
     max_tracks: int = 16
+    # with max_tracks reached, a track that never filled a window and has sent nothing for this long
+    # (receive time) gives its place to a new one: ids that sent a frame or two cannot keep a person out
+    evict_silent_s: float = 0.5
     future_tolerance_s: float = 1.0  # capture stamps more than this ahead of the local clock are refused
     max_age_s: float = 10.0  # capture stamps more than this behind the local clock are refused
     max_abs_coordinate: float = 50.0  # m; beyond it a coordinate is absurd
 
     def __post_init__(self):
         for name in ("measurement_std", "process_std", "gate_sigma", "max_gap_s", "track_timeout_s",
-                     "future_tolerance_s", "max_age_s", "max_abs_coordinate"):
+                     "evict_silent_s", "future_tolerance_s", "max_age_s", "max_abs_coordinate"):
             require(getattr(self, name) > 0, name, f"must be positive, got {getattr(self, name)}")
         require(self.reinit_after >= 1, "reinit_after", "must be at least 1")
         require(self.max_tracks >= 1, "max_tracks", "must be at least 1")
@@ -122,6 +125,10 @@ class PredictorSection(SamplingOverrides):
     threads: int = 2
     max_batch_tracks: int = 8
     seed: int | None = None
+    envelope: Literal["joint", "body"] = "joint"  # what radius90 promises: each joint inside, or the whole body
+    recalibrate: bool = True  # adapt the calibrated radius online to the coverage this cell shows
+    recalibration_rate: float = 0.03  # step of the online adaptation (log-radius per scored prediction)
+    envelope_scale: float = 1.0  # the calibrated radius at start is multiplied by this (benchmarks: a wrong start)
 
     def __post_init__(self):
         super().__post_init__()
@@ -129,6 +136,10 @@ class PredictorSection(SamplingOverrides):
         require(0 < self.rate_hz <= 100, "rate_hz", f"must be in (0, 100], got {self.rate_hz}")
         require(self.threads >= 1, "threads", "must be at least 1")
         require(self.max_batch_tracks >= 1, "max_batch_tracks", "must be at least 1")
+        require(self.envelope in ("joint", "body"), "envelope", f"must be joint or body, got {self.envelope!r}")
+        require(0 < self.recalibration_rate <= 1, "recalibration_rate", f"must be in (0, 1], got "
+                f"{self.recalibration_rate}")
+        require(0.05 <= self.envelope_scale <= 20, "envelope_scale", f"must be in [0.05, 20], got {self.envelope_scale}")
 
 
 @dataclass

@@ -82,7 +82,8 @@ class Inbox:
     own (at most ``per_key`` messages), served first, round-robin, ``quantum`` messages a key per round.
     Every other key (a new person, or a flood) has a queue of its own in a shared lane of ``untrusted``
     messages (at most ``untrusted_per_key`` a key), served round-robin one message a key, ``max(
-    untrusted_quantum, trusted served)`` messages a round. When that lane is full, the oldest message of
+    untrusted_quantum, trusted served)`` messages a round; a key whose first message has not been looked at
+    yet goes before every other, so a person who appears during a flood is accepted within a round. When that lane is full, the oldest message of
     the longest queue of a key already served makes room (a key not yet served is never the one to make
     room: its first message decides whether it is a track), so a flood costs only its own messages: a
     known track keeps its rate and latency, and a person who appears during a flood still gets in. What is dropped is returned by
@@ -98,6 +99,7 @@ class Inbox:
         self._untrusted_size = 0
         self._longest: str | None = None  # of the untrusted keys served before, the one with the most queued
         self._served: set[str] = set()  # untrusted keys with a queue that has been served at least once
+        self._fresh: dict[str, None] = {}  # untrusted keys whose first message waits, oldest first
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
@@ -115,6 +117,7 @@ class Inbox:
             if key not in self._trusted:
                 mine = self._untrusted.pop(key, None) or collections.deque()
                 self._served.discard(key)
+                self._fresh.pop(key, None)
                 self._untrusted_size -= len(mine)
                 self._trusted[key] = mine
 
@@ -154,6 +157,8 @@ class Inbox:
                     self.overflow += 1
                 if q is None:
                     q = self._untrusted[item.key] = collections.deque()
+                    if item.key not in self._served:
+                        self._fresh[item.key] = None
                 self._untrusted_size += 1
                 if item.key in self._served:
                     longest = self._untrusted.get(self._longest) if self._longest else None
@@ -176,7 +181,8 @@ class Inbox:
                     out.append(q.popleft())
             budget = min(max(self.untrusted_quantum, len(out)), self._untrusted_size)
             for _ in range(budget):
-                key = next(iter(self._untrusted))
+                key = next(iter(self._fresh)) if self._fresh else next(iter(self._untrusted))
+                self._fresh.pop(key, None)
                 q = self._untrusted.pop(key)
                 out.append(q.popleft())
                 if q:
@@ -199,6 +205,7 @@ class Inbox:
                 q.clear()
             self._untrusted.clear()
             self._served.clear()
+            self._fresh.clear()
             self._size = self._untrusted_size = 0
         return out
 

@@ -1,7 +1,9 @@
-"""The three threads of ``edge-predict``: how data flows between the stages, one way.
+"""The four threads of ``edge-predict``: how data flows between the stages, one way.
 
     Zenoh callback -> Inbox -> [ingest]  decode/validate -> tracks (Kalman filter, history) -> tap
-    [predict]  scheduler: who is due -> tracks' windows -> model -> publisher -> tap
+    [predict]  scheduler: who is due -> tracks' windows -> model (envelope) -> publisher -> tap, scorer
+    [score]    4 times a second: predictions whose horizon has passed -> scored against the tracks' filtered
+               frames -> the envelope's online recalibration, the live scores
     [status]   once a second: track expiry (events to the listeners), status message and line, fault log
 
 Each loop only hands objects from one stage to the next; every stage keeps its own state.
@@ -23,6 +25,7 @@ from .predict import PredictStage
 from .publish import Publisher, prediction_message, status_message
 from .record import RecordTap
 from .schedule import PredictionScheduler
+from .score import SelfScorer
 from .status import Status
 from .tracks import TrackTable
 
@@ -69,8 +72,8 @@ def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, t
 
 
 def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, stage: PredictStage,
-                 publisher: Publisher, tap: RecordTap, status: Status, joint_names: list[str], frame_id: str,
-                 model_id: str) -> None:
+                 publisher: Publisher, tap: RecordTap, status: Status, scorer: SelfScorer, joint_names: list[str],
+                 frame_id: str, model_id: str) -> None:
     step = scheduler.step
     while running.is_set():
         try:
@@ -84,8 +87,8 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
             status.computed(wall, results[0].compute_s)
             for r in results:
                 key = publisher.prediction_key(r.track_id)
-                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, model_id),
-                                          messages.PREDICTION)
+                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, model_id,
+                                                             stage.envelope.guarantee), messages.PREDICTION)
                 att = publisher.put(key, payload)
                 sent = messages.from_ns(att.source_timestamp)
                 status.predicted(sent, sent - r.stamp)
@@ -95,14 +98,25 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
                     if newest is not None:
                         tap.scene(r.track_id, r.stamp, newest, r.hypotheses, wall)
             scheduler.finished(results, done)
+            scorer.submit(results)
         except Exception as exc:
             _internal(status, "predict", exc)
             time.sleep(0.1)
 
 
+def score_loop(running: threading.Event, scorer: SelfScorer, tracks: TrackTable, status: Status,
+               period: float = 0.25) -> None:
+    while running.is_set():
+        time.sleep(period)
+        try:
+            scorer.score(tracks.truth, tracks.newest_stamps(), time.time())
+        except Exception as exc:
+            _internal(status, "score", exc)
+
+
 def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
-                publisher: Publisher, recorder, tap: RecordTap, status: Status, key: str, frame_id: str,
-                status_line: bool) -> None:
+                publisher: Publisher, recorder, tap: RecordTap, status: Status, scorer: SelfScorer, key: str,
+                frame_id: str, status_line: bool) -> None:
     interactive = status_line and sys.stderr.isatty()
     trimmed = time.monotonic()
     while not stopped.wait(period):
@@ -112,7 +126,7 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
             if time.monotonic() - trimmed > 60.0:  # hand freed heap back to the OS (a flood's buffers, say)
                 trimmed = time.monotonic()
                 release_memory()
-            snap = snapshot(status, tracks, scheduler, publisher, recorder, now)
+            snap = snapshot(status, tracks, scheduler, publisher, recorder, scorer, now)
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
             att = publisher.put(key, payload)
             tap.status(key, payload, att, now)
@@ -140,8 +154,13 @@ def release_memory() -> None:
 
 
 def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,
-             recorder, now: float | None = None) -> dict:
+             recorder, scorer: SelfScorer | None = None, now: float | None = None) -> dict:
     """The status figures with what the other stages say of themselves (recorder: None when not recording)."""
-    return status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
+    now = time.time() if now is None else now
+    snap = status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
                            publishers=len(publisher) if publisher else 0,
                            recording=recorder.status() if recorder else None)
+    if scorer is not None:
+        snap["envelope"] = scorer.envelope.state(scorer.step)
+        snap["live_scores"] = scorer.snapshot(now)
+    return snap

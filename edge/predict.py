@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,11 +12,14 @@ import numpy as np
 import torch
 
 from .config import CellConfig
+from .envelope import Envelope
 from .ingest import CellRotation
+from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from .model.motion import envelope
 from .model.predictor import MotionPredictor, SamplingConfig
 from .typedconfig import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 def checkpoint_id(path: Path) -> str:
@@ -43,13 +47,14 @@ class PredictionResult:
     hypotheses: np.ndarray  # [K, F, J, 3] cell frame
     model_frame: np.ndarray  # [K, F, J, 3] model frame (kept for the next warm start)
     mean: np.ndarray  # [F, J, 3]
-    radius90: np.ndarray  # [F, J]
+    radius90: np.ndarray  # [F, J] the envelope's radius (see edge.envelope)
     compute_s: float
+    observed_last: np.ndarray | None = None  # [J, 3] model frame: the newest observed pose
 
 
 class PredictStage:
     def __init__(self, predictor: MotionPredictor, hypotheses: int, rotation: CellRotation,
-                 seed: int | None = None, model_id: str = "", max_batch: int = 1):
+                 seed: int | None = None, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None):
         self.predictor, self.hypotheses = predictor, hypotheses
         self.rotation = rotation
         self.generator = torch.Generator()
@@ -57,6 +62,7 @@ class PredictStage:
         self.checkpoint: Checkpoint = predictor.ckpt
         self.model_id = model_id  # how predictions name the model (checkpoint_id)
         self.max_batch = max_batch  # the most windows one call will get (the scheduler's batch)
+        self.envelope = envelope or Envelope(checkpoint_calibration(self.checkpoint), predictor.horizon)
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PredictStage:
@@ -68,15 +74,24 @@ class PredictStage:
             ckpt = load_checkpoint(path)
         except CheckpointError as exc:
             raise ConfigError(cfg.source_file, "predictor.checkpoint", str(exc)) from None
+        try:
+            calibration = checkpoint_calibration(ckpt)
+        except ValueError as exc:
+            raise ConfigError(cfg.source_file, "predictor.checkpoint", f"{path}: {exc}") from None
+        if calibration is None:
+            log.warning("%s has no calibration (trainer calibrate): radius90 holds 90%% of the hypotheses, with no "
+                        "promise about the truth", path.name)
         torch.set_num_threads(p.threads)
         predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, p))  # p: the cell's overrides
+        envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
+                            p.envelope_scale)
         return cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed,
-                   checkpoint_id(path), min(p.max_batch_tracks, cfg.filter.max_tracks))
+                   checkpoint_id(path), min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
 
     def describe(self) -> str:
         s = self.predictor.sampling
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
-                f"{s.ddim_steps} steps)")
+                f"{s.ddim_steps} steps; envelope {self.envelope.guarantee})")
 
     def warm_up(self, batch: int | None = None) -> float:
         """One call at the largest batch the scheduler will make: the allocator reaches its working set at
@@ -97,7 +112,7 @@ class PredictStage:
         shift = np.array([j.shift for j in jobs]) if warm else 0
         hyps = self.predictor.predict(observed, self.hypotheses, self.generator, previous=previous, shift=shift)
         cell = self.rotation.to_cell(hyps)
-        mean, radius = envelope(cell)
+        mean, radius = self.envelope(cell)
         dt = time.perf_counter() - t0
-        return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt)
+        return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1])
                 for i, j in enumerate(jobs)]

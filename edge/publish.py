@@ -22,14 +22,14 @@ log = logging.getLogger(__name__)
 
 
 def prediction_message(result: PredictionResult, joint_names: list[str], step_s: float, frame_id: str,
-                       model_id: str):
+                       model_id: str, envelope: str = ""):
     k, f = result.hypotheses.shape[:2]
     return messages.msg_class(messages.PREDICTION)(
         header=messages.header(result.stamp, frame_id), track_id=result.track_id, joint_names=list(joint_names),
         step=messages.duration(step_s), hypotheses=k, horizon=f,
         positions=np.ascontiguousarray(result.hypotheses, np.float32).reshape(-1),
         mean=np.ascontiguousarray(result.mean, np.float32).reshape(-1),
-        radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1), model=model_id)
+        radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1), model=model_id, envelope=envelope)
 
 
 def status_message(s: dict, t: float, frame_id: str):
@@ -48,7 +48,25 @@ def status_message(s: dict, t: float, frame_id: str):
         fault_kinds=list(s["faults"]), fault_counts=np.array(list(s["faults"].values()), np.uint64),
         recording_state=rec["state"], recording_error=rec["error"] or "",
         recording_failed_since=num(rec["failed_since"]), recording_dropped=rec["dropped"],
-        publishers=s["publishers"], recording_channels=rec["channels"])
+        publishers=s["publishers"], recording_channels=rec["channels"], **_scores(s, num))
+
+
+def _scores(s: dict, num) -> dict:
+    """The envelope and live-score fields of PredictorStatus (NaN and zeros where nothing was scored)."""
+    env = s.get("envelope") or {"mode": "hypotheses", "coverage_target": None, "multiplier": {}}
+    live = s.get("live_scores") or {"last_window": {}, "session": {}, "tracks": {}, "unscored": 0}
+    minute, session, tracks = live["last_window"], live["session"], live["tracks"]
+    out = {"envelope_mode": env["mode"], "coverage_target": num(env["coverage_target"]),
+           "envelope_multiplier": np.array(list(env["multiplier"].values()), np.float32),
+           "predictions_scored": session.get("scored", 0), "predictions_unscored": live["unscored"],
+           "scored_tracks": list(tracks)}
+    for field in ("coverage", "body_coverage", "ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde"):
+        out[f"{field}_last_minute"] = num(minute.get(field))
+    for field in ("coverage", "ade", "ade_median", "zero_velocity_ade"):
+        out[f"{field}_session"] = num(session.get(field))
+    for field in ("ade", "zero_velocity_ade", "coverage"):
+        out[f"track_{field}_last_minute"] = np.array([num(t[field]) for t in tracks.values()], np.float32)
+    return out
 
 
 class Publisher:

@@ -146,7 +146,19 @@ class Status:
             recording += f" dropped {rec['dropped']}"
         return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s"
                 f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {ms(s['latency_p50_ms'])} ms "
-                f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {recording} | faults {faults}")
+                f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {Status.score_line(s)}"
+                f"{recording} | faults {faults}")
+
+    @staticmethod
+    def score_line(s: dict) -> str:
+        """The last minute's live score: ADE against standing still, and the envelope's coverage."""
+        live = (s.get("live_scores") or {}).get("last_window") or {}
+        if not live.get("scored"):
+            return ""
+        ade, zero, cover = live["ade"], live["zero_velocity_ade"], live["coverage"]
+        target = (s.get("envelope") or {}).get("coverage_target")
+        return (f"ADE {ade:.3f} vs still {zero:.3f} ({(ade / zero - 1) * 100:+.0f}%) | cover {cover:.2f}"
+                f"{f'/{target:.2f}' if target else ''} | ")
 
 
 class EscapingFormatter(logging.Formatter):

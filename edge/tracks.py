@@ -42,8 +42,8 @@ class Track:
 
 
 class TrackTable:
-    def __init__(self, joints: int, observed: int, rate: float, cfg: FilterSection):
-        self.joints, self.observed, self.rate, self.cfg = joints, observed, rate, cfg
+    def __init__(self, joints: int, observed: int, rate: float, cfg: FilterSection, retain_s: float = 0.0):
+        self.joints, self.observed, self.rate, self.cfg, self.retain_s = joints, observed, rate, cfg, retain_s
         self.tracks: dict[str, Track] = {}
         self._lock = threading.Lock()
         self._listeners: list[TrackListener] = []
@@ -58,7 +58,8 @@ class TrackTable:
                 listener(event, track_id)
 
     def _new(self, track_id: str) -> Track:
-        return Track(track_id, JointFilter(self.joints, self.cfg), MotionHistory(self.joints, self.observed, self.rate))
+        return Track(track_id, JointFilter(self.joints, self.cfg), MotionHistory(self.joints, self.observed, self.rate,
+                                                                              retain_s=self.retain_s))
 
     def accept(self, frame: Frame, now: float) -> tuple[FilterOutput | None, list[Fault]]:
         """Check the frame's timing, filter it and append it to its track's history."""
@@ -79,7 +80,7 @@ class TrackTable:
         track = self.tracks.get(frame.track_id)
         faults: list[Fault] = []
         if track is None:
-            if len(self.tracks) >= cfg.max_tracks:
+            if len(self.tracks) >= cfg.max_tracks and not self._evict_silent(frame.track_id, now, events):
                 return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
                                     frame.track_id)]
             track = self.tracks[frame.track_id] = self._new(frame.track_id)
@@ -112,6 +113,20 @@ class TrackTable:
             track.history.push(frame.stamp, out.positions)
         return out, faults
 
+    def _evict_silent(self, newcomer: str, now: float, events: list) -> bool:
+        """Make room for ``newcomer`` by dropping the longest-silent track that never filled a window, if one has
+        been silent for ``evict_silent_s`` (a person being tracked sends frames many times a second)."""
+        silent = [(t.last_received, k) for k, t in self.tracks.items()
+                  if not t.history.ready() and now - t.last_received > self.cfg.evict_silent_s]
+        if not silent:
+            return False
+        gone = min(silent)[1]
+        del self.tracks[gone]
+        events.append(("expired", gone))
+        log.info("track %s evicted: silent for %.2f s without a full window, its place goes to %s", gone,
+                 now - min(silent)[0], newcomer)
+        return True
+
     def expire(self, now: float) -> list[str]:
         with self._lock:
             gone = [k for k, t in self.tracks.items() if now - t.last_received > self.cfg.track_timeout_s]
@@ -133,11 +148,22 @@ class TrackTable:
         with self._lock:
             return {k: t.history.newest for k, t in self.tracks.items() if t.history.ready()}
 
+    def newest_stamps(self) -> dict[str, float]:
+        """Track id -> capture stamp of its newest frame, for every track with one."""
+        with self._lock:
+            return {k: t.history.newest for k, t in self.tracks.items() if t.history.n}
+
     def windows(self, track_ids: list[str]) -> dict[str, tuple[float, np.ndarray]]:
         """Track id -> (newest stamp, observed window at the model's rate), for those still ready."""
         with self._lock:
             return {k: self.tracks[k].history.window() for k in track_ids
                     if k in self.tracks and self.tracks[k].history.ready()}
+
+    def truth(self, track_id: str, times: np.ndarray) -> np.ndarray | None:
+        """The track's filtered frames (model frame) at the capture ``times``, if its history spans them."""
+        with self._lock:
+            t = self.tracks.get(track_id)
+            return None if t is None else t.history.between(times)
 
     def newest_pose(self, track_id: str) -> np.ndarray | None:
         """A copy of the track's newest filtered pose (model frame), if it has one."""

@@ -66,3 +66,27 @@ def test_distill_makes_a_one_step_student_that_follows_its_teacher(tiny_checkpoi
     monkeypatch.undo()
     assert main(["distill", "--config", str(_config(tmp_path, tiny_checkpoint, out, steps=3, iterations=1))]) == 0
     assert _fingerprint(pairs)[2] != made[2] and "making it afresh" in caplog.text
+
+
+def test_distillation_never_trains_on_the_teachers_validation_clips(tiny_checkpoint, tmp_path, monkeypatch):
+    import trainer.distill
+    from edge.model.checkpoint import save_checkpoint
+    from trainer.data.dataset import load_dataset
+
+    teacher = load_checkpoint(tiny_checkpoint)
+    data = load_dataset(SAMPLE)
+    every = [f"{s}/{c}" for s, c, _ in data.sequences(data.subjects(teacher.info.get("train_subjects") or "train"))]
+    held = every[::2]  # pretend training held out every other clip
+    teacher.info = dict(teacher.info) | {"validation_clips": held}
+    path = tmp_path / "teacher.safetensors"
+    save_checkpoint(path, teacher)
+    seen = []
+    real = trainer.distill.WindowSampler
+
+    def watching(dataset, subjects, frames):  # the real sampler; we only note which clips it draws from
+        seen.extend(f"{s}/{c}" for s, c, _ in dataset.sequences(subjects))
+        return real(dataset, subjects, frames)
+
+    monkeypatch.setattr(trainer.distill, "WindowSampler", watching)
+    assert main(["distill", "--config", str(_config(tmp_path, path, tmp_path / "student", iterations=1))]) == 0
+    assert seen and not set(seen) & set(held) and set(seen) == set(every) - set(held)

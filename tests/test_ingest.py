@@ -116,8 +116,22 @@ def test_a_person_who_appears_during_a_flood_still_gets_in():
             box.get_batch(0)  # each has been served once (and refused, say)
     for i in range(5):  # a newcomer is never the one to make room before its first message is looked at
         assert "/flood" in box.put(raw(b"new", track="newcomer")).key  # room made at a flooder's expense
-    served = [m.payload for _ in range(2) for m in box.get_batch(0)]
-    assert b"new" in served  # and it is served within the first rounds (round-robin over keys)
+    assert box.get_batch(0)[0].payload == b"new"  # and its first message goes before the flood's
+
+
+def test_new_keys_are_looked_at_before_the_flood_that_came_first():
+    box = Inbox(untrusted=4000, untrusted_quantum=8, untrusted_per_key=1000)
+    for i in range(2000):  # 200 flooding keys, ten messages each, already served once
+        box.put(raw(b"f", track=f"flood{i % 200}"))
+    while len({m.key for m in box.get_batch(0)}) == 8 and len(box) > 1000:
+        pass
+    box.put(raw(b"a", track="person"))
+    box.put(raw(b"b", track="person"))
+    first = box.get_batch(0)
+    assert first[0].payload == b"a"  # one message of the newcomer first: is it a track?
+    assert b"b" not in [m.payload for m in first]  # then it waits its turn like every other unknown key
+    box.put(raw(b"c", track="other"))
+    assert box.get_batch(0)[0].payload == b"c"
 
 
 def _frame(t, track="p1", pos=None, now=None):
@@ -146,6 +160,30 @@ def test_track_timing_rules():
     assert kinds(table.accept(_frame(now, track="p3"), now)) == ["too_many_tracks"]
     assert table.expire(now + 2.0) == []
     assert sorted(table.expire(now + 3.5)) == ["p1", "p2"]
+
+
+def test_ids_that_sent_a_frame_or_two_cannot_keep_a_person_out():
+    cfg = FilterSection(max_tracks=3, track_timeout_s=3.0, evict_silent_s=0.5, max_age_s=10.0)
+    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    events = []
+    table.listen(lambda event, track: events.append((event, track)))
+    now = 1000.0
+    for k in range(5):  # a real person with a full window ...
+        table.accept(_frame(now + 0.02 * k, track="person"), now + 0.02 * k)
+    for j in range(10):  # ... and an attacker's burst of ids, one frame each: two get in
+        table.accept(_frame(now + 0.1, track=f"forged{j}"), now + 0.1)
+    assert sorted(table.tracks) == ["forged0", "forged1", "person"]
+    refused = table.accept(_frame(now + 0.3, track="newcomer"), now + 0.3)  # they are not silent yet
+    assert [f.kind for f in refused[1]] == ["too_many_tracks"]
+    out, faults = table.accept(_frame(now + 0.7, track="newcomer"), now + 0.7)  # 0.6 s silent: one makes room
+    assert out is not None and not faults and "newcomer" in table.tracks and "forged0" not in table.tracks
+    assert ("expired", "forged0") in events  # the other stages forget it as if it had expired
+    later = now + 2.0
+    assert table.accept(_frame(later, track="other"), later)[0] is not None  # forged1 made room
+    assert sorted(table.tracks) == ["newcomer", "other", "person"]
+    assert table.accept(_frame(later, track="fourth"), later)[0] is not None  # newcomer sent one frame only
+    assert [f.kind for f in table.accept(_frame(later, track="fifth"), later)[1]] == ["too_many_tracks"]
+    assert sorted(table.tracks) == ["fourth", "other", "person"]  # the person, silent 1.9 s, has a window
 
 
 def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():

@@ -146,6 +146,23 @@ def test_status_health_and_liveliness(run):
     assert f"{BASE}/alive/predictor" in run["alive"]
 
 
+def test_the_predictor_scores_itself_against_the_truth_that_arrives_later(run):
+    """Predictions made in the first ~1.5 s have their 2 s of truth before the stream ends: they are scored."""
+    health = json.loads(run["health"][0])
+    live, env = health["live_scores"], health["envelope"]
+    assert live["session"]["scored"] >= 3 and {"person1", "person2"} <= set(live["tracks"])
+    cell = live["last_window"]
+    assert 0 < cell["ade"] <= cell["ade_median"] and cell["zero_velocity_ade"] > 0 and 0 <= cell["coverage"] <= 1
+    assert env["mode"] == "joint" and env["coverage_target"] == 0.9 and env["online"]
+    assert env["updates"] >= live["session"]["scored"]  # every scored prediction fed the recalibration
+    st = messages.decode(run["status"][-1][1], messages.PREDICTOR_STATUS)
+    assert st.envelope_mode == "joint" and st.coverage_target == pytest.approx(0.9)
+    assert st.predictions_scored >= 1 and len(st.envelope_multiplier) == 4
+    assert list(st.scored_tracks) and len(st.track_ade_last_minute) == len(st.scored_tracks)
+    msg, _, _ = decode_predictions(run, "person1")[-1]
+    assert msg.envelope.startswith("joint 0.90 (conformal, adapted online")
+
+
 def _read(files):
     from mcap_ros2.decoder import DecoderFactory
 

@@ -43,12 +43,25 @@ def cmd_eval(args) -> int:
                       batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
                       progress=not args.no_progress, max_windows=args.max_windows, ddim_steps=args.ddim_steps,
                       sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
-                      temperature=args.temperature,
+                      temperature=args.temperature, anchor_frames=args.anchor_frames,
+                      keep_bones=None if args.keep_bones is None else args.keep_bones == "on",
                       guidance=None if args.guidance is None else args.guidance == "on")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     print(markdown_table(result))
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    import torch
+
+    from .calibrate import calibrate
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples, seed=args.seed,
+              coverage=args.coverage, stride=args.stride, max_windows=args.max_windows)
     return 0
 
 
@@ -106,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
     e.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
     e.add_argument("--precision", choices=["fp32", "bf16", "int8"])
+    e.add_argument("--anchor-frames", type=int, help="frames over which a hypothesis's start is pulled onto the "
+                   "current pose and velocity (0: off; default: the predictor's)")
+    e.add_argument("--keep-bones", choices=["on", "off"], help="hypotheses keep the observed bone lengths")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--multimodal-threshold", type=float, default=0.5)
     e.add_argument("--batch-windows", type=int, default=4)
@@ -114,6 +130,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="write every metric and the configuration used here")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=cmd_eval)
+
+    c = sub.add_parser("calibrate", help="fit the conformal envelope on held-out windows, store it in the checkpoint")
+    c.add_argument("--checkpoint", required=True)
+    c.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
+    c.add_argument("--meta")
+    c.add_argument("--subjects", nargs="+", help="default: validation (the clips the checkpoint's training held out)")
+    c.add_argument("--out", help="write the calibrated checkpoint here (default: in place)")
+    c.add_argument("--samples", type=int, default=50, help="hypotheses per window, as the edge will publish")
+    c.add_argument("--coverage", type=float, default=0.9)
+    c.add_argument("--stride", type=int, default=5, help="a calibration window every N frames")
+    c.add_argument("--max-windows", type=int)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--threads", type=int)
+    c.set_defaults(func=cmd_calibrate)
 
     b = sub.add_parser("import-bvh", help="convert a folder of CMU BVH files into the npz layout")
     b.add_argument("folder")

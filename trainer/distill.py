@@ -79,7 +79,8 @@ def _pairs_key(cfg: DistillConfig, teacher_path: Path) -> str:
     what = {"teacher": hashlib.sha256(teacher_path.read_bytes()).hexdigest(), "data": str(cfg.resolve(cfg.data)),
             "meta": cfg.meta and str(cfg.resolve(cfg.meta)), "train_subjects": cfg.train_subjects,
             "teacher_sampling": asdict(cfg.teacher_sampling), "windows": cfg.windows,
-            "noises_per_window": cfg.noises_per_window, "generate_batch": cfg.generate_batch, "seed": cfg.seed}
+            "noises_per_window": cfg.noises_per_window, "generate_batch": cfg.generate_batch, "seed": cfg.seed,
+            "without_teacher_validation_clips": True}
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()
 
 
@@ -100,7 +101,12 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path, key: str 
     data = load_dataset(cfg.resolve(cfg.data), cfg.resolve(cfg.meta) if cfg.meta else None, rate=teacher.rate,
                         joints=list(teacher.skeleton.joint_names))
     subjects = data.subjects(cfg.train_subjects or teacher.info.get("train_subjects") or "train")
+    held = teacher.info.get("validation_clips") or []  # kept out: they validate, tune and calibrate
+    data = data.without(held)
+    subjects = [s for s in subjects if s in data.clips]
     sampler = WindowSampler(data, subjects, mcfg.frames)
+    log.info("teacher pairs from %d clips of %s (%d validation clips of the teacher left out)",
+             len(data.sequences(subjects)), ", ".join(subjects), len(held))
     rng = np.random.default_rng(cfg.seed)
     maker = BatchMaker(mcfg, teacher.coordinates, teacher.normalisation, teacher.heading, teacher.skeleton,
                        teacher.target, teacher.condition_normalisation)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from edge.model.calibration import checkpoint_calibration, spread
 from edge.model.checkpoint import load_checkpoint
 from edge.model.motion import pose_features
 from edge.model.predictor import MotionPredictor, SamplingConfig
@@ -37,6 +38,7 @@ def _extras(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray, pare
         if i < f:
             out[f"E@{s:g}s"] = float(err[:, i].min())
             out[f"E@{s:g}s-mean"] = float(err[:, i].mean())
+            out[f"E@{s:g}s-median"] = float(np.sort(err[:, i])[(k - 1) // 2])  # a typical hypothesis (as ADE-M)
     out["first-step"] = float(np.linalg.norm(hyp_pose[:, 0] - last_obs[None], axis=-1).mean())
     joints = d // 3 + 1
     with_root = lambda x: np.concatenate([np.zeros(x.shape[:-1] + (1, 3)), x.reshape(*x.shape[:-1], joints - 1, 3)],
@@ -48,13 +50,10 @@ def _extras(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray, pare
     return out
 
 
-def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
-             subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
-             multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
-             **sampling_overrides) -> dict:
-    ckpt = load_checkpoint(checkpoint)
-    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
-    predictor = MotionPredictor(ckpt, sampling)
+def select_windows(ckpt, checkpoint, data, meta=None, subjects: list[str] | None = None, stride: int | None = None):
+    """The windows of ``subjects`` (default: the metadata's test subjects; ``["validation"]``: the training clips
+    the checkpoint held out) at the checkpoint's rate and joints, a window starting every ``stride`` frames
+    (default: the paper's protocol, every ``observed``). Returns (windows, index, subject names)."""
     dataset = load_dataset(data, meta, rate=ckpt.rate)
     if list(dataset.skeleton.joint_names) != list(ckpt.skeleton.joint_names):
         dataset = load_dataset(data, meta, rate=ckpt.rate, joints=list(ckpt.skeleton.joint_names))
@@ -69,9 +68,43 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         dataset = MotionDataset(clips, dataset.skeleton, dataset.rate, {}, dataset.source)
         subjects = None
     names = dataset.subjects(subjects)
-    windows, index = evaluation_windows(dataset, names, ckpt.model.observed, ckpt.model.horizon)
+    windows, index = evaluation_windows(dataset, names, ckpt.model.observed, ckpt.model.horizon, stride)
+    return windows, index, names
+
+
+def envelope_extras(hyps: np.ndarray, window: np.ndarray, calibration, observed: int, rate: float) -> dict:
+    """Coverage of the true joint positions (each, and the whole body at once) by the calibrated envelope and
+    its mean radius, at 0.5/1/1.5/2 s, for the model's ``[K, F, J, 3]`` hypotheses and for zero velocity,
+    in the frame the hypotheses are published in (global positions, root included)."""
+    truth, last = window[observed:], window[observed - 1]
+    mean, spread_ = spread(hyps)
+    model, base = {}, {}
+    for mode, suffix in (("joint", ""), ("body", "-body")):
+        inside = np.linalg.norm(truth - mean, axis=-1) <= calibration.radius(spread_, mode)  # [F, J]
+        zero_r = calibration.zero_velocity_radius(mode)
+        zero_inside = np.linalg.norm(truth - last, axis=-1) <= zero_r[:, None]
+        for s in HORIZON_SECONDS:
+            i = int(round(s * rate)) - 1
+            if i >= len(truth):
+                continue
+            model[f"coverage{suffix}@{s:g}s"] = float(inside[i].all() if mode == "body" else inside[i].mean())
+            base[f"coverage{suffix}@{s:g}s"] = float(zero_inside[i].all() if mode == "body" else zero_inside[i].mean())
+            model[f"radius{suffix}@{s:g}s"] = float(calibration.radius(spread_, mode)[i].mean())
+            base[f"radius{suffix}@{s:g}s"] = float(zero_r[i])
+    return {"model": model, "baseline": base}
+
+
+def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
+             subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
+             multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
+             **sampling_overrides) -> dict:
+    ckpt = load_checkpoint(checkpoint)
+    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
+    predictor = MotionPredictor(ckpt, sampling)
+    windows, index, names = select_windows(ckpt, checkpoint, data, meta, subjects)
     if max_windows:
         windows, index = windows[:max_windows], index[:max_windows]
+    calibration = checkpoint_calibration(ckpt)
     h = ckpt.model.observed
     pose = pose_features(windows)  # [W, N, D]
     obs_last, future = pose[:, h - 1], pose[:, h:]
@@ -98,6 +131,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
             per_base.append(window_metrics(zero, future[w], mm))
             extras_base.append(_extras(zero, future[w], obs_last[w], parents, ckpt.rate))
             gt_jitter.append(_extras(future[w][None], future[w], obs_last[w], parents, ckpt.rate)["jitter"])
+            if calibration is not None:
+                env = envelope_extras(hyps[b], windows[w], calibration, h, ckpt.rate)
+                extras_model[-1] |= env["model"]
+                extras_base[-1] |= env["baseline"]
         if bar:
             bar.update(stop - start)
     if bar:
@@ -115,6 +152,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
             "multimodal_threshold": multimodal_threshold, "multimodal_mean_size": float(np.mean(multimodal_sizes)),
             "observed": ckpt.model.observed, "horizon": ckpt.model.horizon, "rate": ckpt.rate,
             "coordinates": ckpt.coordinates, "model": ckpt.model.to_dict(), "checkpoint_info": ckpt.info,
+            "calibrated": calibration is not None,
             "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
         },
         "model": mean(per_model) | mean(extras_model),

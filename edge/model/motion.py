@@ -203,6 +203,44 @@ def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
     return mean, radius
 
 
+def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> np.ndarray:
+    """Continue every hypothesis from the person's current pose and velocity.
+
+    ``hypotheses`` [B, K, F, J, 3] and ``observed`` [B, H, J, 3]: the offset between each hypothesis's first
+    frame and the constant-velocity step from the last observed frame (``2 x[-1] - x[-2]``) is added in full
+    at the first frame and fades linearly to nothing over ``frames`` frames (0: unchanged).
+    """
+    if frames <= 0:
+        return hypotheses
+    start = 2 * observed[:, -1] - observed[:, -2]  # [B, J, 3]
+    offset = start[:, None] - hypotheses[:, :, 0]  # [B, K, J, 3]
+    weight = np.clip(1.0 - np.arange(hypotheses.shape[2], dtype=hypotheses.dtype) / frames, 0.0, 1.0)
+    return hypotheses + offset[:, :, None] * weight[:, None, None]
+
+
+def bone_depths(parents) -> list[np.ndarray]:
+    """The non-root joints grouped by their depth in the tree (parents precede children), shallowest first."""
+    depth = [0] * len(parents)
+    for j, p in enumerate(parents[1:], start=1):
+        depth[j] = depth[p] + 1
+    return [np.flatnonzero(np.asarray(depth) == d) for d in range(1, max(depth, default=0) + 1)]
+
+
+def keep_bone_lengths(positions: np.ndarray, lengths: np.ndarray, parents) -> np.ndarray:
+    """Give every pose the person's bones: ``positions`` [..., J, 3] and ``lengths`` [..., J - 1] (broadcast
+    against the leading axes, e.g. [B, 1, 1, J - 1] for [B, K, F, J, 3]) -> positions whose bones have those
+    lengths and point where the input's do, placed from the root outwards one depth of the tree at a time
+    (the root stays where it is)."""
+    parents = np.asarray(parents)
+    out = positions.copy()
+    for joints in bone_depths(parents):
+        par = parents[joints]
+        bone = positions[..., joints, :] - positions[..., par, :]
+        unit = bone / np.maximum(np.linalg.norm(bone, axis=-1, keepdims=True), 1e-9)
+        out[..., joints, :] = out[..., par, :] + unit * lengths[..., joints - 1][..., None]
+    return out
+
+
 def resample_at(times: np.ndarray, frames: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Linear interpolation of frames ``[T, ...]`` stamped at increasing ``times`` ``[T]`` (T >= 2) at the
     times ``query`` ``[Q]`` -> ``[Q, ...]``; a query outside ``times`` takes the nearest end frame. Frames

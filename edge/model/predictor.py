@@ -15,7 +15,7 @@ import torch
 from .checkpoint import Checkpoint
 from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, make_sampler
-from .motion import canonicalise, from_features, to_features
+from .motion import anchor_start, canonicalise, from_features, keep_bone_lengths, to_features
 from .sampling import SamplingConfig, SamplingOverrides  # noqa: F401  (re-exported: the predictor's settings)
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,15 @@ class MotionPredictor:
         positions = from_features(future, anchor[:, None, :], self.ckpt.coordinates)
         if R is not None:
             positions = positions @ R[:, None, None]
-        return positions.numpy()
+        return self._continue_observed(positions.numpy(), np.asarray(observed, np.float32))
+
+    def _continue_observed(self, hypotheses: np.ndarray, observed: np.ndarray) -> np.ndarray:
+        """No jump at the start, and the person's own bones (``anchor_frames``, ``keep_bones``)."""
+        hypotheses = anchor_start(hypotheses, observed, self.sampling.anchor_frames)
+        if self.sampling.keep_bones:
+            lengths = np.median(self.ckpt.skeleton.bone_lengths(observed), axis=1)  # [B, J - 1]
+            hypotheses = keep_bone_lengths(hypotheses, lengths[:, None, None], self.ckpt.skeleton.parents)
+        return hypotheses
 
     def _warm_init(self, obs: torch.Tensor, prev: torch.Tensor, shift) -> torch.Tensor:
         """Previous hypotheses moved forward by ``shift`` frames (one per window), joined to the new observation."""

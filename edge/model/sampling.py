@@ -25,8 +25,9 @@ SAMPLERS: tuple[str, ...] = get_args(SamplerName)
 PRECISIONS: tuple[str, ...] = get_args(PrecisionName)
 SPACINGS: tuple[str, ...] = get_args(SpacingName)
 
+ANCHOR_FRAMES = 20  # chosen on the validation clips (README, "No jump at the start")
 _IN = {"sampler": SAMPLERS, "precision": PRECISIONS, "spacing": SPACINGS}
-_AT_LEAST = {"ddim_steps": 1, "warm_start_step": 0, "guidance_scale": 0.0, "eta": 0.0}
+_AT_LEAST = {"ddim_steps": 1, "warm_start_step": 0, "anchor_frames": 0, "guidance_scale": 0.0, "eta": 0.0}
 
 
 def check_sampling(settings) -> None:
@@ -37,7 +38,7 @@ def check_sampling(settings) -> None:
             continue
         if f.name in _IN:
             require(value in _IN[f.name], f.name, f"{f.name} must be one of {', '.join(_IN[f.name])}, got {value!r}")
-        elif f.name in ("ddim_steps", "warm_start_step"):
+        elif f.name in ("ddim_steps", "warm_start_step", "anchor_frames"):
             require(isinstance(value, int) and not isinstance(value, bool) and value >= _AT_LEAST[f.name], f.name,
                     f"{f.name} must be an integer of at least {_AT_LEAST[f.name]}, got {value!r}")
         elif f.name in _AT_LEAST:
@@ -45,8 +46,8 @@ def check_sampling(settings) -> None:
                     f"{f.name} must be at least {_AT_LEAST[f.name]:g}, got {value!r}")
         elif f.name == "temperature":
             require(0 < value <= 2, f.name, f"temperature must be in (0, 2], got {value!r}")
-        elif f.name == "guidance":
-            require(isinstance(value, bool), f.name, f"guidance must be true or false, got {value!r}")
+        elif f.name in ("guidance", "keep_bones"):
+            require(isinstance(value, bool), f.name, f"{f.name} must be true or false, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,10 @@ class SamplingConfig(RecordedSampling):
     precision: PrecisionName = "fp32"
     warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
     spacing: SpacingName = "auto"
+    # after sampling: each hypothesis continues from the current pose and velocity, the offset fading out
+    # over this many frames (0: off), and keeps the bone lengths of the observed window
+    anchor_frames: int = ANCHOR_FRAMES
+    keep_bones: bool = True
 
     @classmethod
     def for_checkpoint(cls, ckpt, overrides: SamplingOverrides | None = None, **changes) -> SamplingConfig:
@@ -93,6 +98,8 @@ class SamplingOverrides:
     temperature: float | None = None
     precision: PrecisionName | None = None
     warm_start_step: int | None = None
+    anchor_frames: int | None = None
+    keep_bones: bool | None = None
 
     def __post_init__(self) -> None:
         check_sampling(self)

@@ -48,6 +48,12 @@ class MotionDataset:
     def sequences(self, subjects: list[str]) -> list[tuple[str, str, np.ndarray]]:
         return [(s, c, self.clips[s][c]) for s in subjects for c in sorted(self.clips[s])]
 
+    def without(self, clips: list[str]) -> MotionDataset:
+        """The dataset less the ``SUBJECT/CLIP`` clips named (e.g. a checkpoint's held-out validation clips)."""
+        drop = set(clips)
+        kept = {s: {c: x for c, x in v.items() if f"{s}/{c}" not in drop} for s, v in self.clips.items()}
+        return MotionDataset({s: v for s, v in kept.items() if v}, self.skeleton, self.rate, self.split, self.source)
+
 
 def load_meta(path: Path) -> dict:
     try:
@@ -102,8 +108,10 @@ def load_dataset(npz_path: str | Path, meta_path: str | Path | None = None, rate
     return MotionDataset(clips, skeleton, dst_rate, split, str(npz_path))
 
 
-def evaluation_windows(dataset: MotionDataset, subjects: list[str], observed: int, horizon: int):
-    """The paper's test protocol: windows of ``observed + horizon`` frames starting every ``observed`` frames.
+def evaluation_windows(dataset: MotionDataset, subjects: list[str], observed: int, horizon: int,
+                       stride: int | None = None):
+    """The paper's test protocol: windows of ``observed + horizon`` frames starting every ``observed`` frames
+    (or every ``stride``).
 
     As in the published code (DLow, GSPS, TransFusion), starts run over ``range(0, T - N, observed)``:
     the last possible start ``T - N`` is excluded. Returns (windows ``[W, N, J, 3]``, list of (subject, clip, start)).
@@ -111,7 +119,7 @@ def evaluation_windows(dataset: MotionDataset, subjects: list[str], observed: in
     n = observed + horizon
     windows, index = [], []
     for subject, clip_name, clip in dataset.sequences(subjects):
-        for start in range(0, len(clip) - n, observed):
+        for start in range(0, len(clip) - n, stride or observed):
             windows.append(clip[start:start + n])
             index.append((subject, clip_name, start))
     if not windows:

@@ -8,5 +8,9 @@ uint32 hypotheses             # K
 uint32 horizon                # F
 float32[] positions           # K x F x J x 3 metres in the cell frame, row-major
 float32[] mean                # F x J x 3: mean over the hypotheses
-float32[] radius90            # F x J: radius around the mean that holds 90% of the hypotheses
+float32[] radius90            # F x J: radius around the mean; what it promises is in `envelope`
 string model                  # the checkpoint that made it (file name and sha256 prefix)
+string envelope               # "joint 0.90 (conformal, adapted online ...)": each true joint position lies
+                              # in its ball with probability 0.90 at every future frame; "body 0.90 ...": all
+                              # joints of a frame at once; "hypotheses 0.90 ...": uncalibrated, 90% of the
+                              # hypotheses (no promise about the truth)

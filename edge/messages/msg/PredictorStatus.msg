@@ -19,3 +19,25 @@ float64 recording_failed_since  # seconds since the epoch when it failed; NaN wh
 uint64 recording_dropped      # records that could not be written (queue full, failed disk, invalid record)
 uint32 publishers             # Zenoh publishers declared now (bounded: one per active track and a few)
 uint32 recording_channels     # MCAP channels of the open segment
+# The envelope and the live self-score: each prediction scored against the filtered frames that arrive a
+# horizon later (root-relative pose errors in metres, as trainer eval; NaN while nothing was scored).
+string envelope_mode          # joint, body, or hypotheses (uncalibrated)
+float32 coverage_target       # the probability radius90 promises (NaN: uncalibrated)
+float32[] envelope_multiplier # the online recalibration's factor at 0.5, 1, 1.5 and 2 s
+float32 coverage_last_minute  # fraction of true joint positions inside radius90, predictions scored in the last minute
+float32 body_coverage_last_minute  # fraction of future frames with every joint inside
+float32 ade_last_minute       # best of K
+float32 fde_last_minute
+float32 ade_median_last_minute  # median of K: a typical hypothesis
+float32 zero_velocity_ade_last_minute  # standing still, on the same windows
+float32 zero_velocity_fde_last_minute
+uint64 predictions_scored     # this session
+uint64 predictions_unscored   # their track reset or expired before the truth was complete
+float32 coverage_session
+float32 ade_session
+float32 ade_median_session
+float32 zero_velocity_ade_session
+string[] scored_tracks        # per track, last minute:
+float32[] track_ade_last_minute
+float32[] track_zero_velocity_ade_last_minute
+float32[] track_coverage_last_minute

@@ -1,0 +1,113 @@
+"""The envelope a planner can trust: split-conformal radii around the hypotheses' mean. Pure numpy.
+
+Per future frame ``f`` and joint ``j`` the envelope is the mean of the hypotheses and the radius
+``r[f, j] = scale[f] * (spread[f, j] + floor)``: ``spread`` is the radius holding 90% of the hypotheses
+about their mean (how unsure the model says it is), ``scale[f]`` is fitted on calibration windows that
+no training saw, by split conformal prediction (Angelopoulos & Bates, "A Gentle Introduction to
+Conformal Prediction"). A window's score is the truth's distance from the mean in units of
+``spread + floor``; ``scale[f]`` is the finite-sample quantile (level ``ceil((n + 1) c) / n``) of the
+``n`` calibration scores, so a new window's truth lies inside with probability at least ``c``:
+
+- ``joint``: each true joint position inside its own ball (scores pooled over the joints),
+- ``body``: every joint of the frame inside at once (a window's score is its worst joint's).
+
+Zero velocity gets the same treatment on the same windows (a ball around the last observed pose:
+spread 0), the baseline whose radius the model's must beat to be worth planning around.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .motion import envelope
+
+MODES = ("joint", "body")
+FLOOR_M = 0.02  # metres added to the spread: the first frames' hypotheses agree almost exactly
+
+
+def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """``[..., K, F, J, 3]`` -> (mean ``[..., F, J, 3]``, radius holding ``quantile`` of the hypotheses ``[..., F, J]``)."""
+    return envelope(hypotheses, quantile)
+
+
+def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: float) -> np.ndarray:
+    """Distance of the truth from the mean in units of ``spread + floor``: ``[..., F, J]``."""
+    return np.linalg.norm(truth - mean, axis=-1) / (spread_ + floor)
+
+
+def conformal_quantile(values: np.ndarray, coverage: float, n: int) -> np.ndarray:
+    """The split-conformal quantile along axis 0 of ``values`` (``n`` exchangeable windows' scores, possibly
+    pooled over more values per window): level ``min(1, ceil((n + 1) coverage) / n)``, taken upwards."""
+    level = min(1.0, math.ceil((n + 1) * coverage) / n)
+    m = len(values)
+    k = min(m, max(1, math.ceil(level * m - 1e-9)))  # the k-th smallest (for m = n: the ceil((n + 1) c)-th)
+    return np.partition(values, k - 1, axis=0)[k - 1]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    coverage: float  # the probability the radius promises
+    floor: float
+    joint: tuple[float, ...]  # scale per future frame, per-joint guarantee
+    body: tuple[float, ...]  # scale per future frame, whole-body guarantee
+    zero_velocity_joint: tuple[float, ...]  # the same for a ball around the last observed pose (radius / floor)
+    zero_velocity_body: tuple[float, ...]
+    fitted_on: dict = field(default_factory=dict)  # data, clips, windows, hypotheses, seed, sampling
+
+    @classmethod
+    def fit(cls, model_scores: np.ndarray, zero_scores: np.ndarray, coverage: float, floor: float,
+            fitted_on: dict) -> Calibration:
+        """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows."""
+        w, f, j = model_scores.shape
+
+        def scale(s: np.ndarray, body: bool) -> tuple[float, ...]:  # body: a window's worst joint; else pooled
+            values = s.max(-1) if body else s.transpose(0, 2, 1).reshape(w * j, f)
+            return tuple(float(x) for x in conformal_quantile(values, coverage, w))
+
+        return cls(coverage, floor, scale(model_scores, False), scale(model_scores, True), scale(zero_scores, False),
+                   scale(zero_scores, True), fitted_on)
+
+    def scale(self, mode: str = "joint", zero_velocity: bool = False) -> np.ndarray:
+        if mode not in MODES:
+            raise ValueError(f"envelope mode must be one of {MODES}, got {mode!r}")
+        name = ("zero_velocity_" if zero_velocity else "") + mode
+        return np.asarray(getattr(self, name), np.float32)
+
+    def radius(self, spread_: np.ndarray, mode: str = "joint", multiplier: np.ndarray | float = 1.0) -> np.ndarray:
+        """``[..., F, J]`` spread -> the calibrated radius (times an online ``multiplier`` per frame)."""
+        return (spread_ + self.floor) * (self.scale(mode) * multiplier)[:, None]
+
+    def zero_velocity_radius(self, mode: str = "joint") -> np.ndarray:
+        """``[F]``: the radius of the calibrated ball around the last observed pose."""
+        return self.floor * self.scale(mode, zero_velocity=True)
+
+    def to_dict(self) -> dict:
+        return {"coverage": self.coverage, "floor": self.floor, "joint": list(self.joint), "body": list(self.body),
+                "zero_velocity_joint": list(self.zero_velocity_joint),
+                "zero_velocity_body": list(self.zero_velocity_body), "fitted_on": self.fitted_on}
+
+    @classmethod
+    def from_dict(cls, d: dict, frames: int) -> Calibration:
+        """Checked: ``frames`` scales per guarantee, finite and positive."""
+        try:
+            cal = cls(float(d["coverage"]), float(d["floor"]), *(tuple(float(x) for x in d[k]) for k in (
+                "joint", "body", "zero_velocity_joint", "zero_velocity_body")), dict(d.get("fitted_on", {})))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"calibration: missing or malformed {exc}") from None
+        for name in ("joint", "body", "zero_velocity_joint", "zero_velocity_body"):
+            v = np.asarray(getattr(cal, name))
+            if v.shape != (frames,) or not np.isfinite(v).all() or (v <= 0).any():
+                raise ValueError(f"calibration: {name} must be {frames} positive numbers, got shape {v.shape}")
+        if not 0 < cal.coverage < 1 or not cal.floor > 0:
+            raise ValueError(f"calibration: coverage must be in (0, 1) and floor positive, got {cal.coverage}, "
+                             f"{cal.floor}")
+        return cal
+
+
+def checkpoint_calibration(ckpt) -> Calibration | None:
+    """The calibration ``trainer calibrate`` stored in a checkpoint's info, or None."""
+    d = ckpt.info.get("calibration")
+    return None if d is None else Calibration.from_dict(d, ckpt.model.horizon)

@@ -1,0 +1,129 @@
+"""Live self-scoring: every published prediction against the truth that arrives a horizon later.
+
+The predict loop hands each prediction over (:meth:`SelfScorer.submit`); once its track's filtered
+frames cover the whole horizon, the scorer resamples them at the prediction's future frame times and
+scores it as ``trainer eval`` scores a window: ADE, FDE and ADE-M (median of K) of the root-relative
+pose, zero velocity's ADE and FDE on the same window, and the coverage of the true joint positions by
+the envelope that was published (each joint, and the whole body at once). Each scored prediction also
+feeds the envelope's online recalibration. Figures are kept per track and for the cell, over the last
+``window_s`` seconds and the whole session; a prediction whose track resets or expires before its
+truth is complete is counted as unscored. The truth is the filtered motion, not the raw frames.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .envelope import Envelope
+from .model.motion import pose_features
+
+FIELDS = ("ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde", "coverage", "body_coverage")
+MAX_PENDING_PER_TRACK = 256  # 25 s of predictions at 10/s: beyond that the input has stalled
+
+TruthFn = Callable[[str, np.ndarray], "np.ndarray | None"]  # (track, capture times [F]) -> [F, J, 3] or None
+
+
+@dataclass
+class _Pending:
+    stamp: float
+    hypotheses: np.ndarray  # [K, F, J, 3] model frame
+    radius: np.ndarray  # [F, J] as published
+    last: np.ndarray  # [J, 3] the newest observed pose (zero velocity's prediction)
+
+
+class SelfScorer:
+    def __init__(self, horizon: int, step_s: float, envelope: Envelope, window_s: float = 60.0):
+        self.horizon, self.step, self.envelope, self.window_s = horizon, step_s, envelope, window_s
+        self._offsets = (np.arange(horizon) + 1) * step_s
+        self._pending: dict[str, collections.deque[_Pending]] = {}
+        self._recent: collections.deque[tuple[float, str, np.ndarray]] = collections.deque()
+        self._session: dict[str, list] = {}  # track (or "" for the cell) -> [sum of FIELDS, count]
+        self._lock = threading.Lock()
+        self.unscored = 0
+
+    def submit(self, results) -> None:
+        """Predictions just published (:class:`edge.predict.PredictionResult`): kept until their truth is in."""
+        with self._lock:
+            for r in results:
+                q = self._pending.setdefault(r.track_id, collections.deque())
+                if len(q) >= MAX_PENDING_PER_TRACK:
+                    q.popleft()
+                    self.unscored += 1
+                q.append(_Pending(r.stamp, r.model_frame, r.radius90, r.observed_last))
+
+    def on_track_event(self, event: str, track_id: str) -> None:
+        if event in ("reset", "expired"):  # the truth of what is pending will never be complete
+            with self._lock:
+                self.unscored += len(self._pending.pop(track_id, ()))
+                if event == "expired":
+                    self._session.pop(track_id, None)
+
+    def score(self, truth: TruthFn, newest: dict[str, float], wall: float) -> int:
+        """Score every pending prediction whose horizon the track's newest frame (``newest``: track -> stamp)
+        has passed; ``truth`` gives the filtered frames. Returns how many were scored."""
+        with self._lock:
+            due = []
+            for k, q in self._pending.items():
+                while q and k in newest and q[0].stamp + self._offsets[-1] <= newest[k]:
+                    due.append((k, q.popleft()))
+        rows = []
+        for k, p in due:
+            future = truth(k, p.stamp + self._offsets)
+            if future is None:
+                rows.append(None)
+                continue
+            rows.append((k, self._score(p, future)))
+        with self._lock:
+            for row in rows:
+                if row is None:
+                    self.unscored += 1
+                    continue
+                k, values = row
+                self._recent.append((wall, k, values))
+                for key in (k, ""):
+                    acc = self._session.setdefault(key, [np.zeros(len(FIELDS)), 0])
+                    acc[0] += values
+                    acc[1] += 1
+            while self._recent and self._recent[0][0] < wall - self.window_s:
+                self._recent.popleft()
+        return sum(r is not None for r in rows)
+
+    def _score(self, p: _Pending, future: np.ndarray) -> np.ndarray:
+        hyp_pose, true_pose = pose_features(p.hypotheses), pose_features(future)  # [K, F, D], [F, D]
+        dist = np.linalg.norm(hyp_pose - true_pose, axis=-1)  # [K, F]
+        ade_k = dist.mean(1)
+        zero = np.linalg.norm(pose_features(p.last) - true_pose, axis=-1)  # [F]
+        inside = self.envelope.inside(p.hypotheses.mean(0), p.radius, future)  # [F, J]
+        self.envelope.update(self.envelope.miss(inside))
+        return np.array([ade_k.min(), dist[:, -1].min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),
+                         zero[-1], inside.mean(), inside.all(-1).mean()])
+
+    def snapshot(self, wall: float) -> dict:
+        """Figures over the last ``window_s`` and the session, for the cell and per track (None: nothing scored)."""
+        def figures(values: np.ndarray | None, n: int) -> dict:
+            out = {"scored": n}
+            out |= {f: (None if values is None else round(float(v), 4)) for f, v in
+                    zip(FIELDS, values if values is not None else [None] * len(FIELDS))}
+            return out
+
+        with self._lock:
+            recent = [(k, v) for t, k, v in self._recent if t >= wall - self.window_s]
+            session = {k: (acc[0] / acc[1], acc[1]) for k, acc in self._session.items() if acc[1]}
+            pending = sum(len(q) for q in self._pending.values())
+            unscored = self.unscored
+        by_track: dict[str, list] = {}
+        for k, v in recent:
+            by_track.setdefault(k, []).append(v)
+        minute = np.mean([v for _, v in recent], axis=0) if recent else None
+        cell_session = session.get("")
+        return {
+            "window_s": self.window_s, "pending": pending, "unscored": unscored,
+            "last_window": figures(minute, len(recent)),
+            "session": figures(*(cell_session if cell_session else (None, 0))),
+            "tracks": {k: figures(np.mean(v, axis=0), len(v)) for k, v in sorted(by_track.items())},
+        }

@@ -1,0 +1,145 @@
+"""The envelope a planner can trust: split-conformal calibration, its online adaptation, the continuation
+of the observed motion and the person's bones, and `trainer calibrate` / `trainer eval` on a real model."""
+
+import json
+
+import numpy as np
+import pytest
+
+from edge.envelope import Envelope
+from edge.model.calibration import Calibration, conformal_quantile, scores, spread
+from edge.model.checkpoint import load_checkpoint
+from edge.model.motion import Skeleton, anchor_start, keep_bone_lengths
+from tests.conftest import SAMPLE
+from trainer.cli import main
+
+PARENTS = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 9, 8, 11, 12, 8, 14, 15)
+
+
+def synthetic(rng, windows, frames=6, joints=4, k=20, sigma=None):
+    """Hypotheses and truths from one distribution: per frame a different, growing spread."""
+    sigma = np.linspace(0.05, 0.3, frames)[None, None, :, None, None] if sigma is None else sigma
+    centre = rng.normal(0, 1, (windows, 1, frames, joints, 3))
+    hyps = centre + sigma * rng.normal(0, 1, (windows, k, frames, joints, 3))
+    truth = centre[:, 0] + sigma[:, 0] * rng.normal(0, 1, (windows, frames, joints, 3))
+    return hyps.astype(np.float32), truth.astype(np.float32)
+
+
+def fit(hyps, truth, coverage=0.9, floor=0.02):
+    mean, s = spread(hyps)
+    model = scores(mean, s, truth, floor)
+    zero = scores(np.zeros_like(truth), np.zeros(truth.shape[:-1], np.float32), truth, floor)
+    return Calibration.fit(model, zero, coverage, floor, {"data": "synthetic"})
+
+
+def test_conformal_quantile_is_the_finite_sample_one():
+    values = np.arange(1, 11, dtype=float)[:, None]  # n = 10 scores 1..10
+    assert conformal_quantile(values, 0.9, 10)[0] == 10  # ceil(11 * 0.9) / 10 = 1.0: the largest
+    assert conformal_quantile(values, 0.8, 10)[0] == 9  # ceil(8.8) = 9 -> the 9th smallest
+    assert conformal_quantile(values, 0.5, 10)[0] == 6
+
+
+@pytest.mark.parametrize("mode", ["joint", "body"])
+def test_a_fitted_envelope_holds_the_truth_with_the_stated_probability(mode):
+    rng = np.random.default_rng(0)
+    cal = fit(*synthetic(rng, 2000))
+    hyps, truth = synthetic(rng, 4000)
+    mean, s = spread(hyps)
+    inside = np.linalg.norm(truth - mean, axis=-1) <= cal.radius(s, mode)  # [W, F, J]
+    covered = inside.all(-1) if mode == "body" else inside
+    per_frame = covered.reshape(len(covered), covered.shape[1], -1).mean((0, 2))
+    assert np.all(per_frame >= 0.88) and np.all(per_frame <= 0.93), per_frame
+    raw = (np.linalg.norm(truth - mean, axis=-1) <= s).mean()  # the hypotheses' own 90% radius ...
+    assert raw < 0.85  # ... does not hold the truth 90% of the time (the truth is one more draw, plus the mean's error)
+    if mode == "joint":  # the model's radius beats a ball around a wrong guess (zero) calibrated the same way
+        assert cal.radius(s, mode).mean() < cal.zero_velocity_radius(mode).mean()
+
+
+def test_a_calibration_round_trips_and_a_broken_one_is_refused():
+    cal = fit(*synthetic(np.random.default_rng(1), 200))
+    back = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())), frames=6)
+    assert back == cal
+    bad = cal.to_dict() | {"joint": [1.0] * 5}
+    with pytest.raises(ValueError, match="joint must be 6 positive"):
+        Calibration.from_dict(bad, frames=6)
+    with pytest.raises(ValueError, match="missing or malformed"):
+        Calibration.from_dict({"coverage": 0.9}, frames=6)
+
+
+@pytest.mark.parametrize("start", [0.5, 2.0])
+def test_online_recalibration_brings_coverage_to_the_target_from_a_wrong_start(start):
+    rng = np.random.default_rng(2)
+    cal = fit(*synthetic(rng, 2000))
+    # the cell is not the calibration data: everything moves 1.5 times as much
+    sigma = 1.5 * np.linspace(0.05, 0.3, 6)[None, None, :, None, None]
+    env = Envelope(cal, frames=6, rate=0.03, initial_scale=start)
+    covered = []
+    for _ in range(3000):
+        hyps, truth = synthetic(rng, 1, sigma=sigma)
+        mean, radius = env(hyps)
+        inside = env.inside(mean[0], radius[0], truth[0])
+        env.update(env.miss(inside))
+        covered.append(inside.mean())
+    assert abs(np.mean(covered[-1500:]) - 0.9) < 0.02, np.mean(covered[-1500:])
+    fixed = Envelope(cal, frames=6, online=False, initial_scale=start)
+    hyps, truth = synthetic(rng, 500, sigma=sigma)
+    mean, radius = fixed(hyps)
+    assert abs((np.linalg.norm(truth - mean, axis=-1) <= radius).mean() - 0.9) > 0.05  # without it: off target
+
+
+def test_an_uncalibrated_envelope_is_the_hypotheses_spread_and_says_so():
+    env = Envelope(None, frames=6)
+    hyps, _ = synthetic(np.random.default_rng(3), 2)
+    mean, radius = env(hyps)
+    np.testing.assert_allclose(radius, spread(hyps)[1])
+    assert env.guarantee.startswith("hypotheses") and not env.online
+    env.update(np.ones(6))  # no adaptation without a calibration
+    assert np.all(env.multiplier() == 1.0)
+
+
+def test_hypotheses_continue_from_the_current_pose_and_velocity():
+    rng = np.random.default_rng(4)
+    observed = np.cumsum(rng.normal(0, 0.01, (2, 25, 17, 3)), axis=1).astype(np.float32)
+    hyps = rng.normal(0, 0.3, (2, 5, 100, 17, 3)).astype(np.float32)
+    out = anchor_start(hyps, observed, frames=20)
+    np.testing.assert_allclose(out[:, :, 0], np.broadcast_to(2 * observed[:, None, -1] - observed[:, None, -2],
+                                                             out[:, :, 0].shape), atol=1e-6)
+    np.testing.assert_array_equal(out[:, :, 20:], hyps[:, :, 20:])  # the correction has faded out
+    assert anchor_start(hyps, observed, frames=0) is hyps
+
+
+def test_hypotheses_keep_the_persons_bones():
+    sk = Skeleton(tuple(f"j{i}" for i in range(17)), PARENTS)
+    rng = np.random.default_rng(5)
+    pose = rng.normal(0, 0.3, (17, 3)).astype(np.float32)
+    lengths = sk.bone_lengths(pose)
+    stretched = pose * rng.uniform(0.8, 1.2, (3, 4, 1, 1)).astype(np.float32)  # [3, 4, J, 3] limbs too long/short
+    out = keep_bone_lengths(stretched, lengths[None, None], PARENTS)
+    np.testing.assert_allclose(sk.bone_lengths(out), np.broadcast_to(lengths, (3, 4, 16)), rtol=1e-4)
+    np.testing.assert_array_equal(out[..., 0, :], stretched[..., 0, :])  # the root stays
+    child, parent = np.arange(1, 17), np.asarray(PARENTS[1:])
+    before = stretched[..., child, :] - stretched[..., parent, :]
+    after = out[..., child, :] - out[..., parent, :]
+    cos = (before * after).sum(-1) / np.linalg.norm(before, axis=-1) / np.linalg.norm(after, axis=-1)
+    assert cos.min() > 0.9999  # every bone points where it pointed
+
+
+def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tiny_checkpoint, tmp_path):
+    out = tmp_path / "calibrated.safetensors"
+    assert main(["calibrate", "--checkpoint", str(tiny_checkpoint), "--data", str(SAMPLE), "--subjects", "S01",
+                 "--samples", "8", "--stride", "25", "--out", str(out)]) == 0
+    ckpt = load_checkpoint(out)
+    cal = ckpt.info["calibration"]
+    assert cal["fitted_on"]["subjects"] == ["S01"] and cal["fitted_on"]["windows"] > 10
+    assert len(cal["joint"]) == ckpt.model.horizon and cal["coverage"] == 0.9
+    assert "calibration" not in load_checkpoint(tiny_checkpoint).info  # --out leaves the original alone
+    result = tmp_path / "eval.json"
+    assert main(["eval", "--checkpoint", str(out), "--data", str(SAMPLE), "--samples", "8", "--ddim-steps", "3",
+                 "--no-progress", "--json", str(result)]) == 0
+    r = json.loads(result.read_text())
+    for part in ("model", "baseline"):
+        for s in ("0.5s", "1s", "1.5s", "2s"):
+            assert 0.0 <= r[part][f"coverage@{s}"] <= 1.0 and r[part][f"radius@{s}"] > 0
+            assert 0.0 <= r[part][f"coverage-body@{s}"] <= 1.0 and r[part][f"radius-body@{s}"] > 0
+    assert r["config"]["calibrated"] is True
+    assert main(["calibrate", "--checkpoint", str(out), "--data", str(SAMPLE), "--subjects", "validation"]) == 2
