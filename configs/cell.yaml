@@ -35,6 +35,7 @@ filter:
   max_gap_s: 0.5
   track_timeout_s: 3.0
   max_tracks: 16
+  evict_silent_s: 0.5              # at max_tracks, a track silent this long without a full window gives way
 
 ingest:                            # bounds on what arrives, checked before anything is decoded
   max_payload_bytes: null          # null: twice the largest honest frame of the configured joints + 1 KiB
@@ -47,6 +48,12 @@ predictor:
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track
   threads: 2
+  envelope: joint                  # radius90 holds each true joint position with the checkpoint's calibrated
+                                   # probability (0.9); body: all joints of a frame at once (a larger radius)
+  recalibrate: true                # adapt the radius online to the coverage measured in this cell
+  recalibration_rate: 0.03         # log-radius step per scored prediction
+  # anchor_frames: 20              # hypotheses continue from the current pose and velocity over this many frames
+  # keep_bones: true               # hypotheses keep the bone lengths of the observed window
 
 recording:
   enabled: true

@@ -83,7 +83,8 @@ class Inbox:
     Every other key (a new person, or a flood) has a queue of its own in a shared lane of ``untrusted``
     messages (at most ``untrusted_per_key`` a key), served round-robin one message a key, ``max(
     untrusted_quantum, trusted served)`` messages a round; a key whose first message has not been looked at
-    yet goes before every other, so a person who appears during a flood is accepted within a round. When that lane is full, the oldest message of
+    yet goes before every other, so a person who appears during a flood is accepted within a round, and
+    until then its messages take room from the longest queue that has been served. When that lane is full, the oldest message of
     the longest queue of a key already served makes room (a key not yet served is never the one to make
     room: its first message decides whether it is a track), so a flood costs only its own messages: a
     known track keeps its rate and latency, and a person who appears during a flood still gets in. What is dropped is returned by
@@ -148,13 +149,19 @@ class Inbox:
                     return item
                 if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
                     victim = self._untrusted.get(self._longest) if self._longest in self._served else None
-                    if victim is None or len(victim) <= mine + 1:
+                    # a key already served gives way only to a shorter queue; one not yet looked at (a person
+                    # who just appeared, perhaps) takes room from the longest served queue whatever its length
+                    if victim is None or (len(victim) <= mine + 1 and item.key in self._served):
                         self.overflow += 1
                         return item
                     dropped = victim.popleft()
                     self._untrusted_size -= 1
                     self._size -= 1
                     self.overflow += 1
+                    if not victim:  # its queue is gone: the next longest served one is the next to make room
+                        del self._untrusted[self._longest]
+                        self._served.discard(self._longest)
+                        self._longest = max(self._served, key=lambda k: len(self._untrusted[k]), default=None)
                 if q is None:
                     q = self._untrusted[item.key] = collections.deque()
                     if item.key not in self._served:

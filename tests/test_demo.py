@@ -49,7 +49,8 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)  # the envelope is theirs
     radius = msg.radius90.reshape(100, 17)
     inside = (np.linalg.norm(hyps - msg.mean.reshape(100, 17, 3), axis=-1) <= radius + 1e-5).mean()
-    assert 0.85 <= inside <= 0.95  # radius90 holds 90% of the hypotheses
+    assert inside >= 0.85  # the calibrated radius holds the truth with 90%: wider than the hypotheses' own spread
+    assert msg.envelope.startswith("joint 0.90 (conformal, adapted online")  # and the message says what it promises
     assert rate >= 5.0, f"{rate:.1f} predictions/s"
     # 120 Hz input, and no valid frame lost: all that the independent subscriber saw is in the recording
     stamps = [messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp) for _, p, _, _ in

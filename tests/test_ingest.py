@@ -114,8 +114,8 @@ def test_a_person_who_appears_during_a_flood_still_gets_in():
         box.put(raw(b"f", track=f"flood{i % 3}"))  # the shared lane is full of three flooding keys
         if i == 10:
             box.get_batch(0)  # each has been served once (and refused, say)
-    for i in range(5):  # a newcomer is never the one to make room before its first message is looked at
-        assert "/flood" in box.put(raw(b"new", track="newcomer")).key  # room made at a flooder's expense
+    for i in range(60):  # a newcomer is never the one to make room before its first message is looked at,
+        assert "/flood" in box.put(raw(b"new", track="newcomer")).key  # even with a longer queue than theirs
     assert box.get_batch(0)[0].payload == b"new"  # and its first message goes before the flood's
 
 

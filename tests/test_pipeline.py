@@ -79,7 +79,7 @@ def run(tmp_path_factory):
         return v
 
     s.stream({"person1": walk, "person2": other, "person3": walk}, seconds=4.0, valid_fn=valid_fn, between=between)
-    time.sleep(1.0)
+    time.sleep(2.0)  # the truth of the first predictions is in, and a status message has said so
     health = [r.ok.payload.to_string() for r in client.get(f"{BASE}/predictor/health", timeout=5) if r.ok]
     alive = [str(r.ok.key_expr) for r in client.liveliness().get(f"{BASE}/alive/**", timeout=2) if r.ok]
     snapshot = app.status.snapshot()
