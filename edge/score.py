@@ -31,7 +31,7 @@ TruthFn = Callable[[str, np.ndarray], "np.ndarray | None"]  # (track, capture ti
 @dataclass
 class _Pending:
     stamp: float
-    hypotheses: np.ndarray  # [K, F, J, 3] model frame
+    hypotheses: np.ndarray  # [K, F, J, 3] model frame, float16 (0.5 mm at 1 m: half the memory of 2 s in flight)
     radius: np.ndarray  # [F, J] as published
     last: np.ndarray  # [J, 3] the newest observed pose (zero velocity's prediction)
 
@@ -54,7 +54,7 @@ class SelfScorer:
                 if len(q) >= MAX_PENDING_PER_TRACK:
                     q.popleft()
                     self.unscored += 1
-                q.append(_Pending(r.stamp, r.model_frame, r.radius90, r.observed_last))
+                q.append(_Pending(r.stamp, r.model_frame.astype(np.float16), r.radius90, r.observed_last))
 
     def on_track_event(self, event: str, track_id: str) -> None:
         if event in ("reset", "expired"):  # the truth of what is pending will never be complete
@@ -94,11 +94,12 @@ class SelfScorer:
         return sum(r is not None for r in rows)
 
     def _score(self, p: _Pending, future: np.ndarray) -> np.ndarray:
-        hyp_pose, true_pose = pose_features(p.hypotheses), pose_features(future)  # [K, F, D], [F, D]
+        hyps = p.hypotheses.astype(np.float32)
+        hyp_pose, true_pose = pose_features(hyps), pose_features(future)  # [K, F, D], [F, D]
         dist = np.linalg.norm(hyp_pose - true_pose, axis=-1)  # [K, F]
         ade_k = dist.mean(1)
         zero = np.linalg.norm(pose_features(p.last) - true_pose, axis=-1)  # [F]
-        inside = self.envelope.inside(p.hypotheses.mean(0), p.radius, future)  # [F, J]
+        inside = self.envelope.inside(hyps.mean(0), p.radius, future)  # [F, J]
         self.envelope.update(self.envelope.miss(inside))
         return np.array([ade_k.min(), dist[:, -1].min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),
                          zero[-1], inside.mean(), inside.all(-1).mean()])

@@ -236,14 +236,38 @@ def test_missing_joints_are_filled_and_their_variance_grows(run):
 
 
 def test_recordings_become_a_training_dataset(run, tmp_path):
-    from trainer.cli import main
-    from trainer.data.dataset import load_dataset
+    import shutil
 
-    out = tmp_path / "cell.npz"
-    assert main(["import-recordings", str(run["files"][0].parent), "--out", str(out), "--min-seconds", "2.0"]) == 0
+    from trainer.cli import main
+    from trainer.data.dataset import DatasetError, load_dataset
+
+    # three sessions (one in a subfolder) and a truncated file, as a cell's recordings folder would hold
+    src = run["files"][0]
+    folder = tmp_path / "recordings"
+    for name in ("edge-20261201-090000-11-000", "edge-20261202-090000-12-000", "day3/edge-20261203-090000-13-000"):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, folder / f"{name}.mcap")
+    (folder / "edge-20261204-090000-14-000.mcap").write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    out, report_path = tmp_path / "cell.npz", tmp_path / "report.json"
+    assert main(["import-recordings", str(folder), "--out", str(out), "--min-seconds", "2.0",
+                 "--report", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert len(report["skipped_files"]) == 1 and "20261204" in report["skipped_files"][0]  # skipped, with why
     data = load_dataset(out)
-    clips = data.clips["cell"]
-    assert {c.split("_")[-2] for c in clips} >= {"person1", "person2", "person3"}
+    assert data.split == {"train": ["edge-20261201-090000-11"], "validation": ["edge-20261202-090000-12"],
+                          "test": ["edge-20261203-090000-13"]}  # by session: the last is the test
+    assert data.subjects(None) == ["edge-20261203-090000-13"]
+    assert report["splits"]["test"]["clips"] == len(data.clips["edge-20261203-090000-13"]) > 0
+    assert 0 < report["filled_fraction"] < 0.2  # person3's wrists went missing after 1 s; tracks' first frames
+    clips = data.clips["edge-20261201-090000-11"]
+    assert {c.split("_")[-3] for c in clips} >= {"person1", "person2", "person3"}
     assert data.rate == 50.0 and data.skeleton.joint_names[0] == "Hip"
     longest = max(len(c) for c in clips.values())
     assert 3.5 * 50 <= longest <= 4.1 * 50  # the 4 s streamed, at the model's rate
+    for clip in clips.values():  # smoothed offline: no joint jumps at a track's start (no centroid guesses)
+        assert np.linalg.norm(np.diff(clip, axis=0), axis=-1).max() * 50 < 12.0
+    one = tmp_path / "one.npz"  # a single session: no test split, and eval refuses to score training data
+    assert main(["import-recordings", str(folder / "edge-20261201-090000-11-000.mcap"), "--out", str(one),
+                 "--min-seconds", "2.0"]) == 0
+    with pytest.raises(DatasetError, match="test split is empty"):
+        load_dataset(one).subjects(None)

@@ -1,6 +1,7 @@
 """The live self-scorer alone, with plain arrays: each prediction against the truth that arrives later."""
 
 import numpy as np
+import pytest
 
 from edge.envelope import Envelope
 from edge.model.motion import pose_features
@@ -40,12 +41,13 @@ def test_each_prediction_is_scored_once_its_horizon_has_passed():
     # the figures are trainer eval's, on the root-relative pose
     hp, tp = pose_features(hyps[2]), pose_features(truth[2])
     ade_k = np.linalg.norm(hp - tp, axis=-1).mean(1)
-    assert snap["tracks"]["b"]["ade"] == round(float(ade_k.min()), 4)
-    assert snap["tracks"]["b"]["ade_median"] == round(float(np.sort(ade_k)[(K - 1) // 2]), 4)
+    close = lambda x: pytest.approx(float(x), abs=2e-3)  # noqa: E731  (pending hypotheses are kept in float16)
+    assert snap["tracks"]["b"]["ade"] == close(ade_k.min())
+    assert snap["tracks"]["b"]["ade_median"] == close(np.sort(ade_k)[(K - 1) // 2])
     zero = np.linalg.norm(pose_features(last[2]) - tp, axis=-1)
-    assert snap["tracks"]["b"]["zero_velocity_ade"] == round(float(zero.mean()), 4)
+    assert snap["tracks"]["b"]["zero_velocity_ade"] == close(zero.mean())
     inside = np.linalg.norm(truth[2] - hyps[2].mean(0), axis=-1) <= radius[2]
-    assert snap["tracks"]["b"]["coverage"] == round(float(inside.mean()), 4)
+    assert snap["tracks"]["b"]["coverage"] == close(inside.mean())
     assert scorer.snapshot(200.0)["last_window"]["scored"] == 0  # a minute later: out of the window
     assert scorer.snapshot(200.0)["session"]["scored"] == 3  # still in the session's
 

@@ -89,7 +89,10 @@ def cmd_distill(args) -> int:
 def cmd_import_recordings(args) -> int:
     from .data.recordings import import_recordings
 
-    import_recordings(args.paths, args.out, subject=args.subject, min_seconds=args.min_seconds)
+    report = import_recordings(args.paths, args.out, min_seconds=args.min_seconds, validation=args.validation,
+                               test=args.test, max_speed=args.max_speed)
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 
@@ -153,10 +156,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_import_bvh)
 
     r = sub.add_parser("import-recordings", help="turn edge MCAP recordings into the npz layout for retraining")
-    r.add_argument("paths", nargs="+", help="MCAP files or folders")
+    r.add_argument("paths", nargs="+", help="MCAP files or folders (searched recursively)")
     r.add_argument("--out", required=True)
-    r.add_argument("--subject", default="cell")
+    r.add_argument("--validation", nargs="+", help="sessions (name patterns) for validation (default: the one "
+                   "before the last, with three or more sessions)")
+    r.add_argument("--test", nargs="+", help="sessions (name patterns) for test (default: the last, with two or more)")
     r.add_argument("--min-seconds", type=float, default=2.5)
+    r.add_argument("--max-speed", type=float, default=12.0, help="m/s: faster implied joint motion is cut out")
+    r.add_argument("--report", help="write the data-quality report here (JSON)")
     r.set_defaults(func=cmd_import_recordings)
 
     s = sub.add_parser("subset", help="copy some clips of a dataset into a new npz (+ .meta.json)")

@@ -35,6 +35,8 @@ class MotionDataset:
     def subjects(self, which: str | list[str] | None) -> list[str]:
         """``'train'``/``'test'`` from the metadata's split (all subjects if it names none), or a list."""
         if which is None or which == "test":
+            if "test" in self.split and not self.split["test"]:  # never score the training data by mistake
+                raise DatasetError(f"{self.source}: the metadata's test split is empty (name the subjects to use)")
             names = self.split.get("test") or sorted(self.clips)
         elif which == "train":
             names = self.split.get("train") or sorted(self.clips)
@@ -104,7 +106,7 @@ def load_dataset(npz_path: str | Path, meta_path: str | Path | None = None, rate
             if keep is not None:
                 clip = clip[:, keep]
             clips.setdefault(subject, {})[name] = resample(clip, src_rate, dst_rate)
-    split = {k: list(v) for k, v in meta.get("split", {}).items() if k in ("train", "test")}
+    split = {k: list(v) for k, v in meta.get("split", {}).items() if k in ("train", "validation", "test")}
     return MotionDataset(clips, skeleton, dst_rate, split, str(npz_path))
 
 
