@@ -114,7 +114,7 @@ log: {{status_line: false}}
     robot_port = free_port()
     session = open_client(port, listen_port=robot_port)  # the replay connects here too: peers do not relay
     lock = threading.Lock()
-    seen_valid: list[tuple[int, float]] = []  # (hash, time seen) of every frame the replay published
+    seen_valid: list[tuple[int, float, str]] = []  # (hash, time seen, key) of every frame the replay published
     replay_keys = set()
     latencies: list[float] = []
 
@@ -122,7 +122,7 @@ log: {{status_line: false}}
         key = str(s.key_expr)
         if key.rsplit("/", 1)[-1].startswith("person"):
             with lock:
-                seen_valid.append((hash(s.payload.to_bytes()), time.time()))
+                seen_valid.append((hash(s.payload.to_bytes()), time.time(), key))
                 replay_keys.add(key)
 
     def on_pred(s):
@@ -180,6 +180,7 @@ log: {{status_line: false}}
     session.close()
 
     recorded = set()
+    refused_valid: dict[str, int] = {}  # the replay's frames refused (and recorded) by reason
     channels_per_segment = []
     for f in sorted((tmp / "rec").glob("*.mcap")):
         with open(f, "rb") as fh:
@@ -189,6 +190,8 @@ log: {{status_line: false}}
                 if channel.topic.endswith("/rejected"):
                     r = messages.decode(message.data, messages.REJECTED_FRAME)
                     recorded.add(hash(bytes(r.payload)))
+                    if r.key.rsplit("/", 1)[-1].startswith("person"):
+                        refused_valid[r.reason] = refused_valid.get(r.reason, 0) + 1
                 elif "/skeleton/" in channel.topic:
                     recorded.add(hash(message.data))
     after_minute = next(s for s in samples if s["t"] >= min(60.0, seconds / 2))
@@ -201,8 +204,10 @@ log: {{status_line: false}}
         "publishers_max": max(s["publishers"] for s in samples), "publishers_end": final["publishers"],
         "mcap_channels_max_per_segment": max(channels_per_segment), "segments": len(channels_per_segment),
         "valid_frames_seen_by_subscriber": len(seen_valid),
-        "valid_frames_lost": sum(1 for h, _ in seen_valid if h not in recorded),
-        "lost_at_s": sorted({round(t - start) for h, t in seen_valid if h not in recorded}),
+        "valid_frames_lost": sum(1 for h, _, _ in seen_valid if h not in recorded),
+        "lost_at_s": sorted({round(t - start) for h, t, _ in seen_valid if h not in recorded}),
+        "lost_by_track": lost_by_track(seen_valid, recorded, start),
+        "inbox_drops": final.get("inbox", {}).get("dropped"), "valid_frames_refused": refused_valid,
         "attacks_at_s": [round(t) for t in attack_times],
         "prediction_latency_p50_ms": round(float(np.percentile(lat, 50)), 1),
         "prediction_latency_p99_ms": round(float(np.percentile(lat, 99)), 1),
@@ -220,6 +225,21 @@ log: {{status_line: false}}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def lost_by_track(seen: list, recorded: set, start: float) -> dict:
+    """Per track with lost frames: how many, when (s), and how many of its frames came before the first lost."""
+    out = {}
+    for k, (h, t, key) in enumerate(seen):
+        if h in recorded:
+            continue
+        track = key.rsplit("/", 1)[-1]
+        if track not in out:
+            before = sum(1 for _, _, other in seen[:k] if other == key)
+            out[track] = {"lost": 0, "first_s": round(t - start, 2), "frames_before": before}
+        out[track]["lost"] += 1
+        out[track]["last_s"] = round(t - start, 2)
+    return out
 
 
 def free_port() -> int:

@@ -30,8 +30,7 @@ log = logging.getLogger("edge")
 
 class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
-        self.cfg = cfg
-        self.stage = PredictStage.from_config(cfg)  # the model: checkpoint, sampling, threads
+        self.cfg, self.stage = cfg, PredictStage.from_config(cfg)  # the model: checkpoint, sampling, threads
         self.ckpt, self.predictor, self.model_id = self.stage.checkpoint, self.stage.predictor, self.stage.model_id
         self.model_joints = list(self.ckpt.skeleton.joint_names)
         self.decoder = FrameDecoder.from_config(cfg, self.model_joints, self.stage.rotation)
@@ -90,7 +89,8 @@ class EdgeApp:
         return self
 
     def snapshot(self) -> dict:
-        return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder, self.scorer)
+        return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder, self.scorer,
+                              inbox=self.inbox)
 
     def stop(self) -> None:
         if self.stopped.is_set():

@@ -104,6 +104,11 @@ class Inbox:
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
+        # why messages were dropped: a known track's queue full; an unknown key at its own cap; the shared lane
+        # full and no served queue to take from (a key not yet looked at, or an unknown key's own queue the
+        # longest); an older message of the longest served queue dropped to make room
+        self.drops = dict.fromkeys(("track_queue_full", "key_cap", "no_room_for_new_key", "own_queue_longest",
+                                    "made_room"), 0)
 
     @classmethod
     def from_config(cls, cfg) -> Inbox:
@@ -138,6 +143,7 @@ class Inbox:
             if q is not None:
                 if len(q) >= self.per_key or self._size >= self.capacity:
                     self.overflow += 1
+                    self.drops["track_queue_full"] += 1
                     return item
                 dropped = None
             else:
@@ -146,19 +152,29 @@ class Inbox:
                 dropped = None
                 if mine >= self.untrusted_per_key:
                     self.overflow += 1
+                    self.drops["key_cap"] += 1
                     return item
                 if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
                     victim = self._untrusted.get(self._longest) if self._longest in self._served else None
                     # a key already served gives way only to a shorter queue; one not yet looked at (a person
                     # who just appeared, perhaps) takes room from the longest served queue whatever its length
-                    if victim is None or (len(victim) <= mine + 1 and item.key in self._served):
+                    if victim is None and item.key not in self._served:  # nothing served yet: a new key takes
+                        dropped = self._from_fresh(item.key)  # the newest message of the longest new queue
+                        if dropped is None:
+                            self.overflow += 1
+                            self.drops["no_room_for_new_key"] += 1
+                            return item
+                    elif victim is None or (len(victim) <= mine + 1 and item.key in self._served):
                         self.overflow += 1
+                        self.drops["no_room_for_new_key" if victim is None else "own_queue_longest"] += 1
                         return item
-                    dropped = victim.popleft()
+                    else:
+                        dropped = victim.popleft()
                     self._untrusted_size -= 1
                     self._size -= 1
                     self.overflow += 1
-                    if not victim:  # its queue is gone: the next longest served one is the next to make room
+                    self.drops["made_room"] += 1
+                    if victim is not None and not victim:  # gone: the next longest served one makes room next
                         del self._untrusted[self._longest]
                         self._served.discard(self._longest)
                         self._longest = max(self._served, key=lambda k: len(self._untrusted[k]), default=None)
@@ -176,6 +192,14 @@ class Inbox:
             if self._size == 1:  # the ingest thread only ever waits on an empty inbox
                 self._lock.notify()
         return dropped
+
+    def _from_fresh(self, key: str) -> RawMessage | None:
+        """The newest message of the longest queue of a key not yet looked at (other than ``key``), if that
+        queue holds more than its first message (which decides whether the key is a track). Under the lock."""
+        longest = max((k for k in self._fresh if k != key), key=lambda k: len(self._untrusted[k]), default=None)
+        if longest is None or len(self._untrusted[longest]) < 2:
+            return None
+        return self._untrusted[longest].pop()
 
     def get_batch(self, timeout: float) -> list[RawMessage]:
         """One round: up to ``quantum`` messages of every known track, then a bounded share of the others."""

@@ -154,12 +154,14 @@ def release_memory() -> None:
 
 
 def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,
-             recorder, scorer: SelfScorer | None = None, now: float | None = None) -> dict:
+             recorder, scorer: SelfScorer | None = None, now: float | None = None, inbox: Inbox | None = None) -> dict:
     """The status figures with what the other stages say of themselves (recorder: None when not recording)."""
     now = time.time() if now is None else now
     snap = status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
                            publishers=len(publisher) if publisher else 0,
                            recording=recorder.status() if recorder else None)
+    if inbox is not None:
+        snap["inbox"] = {"queued": len(inbox), "dropped": dict(inbox.drops)}
     if scorer is not None:
         snap["envelope"] = scorer.envelope.state(scorer.step)
         snap["live_scores"] = scorer.snapshot(now)

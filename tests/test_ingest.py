@@ -102,6 +102,7 @@ def test_inbox_serves_known_tracks_first_and_bounds_everyone_else():
     for i in range(60):
         box.put(raw(bytes([i]), track="good"))
     assert box.overflow == 4010  # a known key floods only its own queue
+    assert sum(box.drops.values()) == box.overflow and box.drops["track_queue_full"] == 10  # counted by why
     box.distrust(f"{BASE}/skeleton/good")
     rest = box.drain()
     good = [m.payload for m in rest if m.key.endswith("/good")]
@@ -194,3 +195,19 @@ def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():
     box.trust(f"{BASE}/skeleton/new")  # its first frame was accepted
     box.put(raw(b"\x03", track="new"))
     assert [m.payload for m in first + box.get_batch(0) + box.get_batch(0)] == [b"\x00", b"\x01", b"\x02", b"\x03"]
+
+
+def test_a_newcomer_gets_in_when_the_lane_is_full_of_keys_never_looked_at():
+    box = Inbox(untrusted=100, untrusted_quantum=4, untrusted_per_key=1000)
+    for i in range(100):  # a flood on ten new keys fills the lane before any of them is served
+        box.put(raw(bytes([i]), track=f"flood{i % 10}"))
+    for i in range(5):
+        dropped = box.put(raw(b"new", track="newcomer"))
+        assert dropped is not None and "/flood" in dropped.key  # a flooder's newest message makes room ...
+    first: dict[str, bytes] = {}
+    for _ in range(3):  # every new key's first message, in the order they came, four a round
+        for m in box.get_batch(0):
+            first.setdefault(m.key, m.payload)
+    assert first[f"{BASE}/skeleton/newcomer"] == b"new"
+    for k in range(10):  # ... never its first one (which decides whether the key is a track)
+        assert first[f"{BASE}/skeleton/flood{k}"] == bytes([k])

@@ -53,6 +53,26 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    import torch
+
+    from .compare import compare, markdown, parse_requirement, write_json
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        requirements = dict(parse_requirement(r) for r in args.require) if args.require else None
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    result = compare(args.old, args.new, args.data, seeds=args.seeds, samples=args.samples,
+                     requirements=requirements, max_windows=args.max_windows, subjects=args.subjects)
+    if args.json:
+        write_json(result, args.json)
+    print(markdown(result))
+    return 0 if result["verdict"] == "promote" else 1
+
+
 def cmd_calibrate(args) -> int:
     import torch
 
@@ -133,6 +153,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="write every metric and the configuration used here")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=cmd_eval)
+
+    m = sub.add_parser("compare", help="two checkpoints on the same windows and seeds, with a promotion gate")
+    m.add_argument("old")
+    m.add_argument("new")
+    m.add_argument("--data", nargs="+", required=True, help="datasets (each scored on its test split)")
+    m.add_argument("--subjects", nargs="+", help="instead of each dataset's test split")
+    m.add_argument("--seeds", type=int, default=3, help="seeds per model; differences within their spread are ties")
+    m.add_argument("--samples", type=int, default=50)
+    m.add_argument("--require", nargs="+", help="METRIC=TOLERANCE the new model may be worse by (default "
+                   "ADE=1%% FDE=1%% ADE-M=1%% FDE-M=1%%)")
+    m.add_argument("--max-windows", type=int)
+    m.add_argument("--threads", type=int)
+    m.add_argument("--json")
+    m.set_defaults(func=cmd_compare)
 
     c = sub.add_parser("calibrate", help="fit the conformal envelope on held-out windows, store it in the checkpoint")
     c.add_argument("--checkpoint", required=True)
