@@ -7,6 +7,7 @@ are root-relative joints -> ``3 J`` features; hypotheses can then be placed in t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -218,27 +219,32 @@ def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> n
     return hypotheses + offset[:, :, None] * weight[:, None, None]
 
 
-def bone_depths(parents) -> list[np.ndarray]:
-    """The non-root joints grouped by their depth in the tree (parents precede children), shallowest first."""
+@functools.lru_cache(maxsize=16)
+def _depths(parents: tuple[int, ...]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """The non-root joints grouped by depth in the tree, shallowest first, each with its parents."""
     depth = [0] * len(parents)
-    for j, p in enumerate(parents[1:], start=1):
-        depth[j] = depth[p] + 1
-    return [np.flatnonzero(np.asarray(depth) == d) for d in range(1, max(depth, default=0) + 1)]
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+    groups = [np.flatnonzero(np.asarray(depth) == d) for d in range(1, max(depth, default=0) + 1)]
+    return tuple((g, np.asarray(parents)[g]) for g in groups)
 
 
 def keep_bone_lengths(positions: np.ndarray, lengths: np.ndarray, parents) -> np.ndarray:
     """Give every pose the person's bones: ``positions`` [..., J, 3] and ``lengths`` [..., J - 1] (broadcast
     against the leading axes, e.g. [B, 1, 1, J - 1] for [B, K, F, J, 3]) -> positions whose bones have those
-    lengths and point where the input's do, placed from the root outwards one depth of the tree at a time
-    (the root stays where it is)."""
-    parents = np.asarray(parents)
-    out = positions.copy()
-    for joints in bone_depths(parents):
-        par = parents[joints]
-        bone = positions[..., joints, :] - positions[..., par, :]
-        unit = bone / np.maximum(np.linalg.norm(bone, axis=-1, keepdims=True), 1e-9)
-        out[..., joints, :] = out[..., par, :] + unit * lengths[..., joints - 1][..., None]
-    return out
+    lengths and point where the input's do, laid from the root outwards one depth of the tree at a time (the
+    root stays where it is). Computed joint-major, [J, 3, poses], so every step runs over contiguous rows;
+    no BLAS call, which would fight torch's threads for the cores."""
+    parents = tuple(int(p) for p in parents)
+    lead, j = positions.shape[:-2], positions.shape[-2]
+    x = np.ascontiguousarray(np.moveaxis(positions.reshape(-1, j, 3), 0, -1))  # [J, 3, N]
+    bones = x[1:] - x[list(parents[1:])]  # [J - 1, 3, N]
+    norm = np.sqrt((bones * bones).sum(1, keepdims=True))
+    want = np.broadcast_to(lengths, (*lead, j - 1)).reshape(-1, j - 1).T[:, None, :]  # [J - 1, 1, N]
+    bones *= want / np.maximum(norm, 1e-9)
+    for joints, par in _depths(parents):
+        x[joints] = x[par] + bones[joints - 1]
+    return np.moveaxis(x, -1, 0).reshape(positions.shape).astype(positions.dtype, copy=False)
 
 
 def resample_at(times: np.ndarray, frames: np.ndarray, query: np.ndarray) -> np.ndarray:
