@@ -199,7 +199,9 @@ def test_a_flood_on_other_keys_costs_only_its_own_frames(attacked):
     assert np.median(during) < 0.25 and max(during) < 1.5, f"good's latency during the flood: {during}"
     faults = _strict_json(attacked["late_health"].payload.to_string())["faults"]
     counted = sum(faults.values())
-    assert counted >= 10_000, faults  # the flood was counted (zenoh itself may drop some of it)
+    # the flood was counted: what reached the predictor (the attacker's Zenoh drops part of its 20,000 under
+    # congestion, between a tenth and a half on this machine's runs) is refused or dropped, and counted
+    assert counted >= 5_000 and faults.get("unknown_track", 0) + faults.get("backlog", 0) >= 5_000, faults
 
 
 def test_an_oversized_payload_is_refused_before_decoding(attacked):
