@@ -92,7 +92,7 @@ class Inbox:
     """
 
     def __init__(self, capacity: int = 50_000, per_key: int = 1024, untrusted: int = 4096, quantum: int = 64,
-                 untrusted_quantum: int = 64, untrusted_per_key: int = 256, valid_keys: int = 16):
+                 untrusted_quantum: int = 64, untrusted_per_key: int = 256):
         self.capacity, self.per_key, self.untrusted_capacity = capacity, per_key, untrusted
         self.quantum, self.untrusted_quantum, self.untrusted_per_key = quantum, untrusted_quantum, untrusted_per_key
         self._trusted: dict[str, collections.deque[RawMessage]] = {}
@@ -101,8 +101,6 @@ class Inbox:
         self._longest: str | None = None  # of the untrusted keys served before, the one with the most queued
         self._served: set[str] = set()  # untrusted keys with a queue that has been served at least once
         self._fresh: dict[str, None] = {}  # untrusted keys whose first message waits, oldest first
-        self._valid: dict[str, None] = {}  # unknown keys whose last frame was valid but the track table full
-        self.valid_keys = valid_keys
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
@@ -126,20 +124,8 @@ class Inbox:
                 mine = self._untrusted.pop(key, None) or collections.deque()
                 self._served.discard(key)
                 self._fresh.pop(key, None)
-                self._valid.pop(key, None)
                 self._untrusted_size -= len(mine)
                 self._trusted[key] = mine
-
-    def refused_for_room(self, key: str) -> None:
-        """A valid frame on ``key`` was refused only because the track table is full: until it gets in, its
-        messages are kept like a new key's (they take room from the longest other queue; they are looked at
-        in turn and refused and recorded, never dropped unseen for a flood's sake). The ``valid_keys`` most
-        recent such keys; being served stays round-robin, so a known track is not slowed."""
-        with self._lock:
-            self._valid.pop(key, None)
-            self._valid[key] = None
-            while len(self._valid) > self.valid_keys:
-                del self._valid[next(iter(self._valid))]
 
     def distrust(self, key: str) -> None:
         """The track is gone: its key is one of the others again (queued messages keep their order)."""
@@ -170,8 +156,6 @@ class Inbox:
                     return item
                 if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
                     victim = self._untrusted.get(self._longest) if self._longest in self._served else None
-                    if item.key in self._valid and (victim is None or self._longest == item.key):
-                        victim = self._longest_other(item.key)  # a valid key never makes room for itself
                     # a key already served gives way only to a shorter queue; one not yet looked at (a person
                     # who just appeared, perhaps) takes room from the longest served queue whatever its length
                     if victim is None and item.key not in self._served:  # nothing served yet: a new key takes
@@ -180,8 +164,7 @@ class Inbox:
                             self.overflow += 1
                             self.drops["no_room_for_new_key"] += 1
                             return item
-                    elif victim is None or (len(victim) <= mine + 1 and item.key in self._served
-                                            and item.key not in self._valid):
+                    elif victim is None or (len(victim) <= mine + 1 and item.key in self._served):
                         self.overflow += 1
                         self.drops["no_room_for_new_key" if victim is None else "own_queue_longest"] += 1
                         return item
@@ -192,9 +175,8 @@ class Inbox:
                     self.overflow += 1
                     self.drops["made_room"] += 1
                     if victim is not None and not victim:  # gone: the next longest served one makes room next
-                        gone = next(k for k, v in self._untrusted.items() if v is victim)
-                        del self._untrusted[gone]
-                        self._served.discard(gone)
+                        del self._untrusted[self._longest]
+                        self._served.discard(self._longest)
                         self._longest = max(self._served, key=lambda k: len(self._untrusted[k]), default=None)
                 if q is None:
                     q = self._untrusted[item.key] = collections.deque()
@@ -210,11 +192,6 @@ class Inbox:
             if self._size == 1:  # the ingest thread only ever waits on an empty inbox
                 self._lock.notify()
         return dropped
-
-    def _longest_other(self, key: str) -> collections.deque | None:
-        """The longest served queue of another key (a scan: only for a valid key when the lane is full)."""
-        other = max((k for k in self._served if k != key), key=lambda k: len(self._untrusted[k]), default=None)
-        return self._untrusted[other] if other is not None and self._untrusted[other] else None
 
     def _from_fresh(self, key: str) -> RawMessage | None:
         """The newest message of the longest queue of a key not yet looked at (other than ``key``), if that
@@ -260,7 +237,6 @@ class Inbox:
             self._untrusted.clear()
             self._served.clear()
             self._fresh.clear()
-            self._valid.clear()
             self._size = self._untrusted_size = 0
         return out
 

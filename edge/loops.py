@@ -52,8 +52,6 @@ def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, t
                 inbox.trust(raw.key)
                 tap.frame(raw, att)
                 tap.filtered(frame.track_id, frame.stamp, out.positions, out.variance, now)
-            elif any(f.kind == "too_many_tracks" for f in more):
-                inbox.refused_for_room(raw.key)  # a person the full table keeps out: not a flood to drop
         status.received(now, accepted=out is not None)  # both counts in one step: a snapshot never splits them
         for fault in faults:
             status.fault(fault.kind, fault.detail, fault.track_id)

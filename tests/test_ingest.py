@@ -211,20 +211,3 @@ def test_a_newcomer_gets_in_when_the_lane_is_full_of_keys_never_looked_at():
     assert first[f"{BASE}/skeleton/newcomer"] == b"new"
     for k in range(10):  # ... never its first one (which decides whether the key is a track)
         assert first[f"{BASE}/skeleton/flood{k}"] == bytes([k])
-
-
-def test_a_person_the_full_table_keeps_out_loses_no_frame_to_a_flood():
-    box = Inbox(untrusted=60, untrusted_quantum=8, untrusted_per_key=1000)
-    for i in range(50):
-        box.put(raw(b"f", track=f"flood{i % 5}"))
-    box.get_batch(0)  # every flood key has been served (and refused)
-    box.put(raw(b"p0", track="person"))
-    assert box.get_batch(0)[0].payload == b"p0"  # looked at first ... and refused: the table is full
-    box.refused_for_room(f"{BASE}/skeleton/person")
-    kept = [box.put(raw(f"p{i}".encode(), track="person")) for i in range(1, 60)]
-    assert all(d is None or "/flood" in d.key for d in kept)  # its queue outgrows theirs: they make room
-    assert box.drops["own_queue_longest"] == 0
-    payloads = [m.payload for _ in range(80) for m in box.get_batch(0) if m.key.endswith("/person")]
-    assert payloads == [f"p{i}".encode() for i in range(1, 60)]  # every frame, in order, served in turn
-    unknown = [box.put(raw(b"x", track="other")) for _ in range(70)]  # an unknown key's own queue is longest:
-    assert any(d is not None and d.key.endswith("/other") for d in unknown)  # it pays for itself, as before
