@@ -104,7 +104,9 @@ class TrackTable:
                 events.append(("reset", frame.track_id))
                 log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
         track.last_stamp = frame.stamp
-        track.last_received = now
+        # when the frame arrived, not when it was processed: a track whose frames wait in the inbox behind a
+        # burst is not gone
+        track.last_received = min(now, frame.raw.received) if frame.raw is not None else now
         out = track.filter.step(frame.stamp, frame.positions, frame.valid, frame.variance)
         if out.outliers.any():
             faults.append(Fault("outlier", f"joints {np.flatnonzero(out.outliers).tolist()} rejected by the "

@@ -136,7 +136,7 @@ def test_new_keys_are_looked_at_before_the_flood_that_came_first():
 
 
 def _frame(t, track="p1", pos=None, now=None):
-    f, _ = decoder().decode(raw(frame_bytes(t=t, track=track, pos=pos), track=track))
+    f, _ = decoder().decode(raw(frame_bytes(t=t, track=track, pos=pos), track=track, received=t))
     return f
 
 
