@@ -58,7 +58,7 @@ def stream(session, base: str, joints: list[str], playlists: list[list[np.ndarra
 
 
 def run_case(args, scale: float, clips: list[np.ndarray], joints: list[str], rate: float) -> dict:
-    from tests.zenoh_util import open_client
+    from tests.zenoh_util import free_port, open_client
 
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-calibration-"))
@@ -169,14 +169,6 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 if __name__ == "__main__":

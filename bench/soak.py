@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     from mcap.reader import make_reader
 
     from edge import messages
-    from tests.zenoh_util import open_client
+    from tests.zenoh_util import free_port, open_client
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--minutes", type=float, default=10.0)
@@ -240,14 +240,6 @@ def lost_by_track(seen: list, recorded: set, start: float) -> dict:
         out[track]["lost"] += 1
         out[track]["last_s"] = round(t - start, 2)
     return out
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 if __name__ == "__main__":
