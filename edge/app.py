@@ -20,7 +20,7 @@ from .publish import Publisher
 from .record import Recorder, RecordTap, open_recorder
 from .schedule import PredictionScheduler
 from .score import SelfScorer
-from .session import open_session
+from .session import init_zenoh_log, open_session
 from .status import Status, setup_logging
 from .tracks import TrackTable
 from .typedconfig import ConfigError
@@ -127,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--recordings", help="override recording.folder")
     args = p.parse_args(argv)
     setup_logging()
+    init_zenoh_log()
     try:
         cfg = load_config(args.config)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen

@@ -18,11 +18,16 @@ KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
 
 @dataclass
 class ZenohSection:
-    mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = field(default_factory=list)
-    multicast_scouting: bool = False
-    config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL) instead of the keys above
+    """The session (layered by :mod:`edge.session`: ``config_file`` first, then the keys set here over
+    it) and the key space. ``None``: the file's value, or without a file the default in ``DEFAULTS``."""
+
+    DEFAULTS: ClassVar[dict] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [],
+                                "multicast_scouting": False}
+    mode: Literal["peer", "client", "router"] | None = None
+    listen: list[str] | None = None
+    connect: list[str] | None = None
+    multicast_scouting: bool | None = None
+    config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL); the keys above go over it
     prefix: str = "hrc"
     cell: str = "cell1"
 
@@ -32,13 +37,20 @@ class ZenohSection:
             require(all(KEY_CHUNK.fullmatch(c) for c in value.split("/")), name,
                     f"must be '/'-separated chunks of letters, digits, '_' or '-', got {value!r}")
         for name in ("listen", "connect"):
-            for e in getattr(self, name):
+            for e in getattr(self, name) or []:
                 require(bool(re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", e)), name,
                         f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
 
     @property
     def base(self) -> str:
         return f"{self.prefix}/{self.cell}"
+
+    def cell_keys(self) -> dict:
+        """The keys to insert over the Zenoh config file (only those set), or over Zenoh's defaults."""
+        keys = {k: getattr(self, k) for k in self.DEFAULTS}
+        if not self.config_file:
+            keys = {k: self.DEFAULTS[k] if v is None else v for k, v in keys.items()}
+        return keys
 
 
 @dataclass

@@ -536,8 +536,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--meta", help="npz metadata (default: <stem>.meta.json or meta.json beside it)")
     p.add_argument("--subject")
     p.add_argument("--clip")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoint to connect to")
-    p.add_argument("--zenoh-config", help="a full Zenoh JSON5 configuration file instead of --connect")
+    p.add_argument("--connect", help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447, or the "
+                   "--zenoh-config file's)")
+    p.add_argument("--zenoh-config", help="a Zenoh JSON5 configuration file (TLS, auth); --connect goes over it")
     p.add_argument("--prefix", help="key prefix (default hrc; a recording: its recorded keys)")
     p.add_argument("--cell", help="cell name (default cell1; a recording: its recorded keys)")
     p.add_argument("--rate", type=float, help="publish rate in Hz (interpolated); default the clip's")
@@ -579,15 +580,15 @@ def main(argv: list[str] | None = None) -> int:
 
     import zenoh
 
-    if args.zenoh_config:
-        conf = zenoh.Config.from_file(args.zenoh_config)
-    else:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
+    from .session import init_zenoh_log, open_peer
+
+    init_zenoh_log()
+    try:
+        connect = [args.connect] if args.connect else None if args.zenoh_config else ["tcp/127.0.0.1:7447"]
+        session = open_peer(connect, file=args.zenoh_config)
+    except (zenoh.ZError, ValueError) as exc:
+        log.error("cannot open the Zenoh session (%s): %s", args.zenoh_config or args.connect, exc)
+        return 2
     try:
         try:
             source = ReplaySource(session, base, args.source, opts)

@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import pytest
@@ -123,3 +124,38 @@ def test_trainer_errors_name_the_file_and_the_key(tmp_path, cls, text, key, word
         load_yaml(path, TrainConfig if cls == "train" else DistillConfig)
     msg = str(info.value)
     assert str(path) in msg and f"'{key}'" in msg and words in msg, msg
+
+
+def _zenoh_cell(tmp_path, zenoh_yaml: str) -> Path:
+    return write(tmp_path, f"zenoh:\n{zenoh_yaml}predictor:\n  checkpoint: {ROOT}/edge/assets/transfusion-cmu.safetensors\n"
+                           "source:\n  kind: zenoh\n")
+
+
+def test_zenoh_file_and_cell_keys_are_layered(tmp_path):
+    """The file first, the keys the cell YAML sets over it; a key it leaves out keeps the file's value."""
+    from edge.session import listen_endpoints, zenoh_config
+
+    (tmp_path / "z.json5").write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:17447"]},'
+                                      ' adminspace: {enabled: false}, scouting: {gossip: {enabled: false}}}')
+    only_file = load_config(_zenoh_cell(tmp_path, "  config_file: z.json5\n"))
+    conf = zenoh_config(only_file)
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:17447"] and json.loads(conf.get_json("mode")) == "router"
+    layered = load_config(_zenoh_cell(tmp_path, '  config_file: z.json5\n  listen: ["tcp/127.0.0.1:17448"]\n'
+                                                '  connect: ["tcp/127.0.0.1:17449"]\n'))
+    conf = zenoh_config(layered)
+    assert listen_endpoints(conf) == ["tcp/127.0.0.1:17448"]  # the YAML's key over the file's
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17449"]
+    assert json.loads(conf.get_json("mode")) == "router"  # the file's, the YAML does not set it
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    no_file = zenoh_config(load_config(_zenoh_cell(tmp_path, "  cell: a\n")))  # the cell's defaults
+    assert listen_endpoints(no_file) == ["tcp/127.0.0.1:7447"] and json.loads(no_file.get_json("mode")) == "peer"
+    assert json.loads(no_file.get_json("scouting/multicast/enabled")) is False
+
+
+def test_a_broken_zenoh_file_names_the_key_and_the_file(tmp_path):
+    from edge.session import zenoh_config
+
+    (tmp_path / "z.json5").write_text("{mode: ")
+    cfg = load_config(_zenoh_cell(tmp_path, "  config_file: z.json5\n"))
+    with pytest.raises(ConfigError, match=r"cell.yaml: key 'zenoh.config_file': .*z.json5"):
+        zenoh_config(cfg)

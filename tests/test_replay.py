@@ -1,6 +1,5 @@
 """edge-replay: clips and recordings onto Zenoh, with the faults it can inject (real sessions on loopback)."""
 
-import json
 import os
 import re
 import subprocess
@@ -9,11 +8,11 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from edge import messages
 from edge.config import RecordingSection, load_config
 from edge.record import Record, Recorder
+from edge.session import open_peer
 from edge.replay import RecordingReplayer, Replayer, ReplayOptions, ReplaySource, load_mcap_frames, load_npz_clips
 from edge.typedconfig import ConfigError
 from tests.conftest import ROOT
@@ -277,10 +276,7 @@ def test_shipped_cell_replay_options():
 
 def test_from_config_refuses_a_missing_subject_naming_the_key(tmp_path, port):
     cfg = load_config(_cell(tmp_path, f"    path: {DEMO}\n    subject: S99\n"))
-    conf = zenoh.Config()
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
+    session = open_peer([], [f"tcp/127.0.0.1:{port}"])
     with pytest.raises(ConfigError, match=r"key 'source.replay.subject': .*no subject 'S99'"):
         ReplaySource.from_config(cfg, session)
     assert session.is_closed()  # the source owned it

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import socket
 import threading
 import time
@@ -12,6 +11,7 @@ import numpy as np
 import zenoh
 
 from edge import messages
+from edge.session import open_peer
 
 
 def free_port() -> int:
@@ -22,12 +22,7 @@ def free_port() -> int:
 
 
 def open_client(port: int, listen_port: int | None = None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"] if listen_port else []))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return open_peer([f"tcp/127.0.0.1:{port}"], [f"tcp/127.0.0.1:{listen_port}"] if listen_port else [])
 
 
 @dataclass
