@@ -18,6 +18,7 @@ from .ingest import FrameDecoder, Inbox, sample_queuer
 from .predict import PredictStage
 from .publish import Publisher
 from .record import Recorder, RecordTap, open_recorder
+from .ros2 import Ros2Bridge
 from .schedule import PredictionScheduler
 from .score import SelfScorer
 from .session import init_zenoh_log, open_session
@@ -42,7 +43,7 @@ class EdgeApp:
         self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
         self.recorder: Recorder | None = None
-        self.publisher = self.source = self.tap = None  # Publisher, ReplaySource (a replay source), RecordTap
+        self.publisher = self.source = self.tap = self.ros2 = None  # Publisher, ReplaySource, RecordTap, Ros2Bridge
         self.threads, self._declared = [], []
 
     def start(self) -> EdgeApp:
@@ -57,7 +58,10 @@ class EdgeApp:
         log.info("model warmed up at its largest batch in %.2f s", self.stage.warm_up())
         self.session = self.session or open_session(cfg)
         self.recorder = open_recorder(cfg, self.ckpt, self.model_id) if cfg.recording.enabled else None
-        self.publisher = Publisher(self.session, base)
+        on_sample = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes,
+                                  cfg.ingest.kept_payload_bytes)
+        self.ros2 = Ros2Bridge.open(cfg, self.session, on_sample)  # None unless ros2.enabled
+        self.publisher = Publisher(self.session, base, ros2=self.ros2, per_track_keys=cfg.ros2.per_track_keys)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
                              self.ckpt.skeleton.parents, self.stage.rotation)
         for listener in (self.scheduler.on_track_event, self.publisher.on_track_event, self.tap.on_track_event,
@@ -76,16 +80,15 @@ class EdgeApp:
                  cfg.skeleton.frame_id, cfg.log.status_line)):
             self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
             self.threads[-1].start()
-        on_sample = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes,
-                                  cfg.ingest.kept_payload_bytes)
+        health = f"{base}/predictor/health"
         self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_sample),
-                           self.session.declare_queryable(f"{base}/predictor/health", self._on_health),
+                           self.session.declare_queryable(health, loops.health_replier(health, self.snapshot)),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]
         if cfg.source.kind == "replay":
             from .replay import ReplaySource
 
             self.source = ReplaySource.from_config(cfg, open_session(cfg, client_of_self=True)).start()
-        log.info("edge-predict %s: %s on %s/skeleton/*", __version__, self.stage.describe(), base)
+        log.info("edge-predict %s: %s on %s/skeleton/*%s", __version__, self.stage.describe(), base, self.ros2 or "")
         return self
 
     def snapshot(self) -> dict:
@@ -106,17 +109,13 @@ class EdgeApp:
         self.running.clear()
         for t in self.threads:
             t.join(10)
-        for closing in (self.publisher, self.recorder):
+        for closing in (self.ros2, self.publisher, self.recorder):
             if closing is not None:
                 closing.close()
         if self._own_session and self.session is not None:
             self.session.close()
         if self.publisher is not None:
             log.info("stopped: %s", Status.line(self.snapshot()))
-
-    def _on_health(self, query: zenoh.Query) -> None:
-        query.reply(f"{self.cfg.zenoh.base}/predictor/health", Status.json(self.snapshot()),
-                    encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
 def main(argv: list[str] | None = None) -> int:

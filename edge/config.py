@@ -192,6 +192,43 @@ class IngestSection:
 
 
 @dataclass
+class Ros2Section:
+    """ROS 2 native mode (:mod:`edge.ros2`): the topics named and announced as rmw_zenoh does. A topic left
+    null is ``/<prefix>/<cell>/<predictions|predictor_status|skeletons>``."""
+
+    enabled: bool = False
+    domain_id: int = 0  # ROS_DOMAIN_ID of the robot's ROS 2 system
+    node: str = "transfusion_edge"
+    namespace: str = "/"
+    predictions_topic: str | None = None  # every track's predictions (transfusion_msgs/msg/Prediction)
+    status_topic: str | None = None  # transfusion_msgs/msg/PredictorStatus
+    skeletons_topic: str | None = None  # a ROS 2 mocap driver's transfusion_msgs/msg/SkeletonFrame, every track
+    per_track_keys: bool = True  # also publish on <prefix>/<cell>/prediction/<track>
+
+    def __post_init__(self):
+        require(0 <= self.domain_id <= 232, "domain_id", f"must be in 0..232 (ROS_DOMAIN_ID), got {self.domain_id}")
+        require(bool(re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", self.node)), "node",
+                f"must be a ROS 2 node name (a letter, then letters, digits or '_'), got {self.node!r}")
+        require(self.namespace == "/" or bool(re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", self.namespace)),
+                "namespace", f"must be '/' or a ROS 2 namespace like /cell1, got {self.namespace!r}")
+        for name in ("predictions_topic", "status_topic", "skeletons_topic"):
+            value = getattr(self, name)
+            require(value is None or bool(re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", value)), name,
+                    f"must be a fully qualified ROS 2 topic like /hrc/cell1/predictions, got {value!r}")
+
+    def fill(self, zenoh_section: ZenohSection) -> str | None:
+        """Default topics under the key prefix; returns the key to blame if they are not ROS 2 names."""
+        for name, leaf in (("predictions_topic", "predictions"), ("status_topic", "predictor_status"),
+                           ("skeletons_topic", "skeletons")):
+            if getattr(self, name) is None:
+                topic = f"/{zenoh_section.base}/{leaf}"
+                if not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", topic):
+                    return name
+                setattr(self, name, topic)
+        return None
+
+
+@dataclass
 class LogSection:
     level: Literal["debug", "info", "warning", "error"] = "info"
     status_line: bool = True  # a compact live line on stderr
@@ -208,6 +245,7 @@ class CellConfig(ConfigFile):  # (its shape is that of TrainConfig: both are lis
     predictor: PredictorSection = field(default_factory=PredictorSection)
     recording: RecordingSection = field(default_factory=RecordingSection)
     log: LogSection = field(default_factory=LogSection)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
 
 
 def load_config(path: str | Path) -> CellConfig:
@@ -227,6 +265,10 @@ def load_config(path: str | Path) -> CellConfig:
         raise ConfigError(str(path), "source.kind", "the embedded replay opens its own session without credentials, so "
                           "it cannot join a session configured by zenoh.config_file; use source.kind: zenoh and run "
                           "edge-replay --zenoh-config FILE as the publisher")
+    bad_topic = cfg.ros2.fill(cfg.zenoh) if cfg.ros2.enabled else None
+    if bad_topic:
+        raise ConfigError(str(path), f"ros2.{bad_topic}", f"/{cfg.zenoh.base}/... is not a ROS 2 name (letters, "
+                          "digits and '_' only, not starting with a digit); set the topic explicitly")
     for key, value in checks:
         if not cfg.resolve(value).is_file():
             raise ConfigError(str(path), key, f"file not found: {cfg.resolve(value)}")

@@ -303,6 +303,7 @@ class FrameDecoder:
     max_abs_coordinate: float = 50.0
     rotation: CellRotation | None = None  # cell frame -> model frame (None: the same up axis)
     max_payload_bytes: int | None = None  # None: derived from the input joints (frame_size_limit)
+    ros_key: str | None = None  # ROS 2 native mode: the skeletons topic's data key (every track on one key)
 
     def __post_init__(self):
         mapped = [self.mapping.get(n, n) for n in self.input_joints]
@@ -323,9 +324,14 @@ class FrameDecoder:
 
         inverse = {v: k for k, v in cfg.skeleton.mapping.items()}
         input_joints = cfg.skeleton.joint_names or [inverse.get(n, n) for n in model_joints]
+        ros_key = None
+        if cfg.ros2.enabled:
+            from .ros2 import topic_key
+
+            ros_key = topic_key(cfg.ros2.domain_id, cfg.ros2.skeletons_topic, messages.SKELETON_FRAME)
         try:
             return cls(cfg.zenoh.base, list(model_joints), input_joints, cfg.skeleton.mapping,
-                       cfg.filter.max_abs_coordinate, rotation, cfg.ingest.max_payload_bytes)
+                       cfg.filter.max_abs_coordinate, rotation, cfg.ingest.max_payload_bytes, ros_key)
         except ValueError as exc:
             raise ConfigError(cfg.source_file, "skeleton", str(exc)) from None
 
@@ -339,7 +345,11 @@ class FrameDecoder:
     def decode(self, raw: RawMessage) -> tuple[Frame | None, list[Fault]]:
         faults: list[Fault] = []
         key_track = self.key_track(raw.key)
-        if key_track is None:
+        ros = key_track is None and self.ros_key is not None and raw.key == self.ros_key
+        if key_track is None and not ros:
+            if self.ros_key and raw.key.rsplit("/", 1)[0] == self.ros_key.rsplit("/", 1)[0]:
+                return None, [Fault("type_hash", f"key {escape(raw.key)}: a SkeletonFrame of another definition "
+                                    f"(type hash differs from {self.ros_key.rsplit('/', 1)[1]}); not decoded", raw)]
             return None, [Fault("unknown_key", f"key {escape(raw.key)} is not {self.prefix}<track> with a track of "
                                 f"1-64 letters, digits, '_' or '-'", raw)]
         if raw.size > self.max_payload_bytes:
@@ -351,7 +361,11 @@ class FrameDecoder:
             return None, [Fault("malformed", f"{len(raw.payload)} bytes on {raw.key}: {escape(str(exc), 200)}", raw,
                                 key_track)]
         track = msg.track_id
-        if track != key_track:
+        if ros:  # one topic carries every track: the message names its own, checked as a whole string
+            if not TRACK_ID.fullmatch(track):
+                return None, [Fault("unknown_track", f"track_id {escape(track)} on the ROS 2 topic is not 1-64 "
+                                    f"letters, digits, '_' or '-'", raw)]
+        elif track != key_track:
             return None, [Fault("unknown_track", f"track_id {escape(track)} does not match the key's track "
                                 f"{key_track!r}", raw, key_track)]
         names = list(msg.joint_names)

@@ -86,10 +86,9 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
             done, wall = time.monotonic(), time.time()
             status.computed(wall, results[0].compute_s)
             for r in results:
-                key = publisher.prediction_key(r.track_id)
                 payload = messages.encode(prediction_message(r, joint_names, step, frame_id, model_id,
                                                              stage.envelope.guarantee), messages.PREDICTION)
-                att = publisher.put(key, payload)
+                key, att = publisher.put_prediction(r.track_id, payload)
                 sent = messages.from_ns(att.source_timestamp)
                 status.predicted(sent, sent - r.stamp)
                 tap.prediction(key, payload, att)
@@ -114,6 +113,13 @@ def score_loop(running: threading.Event, scorer: SelfScorer, tracks: TrackTable,
             _internal(status, "score", exc)
 
 
+def health_replier(key: str, snapshot):
+    """The ``<base>/predictor/health`` queryable's callback: the status snapshot as JSON."""
+    import zenoh
+
+    return lambda query: query.reply(key, Status.json(snapshot()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
 def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
                 publisher: Publisher, recorder, tap: RecordTap, status: Status, scorer: SelfScorer, key: str,
                 frame_id: str, status_line: bool) -> None:
@@ -128,7 +134,7 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
                 release_memory()
             snap = snapshot(status, tracks, scheduler, publisher, recorder, scorer, now)
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
-            att = publisher.put(key, payload)
+            att = publisher.put_status(key, payload)
             tap.status(key, payload, att, now)
             status.flush_fault_log()
             if status_line:

@@ -72,8 +72,10 @@ def _scores(s: dict, num) -> dict:
 class Publisher:
     """Declares one Zenoh publisher per key on first use; numbers each key's messages from 0."""
 
-    def __init__(self, session: zenoh.Session, base: str, gid: bytes | None = None):
+    def __init__(self, session: zenoh.Session, base: str, gid: bytes | None = None, ros2=None,
+                 per_track_keys: bool = True):
         self.session, self.base = session, base
+        self.ros2, self.per_track_keys = ros2, per_track_keys or ros2 is None  # ros2: an edge.ros2.Ros2Bridge
         self.gid = gid or os.urandom(16)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sequence: dict[str, int] = {}
@@ -92,6 +94,22 @@ class Publisher:
             self._sequence[key] = seq + 1
         att = messages.Attachment(seq, time.time_ns(), self.gid)
         pub.put(payload, attachment=att.encode())
+        return att
+
+    def put_prediction(self, track_id: str, payload: bytes) -> tuple[str, messages.Attachment]:
+        """A prediction onto its track's key and, in ROS 2 native mode, the one predictions topic; returns the
+        track's key (the recording's channel either way) and the attachment sent first."""
+        key = self.prediction_key(track_id)
+        att = self.put(key, payload) if self.per_track_keys else None
+        if self.ros2 is not None:
+            ros_att = self.ros2.put_prediction(payload)
+            att = att or ros_att
+        return key, att
+
+    def put_status(self, key: str, payload: bytes) -> messages.Attachment:
+        att = self.put(key, payload)
+        if self.ros2 is not None:
+            self.ros2.put_status(payload)
         return att
 
     def on_track_event(self, event: str, track_id: str) -> None:

@@ -31,9 +31,13 @@ import numpy as np
 from . import messages
 from .config import CellConfig, ReplaySection
 from .files import dataset_meta_path
+from .ingest import TRACK_ID
 from .model.motion import resample
 from .typedconfig import ConfigError
 
+# a ROS 2 native skeletons topic's data key (edge.ros2.topic_key), as recorded by a predictor in ROS 2 mode
+ROS_SKELETONS = re.compile(r"\d+/([A-Za-z_][A-Za-z0-9_]*/)+transfusion_msgs::msg::dds_::SkeletonFrame_/"
+                           r"RIHS01_[0-9a-f]{64}")
 log = logging.getLogger(__name__)
 
 NS = 1_000_000_000
@@ -130,7 +134,8 @@ def load_mcap_frames(path: str | Path) -> list[tuple[int, str, bytes]]:
     out = []
     with open(path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
-            if schema is not None and schema.name == messages.SKELETON_FRAME and "/skeleton/" in channel.topic:
+            if schema is not None and schema.name == messages.SKELETON_FRAME and (
+                    "/skeleton/" in channel.topic or ROS_SKELETONS.fullmatch(channel.topic.lstrip("/"))):
                 out.append((message.log_time, channel.topic.lstrip("/"), message.data))
     out.sort(key=lambda r: r[0])
     return out
@@ -367,10 +372,18 @@ class RecordingReplayer(_Threaded):
         self.gid = os.urandom(16)
         self.frames = self._prepare(frames)
 
-    def _key(self, key: str) -> str:
-        if self.base is None or "/skeleton/" not in key:
+    def _key(self, key: str, payload: bytes) -> str:
+        if self.base is None:
             return key
-        return f"{self.base}/skeleton/{key.rsplit('/skeleton/', 1)[1]}"
+        if "/skeleton/" in key:
+            return f"{self.base}/skeleton/{key.rsplit('/skeleton/', 1)[1]}"
+        if ROS_SKELETONS.fullmatch(key):  # a ROS 2 topic carries every track: the message names its own
+            try:
+                track = messages.decode(payload, messages.SKELETON_FRAME).track_id
+            except messages.MessageError:
+                return key
+            return f"{self.base}/skeleton/{track}" if TRACK_ID.fullmatch(track) else key
+        return key
 
     def _prepare(self, frames: list[tuple[int, str, bytes]]) -> list[_Prepared]:
         if not frames:
@@ -389,7 +402,7 @@ class RecordingReplayer(_Threaded):
                     fmt = {b"\x00\x01": "<iI", b"\x00\x00": ">iI"}.get(bytes(payload[:2]))
                     if fmt and len(payload) >= 12 and struct.unpack_from(fmt, payload, 4) == (s.sec, s.nanosec):
                         patch, msg = fmt, None  # the stamp is bytes 4-11: patched in place, the rest as recorded
-            decoded.append((int(log_ns), self._key(key), bytes(payload), stamp_ns, patch, msg))
+            decoded.append((int(log_ns), self._key(key, payload), bytes(payload), stamp_ns, patch, msg))
         log0 = decoded[0][0]
         stamped = [(s - lg) for lg, _, _, s, _, _ in decoded if s is not None]
         offset = int(np.median(stamped)) if stamped else 0  # typical capture stamp - log time

@@ -97,5 +97,6 @@ def open_session(cfg: CellConfig, client_of_self: bool = False) -> zenoh.Session
         raise ConfigError(cfg.source_file, key, f"cannot open the Zenoh session: {why}") from None
 
 
-def open_peer(connect: list[str] | None, listen: list[str] | None = None, file: str | Path | None = None) -> zenoh.Session:
+def open_peer(connect: list[str] | None, listen: list[str] | None = None,
+              file: str | Path | None = None) -> zenoh.Session:
     return zenoh.open(loopback_peer(connect, listen, file))

@@ -135,8 +135,12 @@ def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tin
     assert "calibration" not in load_checkpoint(tiny_checkpoint).info  # --out leaves the original alone
     result = tmp_path / "eval.json"
     assert main(["eval", "--checkpoint", str(out), "--data", str(SAMPLE), "--samples", "8", "--ddim-steps", "3",
-                 "--no-progress", "--json", str(result)]) == 0
+                 "--no-progress", "--json", str(result), "--plots", str(tmp_path / "plots")]) == 0
     r = json.loads(result.read_text())
+    assert (tmp_path / "plots" / "envelope_vs_horizon.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    i = int(round(1.0 * ckpt.rate)) - 1  # the curves at 1 s are the table's figures at 1 s
+    assert r["curves"]["coverage_joint_model"][i] == pytest.approx(r["model"]["coverage@1s"])
+    assert r["curves"]["radius_body_zero_velocity"][i] == pytest.approx(r["baseline"]["radius-body@1s"])
     for part in ("model", "baseline"):
         for s in ("0.5s", "1s", "1.5s", "2s"):
             assert 0.0 <= r[part][f"coverage@{s}"] <= 1.0 and r[part][f"radius@{s}"] > 0

@@ -43,3 +43,23 @@ def test_baseline_is_the_zero_velocity_prediction(tiny_checkpoint, tmp_path):
     assert a["baseline"]["ADE"] == pytest.approx(err.mean(1).mean(), rel=1e-6)
     assert a["baseline"]["FDE"] == pytest.approx(err[:, -1].mean(), rel=1e-6)
     assert a["baseline"]["APD"] == 0.0 and a["config"]["windows"] == len(windows)
+
+
+def test_eval_plots_the_curves_it_reports(tiny_checkpoint, tmp_path):
+    """`--plots` writes the error figure and one window's skeletons; the curves behind them agree with the
+    table (FDE is the best-of-K curve's last frame, zero velocity's ADE its curve's mean)."""
+    from matplotlib.image import imread
+
+    r = run_eval(tiny_checkpoint, tmp_path / "a.json", "--plots", str(tmp_path / "plots"), "--plot-hypotheses", "3")
+    c = r["curves"]
+    assert len(c["seconds"]) == r["config"]["horizon"] and c["seconds"][0] == pytest.approx(1 / r["config"]["rate"])
+    assert c["model_best"][-1] == pytest.approx(r["model"]["FDE"])
+    assert np.mean(c["zero_velocity"]) == pytest.approx(r["baseline"]["ADE"])
+    best, median, worst = (np.array(c[k]) for k in ("model_best", "model_median", "model_worst"))
+    assert (best <= median + 1e-12).all() and (median <= worst + 1e-12).all() and (worst > best).any()
+    assert "example" not in r  # the example's arrays are for the figure, not the JSON
+    for name in ("error_vs_horizon.png", "example_window.png"):
+        image = imread(tmp_path / "plots" / name)
+        assert image.shape[0] > 300 and image.shape[1] > 600
+        assert image[..., :3].std() > 0.05  # something is drawn, not a blank canvas
+    assert not (tmp_path / "plots" / "envelope_vs_horizon.png").exists()  # the tiny model is not calibrated

@@ -68,15 +68,19 @@ def wait_connected(session: zenoh.Session, key: str, timeout: float = 10.0) -> N
 class Streamer:
     """Publishes clip frames at ``rate`` Hz in real time on ``<base>/skeleton/<track>``; keeps every payload."""
 
-    def __init__(self, session: zenoh.Session, base: str, joint_names: list[str]):
+    def __init__(self, session: zenoh.Session, base: str, joint_names: list[str], key: str | None = None,
+                 attachment=None):
+        """``key``: one key for every track (a ROS 2 topic) instead of ``<base>/skeleton/<track>``;
+        ``attachment``: a function of the key giving each put's attachment bytes."""
         self.session, self.base, self.joint_names = session, base, joint_names
+        self.key, self.attachment = key, attachment
         self.sent: list[tuple[str, bytes, float]] = []  # (key, payload, wall time sent)
         self._pubs = {}
 
     def put(self, track: str, payload: bytes) -> None:
-        key = f"{self.base}/skeleton/{track}"
+        key = self.key or f"{self.base}/skeleton/{track}"
         pub = self._pubs.get(key) or self._pubs.setdefault(key, self.session.declare_publisher(key))
-        pub.put(payload)
+        pub.put(payload, attachment=self.attachment(key) if self.attachment else None)
         self.sent.append((key, payload, time.time()))
 
     def frame(self, track: str, t: float, pos: np.ndarray, valid=None) -> bytes:

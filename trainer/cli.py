@@ -45,7 +45,13 @@ def cmd_eval(args) -> int:
                       sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
                       temperature=args.temperature, anchor_frames=args.anchor_frames,
                       keep_bones=None if args.keep_bones is None else args.keep_bones == "on",
-                      guidance=None if args.guidance is None else args.guidance == "on")
+                      guidance=None if args.guidance is None else args.guidance == "on",
+                      example_hypotheses=args.plot_hypotheses if args.plots else 0)
+    if args.plots:
+        from .plots import write_plots
+
+        write_plots(result, args.plots)
+    result.pop("example", None)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
@@ -151,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
     e.add_argument("--threads", type=int)
     e.add_argument("--json", help="write every metric and the configuration used here")
+    e.add_argument("--plots", metavar="DIR", help="write PNG figures here (needs matplotlib: the 'plots' extra)")
+    e.add_argument("--plot-hypotheses", type=int, default=5, help="hypotheses drawn in the example window")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(func=cmd_eval)
 

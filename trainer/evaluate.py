@@ -72,6 +72,33 @@ def select_windows(ckpt, checkpoint, data, meta=None, subjects: list[str] | None
     return windows, index, names
 
 
+def horizon_curves(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray) -> dict:
+    """One window's error at every predicted frame: the best, median and worst of the K hypotheses (the
+    median as ADE-M picks it) and zero velocity's. ``hyp_pose`` [K, F, D], ``future`` [F, D], ``last_obs`` [D]."""
+    err = np.sort(np.linalg.norm(hyp_pose - future[None], axis=-1), axis=0)  # [K, F], ascending per frame
+    k = len(err)
+    return {"model_best": err[0], "model_median": err[(k - 1) // 2], "model_worst": err[-1],
+            "zero_velocity": np.linalg.norm(future - last_obs[None], axis=-1)}
+
+
+def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed: int) -> dict:
+    """One window's coverage and envelope radius at every predicted frame, for the model and zero velocity."""
+    truth, last = window[observed:], window[observed - 1][None]
+    mean, spread_ = spread(hyps)
+    out = {}
+    for mode in ("joint", "body"):
+        r = calibration.radius(spread_, mode)  # [F, J]
+        inside = np.linalg.norm(truth - mean, axis=-1) <= r
+        zr = calibration.zero_velocity_radius(mode)
+        zinside = np.linalg.norm(truth - last, axis=-1) <= zr[:, None]
+        agg = (lambda x: x.all(-1)) if mode == "body" else (lambda x: x.mean(-1))
+        out[f"coverage_{mode}_model"] = agg(inside).astype(np.float64)
+        out[f"coverage_{mode}_zero_velocity"] = agg(zinside).astype(np.float64)
+        out[f"radius_{mode}_model"] = r.mean(-1)
+        out[f"radius_{mode}_zero_velocity"] = np.asarray(zr, np.float64)
+    return out
+
+
 def envelope_extras(hyps: np.ndarray, window: np.ndarray, calibration, observed: int, rate: float) -> dict:
     """Coverage of the true joint positions (each, and the whole body at once) by the calibrated envelope and
     its mean radius, at 0.5/1/1.5/2 s, for the model's ``[K, F, J, 3]`` hypotheses and for zero velocity,
@@ -97,7 +124,11 @@ def envelope_extras(hyps: np.ndarray, window: np.ndarray, calibration, observed:
 def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
              subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
              multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
-             **sampling_overrides) -> dict:
+             example_hypotheses: int = 0, **sampling_overrides) -> dict:
+    """The paper's metrics of ``checkpoint`` on ``data`` beside zero velocity, with the error, coverage and
+    envelope radius at every predicted frame (``curves``, averaged over windows). With
+    ``example_hypotheses`` > 0, ``result["example"]`` holds the window whose future moves most, as
+    positions: its observed frames, its truth and that many hypotheses (for :mod:`trainer.plots`)."""
     ckpt = load_checkpoint(checkpoint)
     sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
     predictor = MotionPredictor(ckpt, sampling)
@@ -112,7 +143,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     gen = torch.Generator().manual_seed(seed)
     parents = ckpt.skeleton.parents
 
-    per_model, per_base, extras_model, extras_base, gt_jitter = [], [], [], [], []
+    per_model, per_base, extras_model, extras_base, gt_jitter, curves = [], [], [], [], [], []
+    travel = np.linalg.norm(windows[:, -1] - windows[:, h - 1], axis=-1).mean(-1)  # [W]: how far each future goes
+    example_window = int(np.argmax(travel)) if example_hypotheses else -1
+    example = None
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -131,10 +165,16 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
             per_base.append(window_metrics(zero, future[w], mm))
             extras_base.append(_extras(zero, future[w], obs_last[w], parents, ckpt.rate))
             gt_jitter.append(_extras(future[w][None], future[w], obs_last[w], parents, ckpt.rate)["jitter"])
+            curves.append(horizon_curves(hyp_pose[b], future[w], obs_last[w]))
             if calibration is not None:
                 env = envelope_extras(hyps[b], windows[w], calibration, h, ckpt.rate)
                 extras_model[-1] |= env["model"]
                 extras_base[-1] |= env["baseline"]
+                curves[-1] |= envelope_curves(hyps[b], windows[w], calibration, h)
+            if w == example_window:
+                example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),
+                           "hypotheses": hyps[b, :example_hypotheses], "rate": ckpt.rate,
+                           "joint_names": list(ckpt.skeleton.joint_names), "window": w}
         if bar:
             bar.update(stop - start)
     if bar:
@@ -145,7 +185,8 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
 
     multimodal_sizes = [len(g) for g in groups]
-    return {
+    horizon_s = (np.arange(future.shape[1]) + 1) / ckpt.rate
+    result = {
         "config": {
             "checkpoint": str(checkpoint), "data": str(data), "subjects": names, "windows": len(windows),
             "samples": samples, "seed": seed, "sampling": asdict(sampling),
@@ -158,8 +199,13 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         "model": mean(per_model) | mean(extras_model),
         "baseline": mean(per_base) | mean(extras_base),
         "ground_truth": {"jitter": float(np.mean(gt_jitter))},
+        "curves": {"seconds": horizon_s.round(6).tolist()} | {k: np.mean([c[k] for c in curves], axis=0).tolist()
+                                                              for k in curves[0]},
         "seconds": seconds,
     }
+    if example is not None:
+        result["example"] = example
+    return result
 
 
 def markdown_table(result: dict) -> str:

@@ -1,0 +1,24 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>transfusion_msgs</name>
+  <version>0.1.0</version>
+  <description>Message types of transfusion-edge (streaming human motion prediction for HRC cells):
+    skeleton frames in, K predicted futures with a calibrated envelope out, predictor status, rejected input.
+    The .msg files in msg/ are the same files the Python predictor reads.</description>
+  <maintainer email="maintainers@transfusion-edge.invalid">transfusion-edge maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+
+  <depend>builtin_interfaces</depend>
+  <depend>std_msgs</depend>
+
+  <exec_depend>rosidl_default_runtime</exec_depend>
+  <member_of_group>rosidl_interface_packages</member_of_group>
+
+  <export>
+    <build_type>ament_cmake</build_type>
+  </export>
+</package>
