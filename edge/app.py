@@ -17,7 +17,7 @@ from .config import CellConfig, load_config
 from .ingest import FrameDecoder, Inbox, sample_queuer
 from .predict import PredictStage
 from .publish import Publisher
-from .record import Recorder, RecordTap, open_recorder
+from .record import RecordTap, open_recorder
 from .ros2 import Ros2Bridge
 from .schedule import PredictionScheduler
 from .score import SelfScorer
@@ -25,6 +25,7 @@ from .session import init_zenoh_log, open_session
 from .status import Status, setup_logging
 from .tracks import TrackTable
 from .typedconfig import ConfigError
+from .view import LiveView
 
 log = logging.getLogger("edge")
 
@@ -42,8 +43,7 @@ class EdgeApp:
         self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, p.rate)
         self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
-        self.recorder: Recorder | None = None
-        self.publisher = self.source = self.tap = self.ros2 = None  # Publisher, ReplaySource, RecordTap, Ros2Bridge
+        self.recorder = self.publisher = self.source = self.tap = self.ros2 = self.view = None  # built by start()
         self.threads, self._declared = [], []
 
     def start(self) -> EdgeApp:
@@ -58,30 +58,30 @@ class EdgeApp:
         log.info("model warmed up at its largest batch in %.2f s", self.stage.warm_up())
         self.session = self.session or open_session(cfg)
         self.recorder = open_recorder(cfg, self.ckpt, self.model_id) if cfg.recording.enabled else None
-        on_sample = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes,
-                                  cfg.ingest.kept_payload_bytes)
-        self.ros2 = Ros2Bridge.open(cfg, self.session, on_sample)  # None unless ros2.enabled
+        on_raw = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes, cfg.ingest.kept_payload_bytes)
+        self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.predictor.rate, self.stage.rotation)
+        self.ros2 = Ros2Bridge.open(cfg, self.session, on_raw)  # None unless ros2.enabled
         self.publisher = Publisher(self.session, base, ros2=self.ros2, per_track_keys=cfg.ros2.per_track_keys)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
                              self.ckpt.skeleton.parents, self.stage.rotation)
-        for listener in (self.scheduler.on_track_event, self.publisher.on_track_event, self.tap.on_track_event,
-                         self.scorer.on_track_event,
-                         lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track)):
-            self.tracks.listen(listener)
+        for stage in filter(None, (self.scheduler, self.publisher, self.tap, self.scorer, self.view)):
+            self.tracks.listen(stage.on_track_event)
+        self.tracks.listen(lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track))
         self.running.set()
         for name, target, *args in (
                 ("ingest", loops.ingest_loop, self.running, self.inbox, self.decoder, self.tracks, self.tap,
-                 self.status),
+                 self.status, self.view),
                 ("predict", loops.predict_loop, self.running, self.scheduler, self.tracks, self.stage, self.publisher,
-                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.model_id),
+                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.model_id,
+                 self.view),
                 ("score", loops.score_loop, self.running, self.scorer, self.tracks, self.status),
                 ("status", loops.status_loop, self.stopped, cfg.log.status_period_s, self.tracks, self.scheduler,
                  self.publisher, self.recorder, self.tap, self.status, self.scorer, f"{base}/predictor/status",
-                 cfg.skeleton.frame_id, cfg.log.status_line)):
+                 cfg.skeleton.frame_id, cfg.log.status_line, self.view)):
             self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
             self.threads[-1].start()
         health = f"{base}/predictor/health"
-        self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_sample),
+        self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_raw),
                            self.session.declare_queryable(health, loops.health_replier(health, self.snapshot)),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]
         if cfg.source.kind == "replay":
@@ -109,7 +109,7 @@ class EdgeApp:
         self.running.clear()
         for t in self.threads:
             t.join(10)
-        for closing in (self.ros2, self.publisher, self.recorder):
+        for closing in (self.view, self.ros2, self.publisher, self.recorder):
             if closing is not None:
                 closing.close()
         if self._own_session and self.session is not None:

@@ -229,6 +229,24 @@ class Ros2Section:
 
 
 @dataclass
+class ViewSection:
+    """The live 3D view (:mod:`edge.view`): ``foxglove`` (a WebSocket for the Foxglove app), ``rerun`` (a
+    web viewer served here) or ``none``."""
+
+    backend: Literal["none", "foxglove", "rerun"] = "none"
+    host: str = "127.0.0.1"  # foxglove: the address its WebSocket listens on
+    port: int = 8765  # foxglove: WebSocket; rerun: gRPC (0: any free port)
+    web_port: int = 9090  # rerun: the web viewer
+    rate_hz: float = 5.0  # scenes per second per track
+    hypotheses: int = 10  # drawn per scene
+
+    def __post_init__(self):
+        require(0 <= self.port <= 65535 and 1 <= self.web_port <= 65535, "port", "ports must be in 0..65535")
+        require(0 < self.rate_hz <= 60, "rate_hz", f"must be in (0, 60], got {self.rate_hz}")
+        require(1 <= self.hypotheses <= 1000, "hypotheses", f"must be in 1..1000, got {self.hypotheses}")
+
+
+@dataclass
 class LogSection:
     level: Literal["debug", "info", "warning", "error"] = "info"
     status_line: bool = True  # a compact live line on stderr
@@ -246,6 +264,7 @@ class CellConfig(ConfigFile):  # (its shape is that of TrainConfig: both are lis
     recording: RecordingSection = field(default_factory=RecordingSection)
     log: LogSection = field(default_factory=LogSection)
     ros2: Ros2Section = field(default_factory=Ros2Section)
+    view: ViewSection = field(default_factory=ViewSection)
 
 
 def load_config(path: str | Path) -> CellConfig:

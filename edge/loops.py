@@ -38,7 +38,7 @@ def _internal(status: Status, where: str, exc: BaseException) -> None:
 
 
 def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, tracks: TrackTable, tap: RecordTap,
-                status: Status) -> None:
+                status: Status, view=None) -> None:
     def handle(raw: RawMessage) -> None:
         frame, faults = decoder.decode(raw)
         att, att_fault = parse_attachment(raw)
@@ -52,6 +52,8 @@ def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, t
                 inbox.trust(raw.key)
                 tap.frame(raw, att)
                 tap.filtered(frame.track_id, frame.stamp, out.positions, out.variance, now)
+                if view is not None:
+                    view.frame(frame.track_id, frame.positions, frame.valid)
         status.received(now, accepted=out is not None)  # both counts in one step: a snapshot never splits them
         for fault in faults:
             status.fault(fault.kind, fault.detail, fault.track_id)
@@ -73,7 +75,7 @@ def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, t
 
 def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, stage: PredictStage,
                  publisher: Publisher, tap: RecordTap, status: Status, scorer: SelfScorer, joint_names: list[str],
-                 frame_id: str, model_id: str) -> None:
+                 frame_id: str, model_id: str, view=None) -> None:
     step = scheduler.step
     while running.is_set():
         try:
@@ -92,10 +94,12 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
                 sent = messages.from_ns(att.source_timestamp)
                 status.predicted(sent, sent - r.stamp)
                 tap.prediction(key, payload, att)
-                if tap.wants_scene(r.track_id, wall):
-                    newest = tracks.newest_pose(r.track_id)
-                    if newest is not None:
-                        tap.scene(r.track_id, r.stamp, newest, r.hypotheses, wall)
+                recorded = tap.wants_scene(r.track_id, wall)
+                newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None
+                if newest is not None and recorded:
+                    tap.scene(r, newest, 1.0 / step, wall)
+                if view is not None:
+                    view.prediction(r, newest, wall)
             scheduler.finished(results, done)
             scorer.submit(results)
         except Exception as exc:
@@ -122,7 +126,7 @@ def health_replier(key: str, snapshot):
 
 def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
                 publisher: Publisher, recorder, tap: RecordTap, status: Status, scorer: SelfScorer, key: str,
-                frame_id: str, status_line: bool) -> None:
+                frame_id: str, status_line: bool, view=None) -> None:
     interactive = status_line and sys.stderr.isatty()
     trimmed = time.monotonic()
     while not stopped.wait(period):
@@ -136,6 +140,8 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
             att = publisher.put_status(key, payload)
             tap.status(key, payload, att, now)
+            if view is not None:
+                view.status(snap, now)
             status.flush_fault_log()
             if status_line:
                 line = Status.line(snap)

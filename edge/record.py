@@ -2,10 +2,10 @@
 
 A writer thread owns the file; stages hand it records through :class:`RecordTap` (which builds the
 messages) and :meth:`Recorder.write`, which never blocks. Each channel carries its ``ros2msg`` schema
-and ``cdr`` payloads so Foxglove and any MCAP tool decode it without this project; the optional scene
-channel is ``foxglove.SceneUpdate`` in JSON. A segment's header is on disk as soon as it opens; a
-flush at least every ``flush_s`` ends the open chunk and writes it out, so a killed process loses at
-most the last second; ``edge-recover`` turns such a truncated file into a valid one.
+and ``cdr`` payloads so Foxglove and any MCAP tool decode it without this project; the optional
+scene channel is the Foxglove SDK's official ``foxglove.SceneUpdate`` (protobuf). A segment's header
+is on disk as soon as it opens; a flush at least every ``flush_s`` ends the open chunk and writes it
+out, so a killed process loses at most the last second; ``edge-recover`` turns such a truncated file into a valid one.
 
 No single record stops the recorder: one that cannot be written (a time outside MCAP's range, say) is
 counted and skipped. A failing disk puts the recorder in the ``failed`` state (with the reason and
@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from . import messages
 from .config import CellConfig, RecordingSection
 from .ingest import CellRotation, Fault, RawMessage, escape
+from .view import SceneState, scene_schema, scene_update
 
 log = logging.getLogger(__name__)
 
@@ -47,58 +48,6 @@ class Record:
     log_time: int  # ns, when the predictor received/made it
     publish_time: int  # ns, the source timestamp
     sequence: int = 0
-
-
-def scene_schema() -> bytes:
-    """A JSON schema for the subset of foxglove.SceneUpdate this project writes (entities of spheres and lines)."""
-    vec = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-    color = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-    pose = {"type": "object", "properties": {"position": vec, "orientation": {
-        "type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}}}
-    time_ = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-    line = {"type": "object", "properties": {"type": {"type": "integer"}, "pose": pose, "thickness": {"type": "number"},
-                                             "scale_invariant": {"type": "boolean"},
-                                             "points": {"type": "array", "items": vec}, "color": color,
-                                             "colors": {"type": "array", "items": color},
-                                             "indices": {"type": "array", "items": {"type": "integer"}}}}
-    sphere = {"type": "object", "properties": {"pose": pose, "size": vec, "color": color}}
-    entity = {"type": "object", "properties": {
-        "timestamp": time_, "frame_id": {"type": "string"}, "id": {"type": "string"},
-        "lifetime": time_, "frame_locked": {"type": "boolean"},
-        "lines": {"type": "array", "items": line}, "spheres": {"type": "array", "items": sphere}}}
-    schema = {"title": SCENE_SCHEMA, "type": "object", "properties": {
-        "deletions": {"type": "array"}, "entities": {"type": "array", "items": entity}}}
-    return json.dumps(schema).encode()
-
-
-def scene_update(t: float, frame_id: str, track: str, skeleton_parents, observed: np.ndarray,
-                 hypotheses: np.ndarray | None, lifetime_s: float = 0.5) -> bytes:
-    """The newest skeleton (white) and a few hypotheses' final poses and joint paths (orange), as JSON."""
-    sec, nsec = divmod(messages.to_ns(t), messages.NS_PER_S)
-    stamp = {"sec": sec, "nsec": nsec}
-    life = {"sec": int(lifetime_s), "nsec": int((lifetime_s % 1) * 1e9)}
-    ident = {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}
-    child = [j for j, p in enumerate(skeleton_parents) if p >= 0]
-    pairs = [i for j in child for i in (skeleton_parents[j], j)]
-
-    def pt(p):
-        return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-
-    def bones(pose, color, thickness):
-        return {"type": 2, "pose": ident, "thickness": thickness, "scale_invariant": False,
-                "points": [pt(p) for p in pose], "color": color, "colors": [], "indices": pairs}
-
-    lines = [bones(observed, {"r": 1, "g": 1, "b": 1, "a": 1}, 0.02)]
-    if hypotheses is not None:
-        for h in hypotheses:  # [F, J, 3]
-            lines.append(bones(h[-1], {"r": 1, "g": 0.5, "b": 0, "a": 0.6}, 0.01))
-            lines.append({"type": 0, "pose": ident, "thickness": 0.005, "scale_invariant": False,
-                          "points": [pt(p) for p in h[::10, 0]], "color": {"r": 1, "g": 0.5, "b": 0, "a": 0.4},
-                          "colors": [], "indices": []})
-    entity = {"timestamp": stamp, "frame_id": frame_id, "id": f"track/{track}", "lifetime": life,
-              "frame_locked": False, "metadata": [], "arrows": [], "cubes": [], "spheres": [], "cylinders": [],
-              "lines": lines, "triangles": [], "texts": [], "models": []}
-    return json.dumps({"deletions": [], "entities": [entity]}).encode()
 
 
 class Recorder:
@@ -198,12 +147,13 @@ class Recorder:
         sid = self._schemas.get(record.schema)
         if sid is None:
             if record.schema == SCENE_SCHEMA:
-                sid = self._writer.register_schema(SCENE_SCHEMA, "jsonschema", scene_schema())
+                s = scene_schema()  # the Foxglove SDK's own: foxglove.SceneUpdate, protobuf
+                sid = self._writer.register_schema(s.name, s.encoding, s.data)
             else:
                 sid = self._writer.register_schema(record.schema, "ros2msg",
                                                    messages.schema_text(record.schema).encode())
             self._schemas[record.schema] = sid
-        encoding = "json" if record.schema == SCENE_SCHEMA else "cdr"
+        encoding = "protobuf" if record.schema == SCENE_SCHEMA else "cdr"
         cid = self._writer.register_channel(record.topic, encoding, sid)
         self._channels[record.topic] = cid
         return cid
@@ -385,12 +335,14 @@ class RecordTap:
     def wants_scene(self, track_id: str, now: float) -> bool:
         return bool(self.recorder and self.cfg.scene) and now >= self._scene_due.get(track_id, 0.0)
 
-    def scene(self, track_id: str, stamp: float, newest: np.ndarray, hypotheses: np.ndarray, now: float) -> None:
-        """``newest``: the track's newest filtered pose (model frame); ``hypotheses`` in the cell frame."""
-        self._scene_due[track_id] = now + 1.0 / self.cfg.scene_rate_hz
-        data = scene_update(stamp, self.frame_id, track_id, self.parents, self.rotation.to_cell(newest),
-                            hypotheses[: self.cfg.scene_hypotheses])
-        self._put(f"/{self.base}/scene", SCENE_SCHEMA, data, now, stamp)
+    def scene(self, result, newest: np.ndarray, rate: float, now: float) -> None:
+        """``result``: a PredictionResult (cell frame); ``newest``: the track's newest filtered pose (model frame)."""
+        self._scene_due[result.track_id] = now + 1.0 / self.cfg.scene_rate_hz
+        state = SceneState(result.track_id, result.stamp, self.rotation.to_cell(newest),
+                           hypotheses=result.hypotheses[: self.cfg.scene_hypotheses], mean=result.mean,
+                           radius=result.radius90)
+        self._put(f"/{self.base}/scene", SCENE_SCHEMA, scene_update(state, self.parents, self.frame_id, rate).encode(),
+                  now, result.stamp)
 
     def on_track_event(self, event: str, track_id: str) -> None:
         if event == "expired":
