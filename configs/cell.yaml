@@ -66,3 +66,20 @@ recording:
 log:
   level: info
   status_line: true
+
+view:                              # the live 3D view: person, hypotheses, envelope and status series
+  backend: auto                    # rerun when installed (pip install '.[rerun]': a web viewer served at
+                                   # http://127.0.0.1:9090), else foxglove (the Foxglove app connects to
+                                   # ws://127.0.0.1:8765); none: off
+  host: 127.0.0.1                  # foxglove's WebSocket address
+  port: 8765
+  rerun_port: 9876
+  web_port: 9090
+  rate_hz: 5                       # scenes per second per person
+  hypotheses: 10
+
+ros2:                              # ROS 2 native mode (rmw_zenoh keys and graph tokens); see the README
+  enabled: false
+  domain_id: 0
+  node: transfusion_edge
+  per_track_keys: true             # also publish hrc/<cell>/prediction/<track> beside /hrc/<cell>/predictions

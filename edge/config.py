@@ -231,17 +231,19 @@ class Ros2Section:
 @dataclass
 class ViewSection:
     """The live 3D view (:mod:`edge.view`): ``foxglove`` (a WebSocket for the Foxglove app), ``rerun`` (a
-    web viewer served here) or ``none``."""
+    web viewer served here), ``auto`` (Rerun when its extra is installed, else Foxglove) or ``none``."""
 
-    backend: Literal["none", "foxglove", "rerun"] = "none"
+    backend: Literal["none", "auto", "foxglove", "rerun"] = "none"  # auto: rerun if installed, else foxglove
     host: str = "127.0.0.1"  # foxglove: the address its WebSocket listens on
-    port: int = 8765  # foxglove: WebSocket; rerun: gRPC (0: any free port)
-    web_port: int = 9090  # rerun: the web viewer
+    port: int = 8765  # foxglove: the WebSocket
+    rerun_port: int = 9876  # rerun: its gRPC server (0: any free port) ...
+    web_port: int = 9090  # ... and its web viewer
     rate_hz: float = 5.0  # scenes per second per track
     hypotheses: int = 10  # drawn per scene
 
     def __post_init__(self):
-        require(0 <= self.port <= 65535 and 1 <= self.web_port <= 65535, "port", "ports must be in 0..65535")
+        for name in ("port", "rerun_port", "web_port"):
+            require(0 <= getattr(self, name) <= 65535, name, f"must be in 0..65535, got {getattr(self, name)}")
         require(0 < self.rate_hz <= 60, "rate_hz", f"must be in (0, 60], got {self.rate_hz}")
         require(1 <= self.hypotheses <= 1000, "hypotheses", f"must be in 1..1000, got {self.hypotheses}")
 

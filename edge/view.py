@@ -45,13 +45,19 @@ class SceneState:
     radius: np.ndarray | None = None  # [F, J] ... and radius
 
 
-def envelope_frames(rate: float, horizon: int, seconds=(0.5, 1.0, 2.0)) -> list[int]:
+def envelope_frames(rate: float, horizon: int, seconds=(0.5, 1.0)) -> list[int]:
     return [i for i in (int(round(s * rate)) - 1 for s in seconds) if 0 <= i < horizon]
+
+
+def end_effectors(parents) -> list[int]:
+    """The joints no other joint hangs from (head, hands, feet): where the envelope is drawn."""
+    return [j for j in range(len(parents)) if j not in set(parents)]
 
 
 def scene_update(state: SceneState, parents, frame_id: str, rate: float, lifetime_s: float = 0.5):
     """The official ``foxglove.SceneUpdate`` of one track: raw joints (grey spheres), filtered skeleton
-    (white), hypotheses' final poses and root paths (orange), the envelope at 0.5/1/2 s (blue balls)."""
+    (white), hypotheses' final poses and root paths (orange), the envelope of the head, hands and feet at
+    0.5 and 1 s (translucent blue balls)."""
     from foxglove.messages import (Color, Duration, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion,
                                    SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
@@ -86,8 +92,9 @@ def scene_update(state: SceneState, parents, frame_id: str, rate: float, lifetim
             lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=ident, thickness=0.005,
                                        points=points(h[::step, 0]), color=color(HYPOTHESIS)))
     if state.mean is not None and state.radius is not None:
+        ends = end_effectors(parents)
         for i in envelope_frames(rate, len(state.mean)):
-            spheres += [ball(c, 2.0 * float(r), ENVELOPE) for c, r in zip(state.mean[i], state.radius[i])]
+            spheres += [ball(c, 2.0 * float(r), ENVELOPE) for c, r in zip(state.mean[i, ends], state.radius[i, ends])]
     life_s, life_ns = divmod(int(lifetime_s * 1e9), 1_000_000_000)
     entity = SceneEntity(timestamp=Timestamp.from_epoch_secs(state.stamp), frame_id=frame_id,
                          id=f"track/{state.track_id}", lifetime=Duration(sec=life_s, nsec=life_ns),
@@ -142,16 +149,26 @@ class FoxgloveSink:
 
 
 class RerunSink:
-    def __init__(self, base: str, port: int, web_port: int, parents):
+    def __init__(self, base: str, port: int, web_port: int, parents, up_axis: str = "y"):
         import rerun as rr
+        import rerun.blueprint as rrb
 
         self.rr = rr
         self.rec = rr.RecordingStream("transfusion-edge")
-        url = rr.serve_grpc(grpc_port=port, recording=self.rec, server_memory_limit="256MiB")
+        layout = rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="cell", name="cell"),
+                                              rrb.TimeSeriesView(origin="status", name="status"),
+                                              column_shares=[3, 1]), collapse_panels=True)
+        url = rr.serve_grpc(grpc_port=port, recording=self.rec, server_memory_limit="256MiB",
+                            default_blueprint=layout)
+        up = {"x": rr.ViewCoordinates.RIGHT_HAND_X_UP, "y": rr.ViewCoordinates.RIGHT_HAND_Y_UP,
+              "z": rr.ViewCoordinates.RIGHT_HAND_Z_UP}[up_axis]
+        self.rec.log("cell", up, static=True)
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
+        self.grpc_url = url
         self.address = f"http://127.0.0.1:{web_port}/?url={url.replace('+', '%2B')}"
         child = [j for j, p in enumerate(parents) if p >= 0]
         self.pairs = np.array([(parents[j], j) for j in child])
+        self.ends = end_effectors(parents)
         log.warning("live view: Rerun's servers listen on every interface (gRPC %s, web %d)", url, web_port)
 
     def wants(self) -> bool:
@@ -160,18 +177,18 @@ class RerunSink:
     def scene(self, state: SceneState, parents, frame_id: str, rate: float, now: float) -> None:
         rr, rec, path = self.rr, self.rec, f"cell/{state.track_id}"
         rr.set_time("capture", timestamp=state.stamp, recording=rec)
-        rec.log(f"{path}/filtered", rr.LineStrips3D(state.filtered[self.pairs], radii=0.01, colors=[255, 255, 255]))
+        rec.log(f"{path}/filtered", rr.LineStrips3D(state.filtered[self.pairs], radii=0.015, colors=[20, 40, 90]))
         if state.raw is not None:
             valid = state.raw_valid if state.raw_valid is not None else slice(None)
-            rec.log(f"{path}/raw", rr.Points3D(state.raw[valid], radii=0.02, colors=[150, 150, 150]))
+            rec.log(f"{path}/raw", rr.Points3D(state.raw[valid], radii=0.025, colors=[120, 120, 120]))
         if state.hypotheses is not None:
             final = state.hypotheses[:, -1][:, self.pairs].reshape(-1, 2, 3)
-            rec.log(f"{path}/hypotheses", rr.LineStrips3D(final, radii=0.005, colors=[255, 128, 0, 140]))
+            rec.log(f"{path}/hypotheses", rr.LineStrips3D(final, radii=0.006, colors=[240, 120, 0, 160]))
         if state.mean is not None and state.radius is not None:
             i = envelope_frames(rate, len(state.mean))
-            rec.log(f"{path}/envelope", rr.Ellipsoids3D(centers=state.mean[i].reshape(-1, 3),
-                                                        radii=state.radius[i].reshape(-1),
-                                                        colors=[50, 150, 255, 50], fill_mode="solid"))
+            rec.log(f"{path}/envelope", rr.Ellipsoids3D(centers=state.mean[i][:, self.ends].reshape(-1, 3),
+                                                        radii=state.radius[i][:, self.ends].reshape(-1),
+                                                        colors=[40, 120, 255, 40], fill_mode="majorwireframe"))
 
     def status(self, series: dict[str, float], now: float) -> None:
         self.rr.set_time("capture", timestamp=now, recording=self.rec)
@@ -201,15 +218,20 @@ class LiveView:
         v = cfg.view
         if v.backend == "none":
             return None
+        backend = v.backend
+        if backend == "auto":
+            import importlib.util
+
+            backend = "rerun" if importlib.util.find_spec("rerun") else "foxglove"
         try:
-            sink = FoxgloveSink(cfg.zenoh.base, v.host, v.port) if v.backend == "foxglove" else \
-                RerunSink(cfg.zenoh.base, v.port, v.web_port, parents)
+            sink = FoxgloveSink(cfg.zenoh.base, v.host, v.port) if backend == "foxglove" else \
+                RerunSink(cfg.zenoh.base, v.rerun_port, v.web_port, parents, cfg.skeleton.up_axis)
         except ImportError as exc:
             raise ConfigError(cfg.source_file, "view.backend", f"{v.backend} is not installed ({exc.name}): pip "
                               "install 'transfusion-edge[rerun]'") from None
         except Exception as exc:  # a port in use, say
-            raise ConfigError(cfg.source_file, "view.port", f"cannot start the {v.backend} live view: {exc}") from None
-        log.info("live view (%s): %s", v.backend, sink.address)
+            raise ConfigError(cfg.source_file, "view.port", f"cannot start the {backend} live view: {exc}") from None
+        log.info("live view (%s): %s", backend, sink.address)
         return cls(sink, v, parents, cfg.skeleton.frame_id, rate, rotation)
 
     def frame(self, track_id: str, positions: np.ndarray, valid: np.ndarray) -> None:

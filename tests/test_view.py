@@ -132,3 +132,47 @@ def test_view_config_errors_name_the_key(tmp_path):
         holder.listen()
         with pytest.raises(ConfigError, match="b.yaml: key 'view.port'"):
             EdgeApp(load_config(tmp_path / "b.yaml")).start()
+
+
+def test_a_rerun_client_receives_the_scene(tmp_path):
+    """The Rerun backend: the rerun CLI (the real viewer's receiving side) connects to the predictor's
+    gRPC server and saves what it receives; every track's entities and the status series are there."""
+    import os
+    import subprocess
+    import sys
+    import warnings
+
+    from rerun.chunk import RrdReader
+    from trainer.data.dataset import load_dataset
+
+    port = free_port()
+    cfg = from_dict(CellConfig, {
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": "viewcell"},
+        "source": {"kind": "zenoh"},
+        "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": 6, "rate_hz": 5, "seed": 0},
+        "recording": {"enabled": False},
+        "log": {"status_line": False, "status_period_s": 0.5},
+        "view": {"backend": "rerun", "rerun_port": 0, "web_port": free_port(), "rate_hz": 10, "hypotheses": 3},
+    }, "test")
+    app = EdgeApp(cfg).start()
+    out = tmp_path / "received.rrd"
+    cli = subprocess.Popen([os.path.join(os.path.dirname(sys.executable), "rerun"), app.view.sink.grpc_url,
+                            "--port", "auto", "--save", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    client = open_client(port)
+    try:
+        wait_connected(client, f"{BASE}/alive/predictor")
+        data = load_dataset(SAMPLE)
+        s = Streamer(client, BASE, list(data.skeleton.joint_names))
+        s.stream({"walker": data.clips["S35"]["35_02"]}, seconds=2.5)
+        time.sleep(1.5)
+        app.stop()
+        time.sleep(1.0)
+    finally:
+        cli.terminate()
+        cli.wait(10)
+        client.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the CLI was stopped, so the file has no footer
+        paths = {str(c.entity_path) for c in RrdReader(str(out)).stream()}
+    assert {"/cell/walker/filtered", "/cell/walker/raw", "/cell/walker/hypotheses", "/cell/walker/envelope"} <= paths
+    assert "/status/latency_p50_ms" in paths and "/status/predictions_per_s" in paths
