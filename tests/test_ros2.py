@@ -221,7 +221,7 @@ def ros_run(tmp_path_factory):
 
 
 def test_node_publishers_and_subscription_are_announced_as_rmw_zenoh_does(ros_run):
-    zid = r"[0-9a-f]{32}"
+    zid = r"[0-9a-f]{1,32}"  # Zenoh's id as it prints it (rmw_zenoh's too): hex, leading zeros dropped
     head = rf"@ros2_lv/{DOMAIN}/({zid})/0/(\d+)/"
     ours = [t for t in ros_run["tokens"] if t != ros_run["driver_token"]]
     expected = {
