@@ -56,7 +56,7 @@ predictor: {{checkpoint: {args.checkpoint}, hypotheses: {args.hypotheses}, rate_
 recording: {{folder: {tmp / 'rec'}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.app", "--config", str(cfg)], cwd=ROOT,
+    edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     session = open_peer([f"tcp/127.0.0.1:{port}"])
     lock = threading.Lock()

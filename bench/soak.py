@@ -106,7 +106,7 @@ predictor: {{checkpoint: {ROOT / 'edge/assets/transfusion-cmu.safetensors'}, hyp
 recording: {{folder: {tmp / 'rec'}, prediction_every: 50}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.app", "--config", str(cfg)], cwd=ROOT,
+    edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()

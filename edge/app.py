@@ -3,17 +3,13 @@ and owns their lifecycle. A start-up problem is a configuration error: one line 
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
-import sys
 import threading
-from pathlib import Path
 
 import zenoh
 
 from . import __version__, loops
-from .config import CellConfig, load_config
+from .config import CellConfig
 from .ingest import FrameDecoder, Inbox, sample_queuer
 from .predict import PredictStage
 from .publish import Publisher
@@ -21,10 +17,10 @@ from .record import RecordTap, open_recorder
 from .ros2 import Ros2Bridge
 from .schedule import PredictionScheduler
 from .score import SelfScorer
-from .session import init_zenoh_log, open_session
-from .status import Status, setup_logging
+from .session import open_session
+from .status import Status
 from .tracks import TrackTable
-from .typedconfig import ConfigError
+from .swap import ModelSlot
 from .view import LiveView
 
 log = logging.getLogger("edge")
@@ -32,14 +28,15 @@ log = logging.getLogger("edge")
 
 class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
-        self.cfg, self.stage = cfg, PredictStage.from_config(cfg)  # the model: checkpoint, sampling, threads
-        self.ckpt, self.predictor, self.model_id = self.stage.checkpoint, self.stage.predictor, self.stage.model_id
+        self.cfg, stage = cfg, PredictStage.from_config(cfg)  # the model: checkpoint, sampling, threads
+        self.models = ModelSlot(cfg, stage)  # which model serves (hot swaps keep skeleton, rate and window)
+        self.ckpt, self.predictor, self.rotation = stage.checkpoint, stage.predictor, stage.rotation
         self.model_joints = list(self.ckpt.skeleton.joint_names)
-        self.decoder = FrameDecoder.from_config(cfg, self.model_joints, self.stage.rotation)
+        self.decoder = FrameDecoder.from_config(cfg, self.model_joints, self.rotation)
         self.inbox = Inbox.from_config(cfg.ingest)
         p, step = self.predictor, 1.0 / self.predictor.rate
         self.tracks = TrackTable(len(self.model_joints), p.observed, p.rate, cfg.filter, p.horizon * step + 0.5)
-        self.scorer = SelfScorer(p.horizon, step, self.stage.envelope)  # the tracks retain its truth (a horizon)
+        self.scorer = SelfScorer(p.horizon, step, lambda: self.models.stage.envelope)  # tracks retain its truth
         self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, p.rate)
         self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
@@ -55,15 +52,15 @@ class EdgeApp:
 
     def _start(self) -> EdgeApp:
         cfg, base = self.cfg, self.cfg.zenoh.base
-        log.info("model warmed up at its largest batch in %.2f s", self.stage.warm_up())
+        log.info("model warmed up at its largest batch in %.2f s", self.models.stage.warm_up())
         self.session = self.session or open_session(cfg)
-        self.recorder = open_recorder(cfg, self.ckpt, self.model_id) if cfg.recording.enabled else None
+        self.recorder = open_recorder(cfg, self.ckpt, self.models.stage.model_id) if cfg.recording.enabled else None
         on_raw = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes, cfg.ingest.kept_payload_bytes)
-        self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.predictor.rate, self.stage.rotation)
+        self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.predictor.rate, self.rotation)
         self.ros2 = Ros2Bridge.open(cfg, self.session, on_raw)  # None unless ros2.enabled
         self.publisher = Publisher(self.session, base, ros2=self.ros2, per_track_keys=cfg.ros2.per_track_keys)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
-                             self.ckpt.skeleton.parents, self.stage.rotation)
+                             self.ckpt.skeleton.parents, self.rotation)
         for stage in (s for s in (self.scheduler, self.publisher, self.tap, self.scorer, self.view) if s is not None):
             self.tracks.listen(stage.on_track_event)
         self.tracks.listen(lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track))
@@ -71,29 +68,31 @@ class EdgeApp:
         for name, target, *args in (
                 ("ingest", loops.ingest_loop, self.running, self.inbox, self.decoder, self.tracks, self.tap,
                  self.status, self.view),
-                ("predict", loops.predict_loop, self.running, self.scheduler, self.tracks, self.stage, self.publisher,
-                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.model_id,
-                 self.view),
+                ("predict", loops.predict_loop, self.running, self.scheduler, self.tracks, self.models, self.publisher,
+                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.view),
                 ("score", loops.score_loop, self.running, self.scorer, self.tracks, self.status),
                 ("status", loops.status_loop, self.stopped, cfg.log.status_period_s, self.tracks, self.scheduler,
                  self.publisher, self.recorder, self.tap, self.status, self.scorer, f"{base}/predictor/status",
-                 cfg.skeleton.frame_id, cfg.log.status_line, self.view)):
+                 cfg.skeleton.frame_id, cfg.log.status_line, self.view, self.models),
+                ("model", self.models.watch_loop, self.stopped)):
             self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
             self.threads[-1].start()
         health = f"{base}/predictor/health"
         self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_raw),
                            self.session.declare_queryable(health, loops.health_replier(health, self.snapshot)),
+                           self.session.declare_queryable(f"{base}/predictor/model", self.models.on_query),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]
         if cfg.source.kind == "replay":
             from .replay import ReplaySource
 
             self.source = ReplaySource.from_config(cfg, open_session(cfg, client_of_self=True)).start()
-        log.info("edge-predict %s: %s on %s/skeleton/*%s", __version__, self.stage.describe(), base, self.ros2 or "")
+        log.info("edge-predict %s: %s on %s/skeleton/*%s", __version__, self.models.stage.describe(), base,
+                 self.ros2 or "")
         return self
 
     def snapshot(self) -> dict:
         return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder, self.scorer,
-                              inbox=self.inbox)
+                              inbox=self.inbox, models=self.models)
 
     def stop(self) -> None:
         if self.stopped.is_set():
@@ -116,34 +115,3 @@ class EdgeApp:
             self.session.close()
         if self.publisher is not None:
             log.info("stopped: %s", Status.line(self.snapshot()))
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="edge-predict", description="Streaming TransFusion motion prediction.")
-    p.add_argument("--config", default="configs/cell.yaml")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--listen", action="append", help="override zenoh.listen (repeatable)")
-    p.add_argument("--recordings", help="override recording.folder")
-    args = p.parse_args(argv)
-    setup_logging()
-    init_zenoh_log()
-    try:
-        cfg = load_config(args.config)
-        cfg.zenoh.listen = args.listen or cfg.zenoh.listen
-        cfg.recording.folder = str(Path(args.recordings).resolve()) if args.recordings else cfg.recording.folder
-        logging.getLogger().setLevel(cfg.log.level.upper())
-        app = EdgeApp(cfg).start()
-    except ConfigError as exc:
-        log.error("%s", exc)
-        return 2
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _: (log.info("%s received, shutting down", signal.Signals(signum).name),
-                                              done.set()))
-    done.wait(args.duration)
-    app.stop()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

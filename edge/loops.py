@@ -21,12 +21,12 @@ import time
 
 from . import messages
 from .ingest import FrameDecoder, Inbox, RawMessage, escape, parse_attachment
-from .predict import PredictStage
 from .publish import Publisher, prediction_message, status_message
 from .record import RecordTap
 from .schedule import PredictionScheduler
 from .score import SelfScorer
 from .status import Status
+from .swap import ModelSlot
 from .tracks import TrackTable
 
 log = logging.getLogger("edge")
@@ -73,12 +73,13 @@ def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, t
         guarded(raw)
 
 
-def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, stage: PredictStage,
+def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, models: ModelSlot,
                  publisher: Publisher, tap: RecordTap, status: Status, scorer: SelfScorer, joint_names: list[str],
-                 frame_id: str, model_id: str, view=None) -> None:
+                 frame_id: str, view=None) -> None:
     step = scheduler.step
     while running.is_set():
         try:
+            stage = models.stage  # the serving model, for this round (a hot swap takes effect at the next)
             due = scheduler.due(time.monotonic(), tracks.ready())
             jobs = scheduler.jobs(tracks.windows(due)) if due else []
             if not jobs:
@@ -88,7 +89,7 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
             done, wall = time.monotonic(), time.time()
             status.computed(wall, results[0].compute_s)
             for r in results:
-                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, model_id,
+                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, stage.model_id,
                                                              stage.envelope.guarantee), messages.PREDICTION)
                 key, att = publisher.put_prediction(r.track_id, payload)
                 sent = messages.from_ns(att.source_timestamp)
@@ -126,7 +127,7 @@ def health_replier(key: str, snapshot):
 
 def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
                 publisher: Publisher, recorder, tap: RecordTap, status: Status, scorer: SelfScorer, key: str,
-                frame_id: str, status_line: bool, view=None) -> None:
+                frame_id: str, status_line: bool, view=None, models: ModelSlot | None = None) -> None:
     interactive = status_line and sys.stderr.isatty()
     trimmed = time.monotonic()
     while not stopped.wait(period):
@@ -136,7 +137,7 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
             if time.monotonic() - trimmed > 60.0:  # hand freed heap back to the OS (a flood's buffers, say)
                 trimmed = time.monotonic()
                 release_memory()
-            snap = snapshot(status, tracks, scheduler, publisher, recorder, scorer, now)
+            snap = snapshot(status, tracks, scheduler, publisher, recorder, scorer, now, models=models)
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
             att = publisher.put_status(key, payload)
             tap.status(key, payload, att, now)
@@ -166,7 +167,8 @@ def release_memory() -> None:
 
 
 def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,
-             recorder, scorer: SelfScorer | None = None, now: float | None = None, inbox: Inbox | None = None) -> dict:
+             recorder, scorer: SelfScorer | None = None, now: float | None = None, inbox: Inbox | None = None,
+             models: ModelSlot | None = None) -> dict:
     """The status figures with what the other stages say of themselves (recorder: None when not recording)."""
     now = time.time() if now is None else now
     snap = status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
@@ -174,6 +176,8 @@ def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler,
                            recording=recorder.status() if recorder else None)
     if inbox is not None:
         snap["inbox"] = {"queued": len(inbox), "dropped": dict(inbox.drops)}
+    if models is not None:
+        snap |= models.snapshot()
     if scorer is not None:
         snap["envelope"] = scorer.envelope.state(scorer.step)
         snap["live_scores"] = scorer.snapshot(now)

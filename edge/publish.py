@@ -48,7 +48,8 @@ def status_message(s: dict, t: float, frame_id: str):
         fault_kinds=list(s["faults"]), fault_counts=np.array(list(s["faults"].values()), np.uint64),
         recording_state=rec["state"], recording_error=rec["error"] or "",
         recording_failed_since=num(rec["failed_since"]), recording_dropped=rec["dropped"],
-        publishers=s["publishers"], recording_channels=rec["channels"], **_scores(s, num))
+        publishers=s["publishers"], recording_channels=rec["channels"], model=s.get("model", ""),
+        model_swaps=s.get("model_swaps", 0), model_error=s.get("model_error", ""), **_scores(s, num))
 
 
 def _scores(s: dict, num) -> dict:

@@ -37,8 +37,10 @@ class _Pending:
 
 
 class SelfScorer:
-    def __init__(self, horizon: int, step_s: float, envelope: Envelope, window_s: float = 60.0):
-        self.horizon, self.step, self.envelope, self.window_s = horizon, step_s, envelope, window_s
+    def __init__(self, horizon: int, step_s: float, envelope, window_s: float = 60.0):
+        """``envelope``: an Envelope, or a function returning the serving model's (it changes on a hot swap)."""
+        self.horizon, self.step, self.window_s = horizon, step_s, window_s
+        self._envelope = (lambda: envelope) if isinstance(envelope, Envelope) else envelope
         self._offsets = (np.arange(horizon) + 1) * step_s
         self._pending: dict[str, collections.deque[_Pending]] = {}
         self._recent: collections.deque[tuple[float, str, np.ndarray]] = collections.deque()
@@ -99,10 +101,15 @@ class SelfScorer:
         dist = np.linalg.norm(hyp_pose - true_pose, axis=-1)  # [K, F]
         ade_k = dist.mean(1)
         zero = np.linalg.norm(pose_features(p.last) - true_pose, axis=-1)  # [F]
-        inside = self.envelope.inside(hyps.mean(0), p.radius, future)  # [F, J]
-        self.envelope.update(self.envelope.miss(inside))
+        envelope = self.envelope
+        inside = envelope.inside(hyps.mean(0), p.radius, future)  # [F, J]
+        envelope.update(envelope.miss(inside))
         return np.array([ade_k.min(), dist[:, -1].min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),
                          zero[-1], inside.mean(), inside.all(-1).mean()])
+
+    @property
+    def envelope(self) -> Envelope:
+        return self._envelope()
 
     def snapshot(self, wall: float) -> dict:
         """Figures over the last ``window_s`` and the session, for the cell and per track (None: nothing scored)."""

@@ -147,7 +147,14 @@ class Status:
         return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s"
                 f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {ms(s['latency_p50_ms'])} ms "
                 f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {Status.score_line(s)}"
-                f"{recording} | faults {faults}")
+                f"{Status.model_line(s)}{recording} | faults {faults}")
+
+    @staticmethod
+    def model_line(s: dict) -> str:
+        """After a hot swap or a refused one: which model serves, and why the last one was refused."""
+        if not s.get("model_swaps") and not s.get("model_error"):
+            return ""
+        return f"model {s['model']} (swaps {s['model_swaps']}{'; LAST REFUSED' if s['model_error'] else ''}) | "
 
     @staticmethod
     def score_line(s: dict) -> str:

@@ -41,7 +41,7 @@ log: {{status_line: false}}
 
 
 def _run(config: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "edge.app", "--config", str(config), "--duration", "30"], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "edge.cli", "--config", str(config), "--duration", "30"], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -121,7 +121,7 @@ def test_a_record_mcap_cannot_hold_is_counted_and_skipped(tmp_path):
 
 def test_a_full_disk_is_reported_and_shutdown_still_clean(tmp_path, tmpfs, port):
     config = _config(tmp_path, f"tcp/127.0.0.1:{port}", tmpfs, hypotheses=50)  # ~1 MB per recorded prediction
-    proc = subprocess.Popen([sys.executable, "-m", "edge.app", "--config", str(config)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(config)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = open_client(port)
     try:

@@ -34,7 +34,7 @@ log: {{status_line: false}}
 
 def _start(tmp_path, port):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "edge.app", "--config", _config(tmp_path, port)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", _config(tmp_path, port)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     client = open_client(port)
     try:

@@ -362,6 +362,13 @@ def test_edge_predict_serves_the_robot_and_ignores_forged_frames(certs):
         time.sleep(GRACE_S)
         assert app.status.snapshot()["frames_received"] == len(s.sent)  # only mocap's frames arrived
         preds.close()
+        # a hot swap is the operator's to ask for: the robot's query never reaches the queryable
+        assert [r for r in robot.get(f"hrc/{CELL}/predictor/model", timeout=2.0) if r.ok] == []
+        with zenoh.open(app_net.client_config("operator")) as operator:
+            replies = [json.loads(r.ok.payload.to_string())
+                       for r in operator.get(f"hrc/{CELL}/predictor/model", timeout=30.0) if r.ok]
+        assert [r["result"] for r in replies] == ["refused"] and "already serving" in replies[0]["why"]
+        assert app.models.swaps == 0 and len(app.models.history) == 1  # the robot's query was never seen
     finally:
         app.stop()
         mocap.close()

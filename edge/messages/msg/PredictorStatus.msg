@@ -41,3 +41,6 @@ string[] scored_tracks        # per track, last minute:
 float32[] track_ade_last_minute
 float32[] track_zero_velocity_ade_last_minute
 float32[] track_coverage_last_minute
+string model                  # the checkpoint serving now (as in Prediction.model)
+uint32 model_swaps            # hot swaps this session (SIGHUP, the file replaced, or a model query)
+string model_error            # why the last swap asked for was refused ("" if it was not)

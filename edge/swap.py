@@ -1,0 +1,124 @@
+"""Hot swap: a new checkpoint serves without a restart, between two predictions, every track kept.
+
+:class:`ModelSlot` owns which :class:`~edge.predict.PredictStage` serves. A swap is asked for on SIGHUP,
+when the configured checkpoint file is replaced (its size, mtime or inode change and then hold still
+for a poll), or by a query on ``<base>/predictor/model`` (the locked-down configuration lets only the
+operator identity query it). The new checkpoint is loaded and checked beside the serving one, in the
+asking thread, while predictions go on: it must be a usable checkpoint of the same skeleton (joint
+names and order), rate, observed window and horizon; it is warmed up, then the reference is swapped, so
+the next prediction is the new model's. The tracks' filters and histories, the scheduler's state and
+the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
+in the status (``model_error``) and in the query's reply. Every prediction names its model (``model``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+from .predict import PredictStage
+from .typedconfig import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def _signature(path: Path) -> tuple | None:
+    try:
+        s = path.stat()
+    except OSError:
+        return None
+    return s.st_ino, s.st_size, s.st_mtime_ns
+
+
+def incompatibility(old: PredictStage, new: PredictStage) -> str | None:
+    """Why ``new`` cannot take ``old``'s place without resetting the tracks (None: it can)."""
+    a, b = old.checkpoint, new.checkpoint
+    if list(a.skeleton.joint_names) != list(b.skeleton.joint_names):
+        return f"its joints {list(b.skeleton.joint_names)[:4]}... differ from the serving model's"
+    if a.rate != b.rate:
+        return f"its rate {b.rate:g} Hz differs from the serving model's {a.rate:g} Hz"
+    if (a.model.observed, a.model.horizon) != (b.model.observed, b.model.horizon):
+        return (f"its window ({b.model.observed} observed, {b.model.horizon} predicted frames) differs from the "
+                f"serving model's ({a.model.observed}, {a.model.horizon})")
+    return None
+
+
+class ModelSlot:
+    def __init__(self, cfg, stage: PredictStage):
+        self.cfg, self._stage = cfg, stage
+        self.path = cfg.resolve(cfg.predictor.checkpoint)
+        self._seen = _signature(self.path)
+        self._lock = threading.Lock()  # one swap at a time
+        self.swaps = 0
+        self.error = ""  # why the last request was refused ("" after a swap)
+        self.history: list[dict] = []  # every request: when, why, result
+
+    @property
+    def stage(self) -> PredictStage:
+        return self._stage
+
+    def request(self, reason: str) -> dict:
+        """Load the configured checkpoint beside the serving one and swap it in if it is usable."""
+        with self._lock:
+            t0 = time.time()
+            self._seen = _signature(self.path)
+            old = self._stage
+            try:
+                new = PredictStage.from_config(self.cfg)
+                why = incompatibility(old, new)
+            except ConfigError as exc:
+                new, why = None, str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
+            if why is None and new.model_id == old.model_id:
+                why = "it is the model already serving"
+            if why is None:
+                new.warm_up()
+                self._stage = new  # the predict loop takes it at its next round
+                self.swaps, self.error = self.swaps + 1, ""
+                log.info("model swapped (%s) in %.2f s: %s -> %s", reason, time.time() - t0, old.model_id,
+                         new.model_id)
+                result = {"result": "swapped", "model": new.model_id, "previous": old.model_id}
+            else:
+                self.error = f"{self.path.name} refused ({reason}): {why}"
+                log.warning("model swap refused: %s; still serving %s", self.error, old.model_id)
+                result = {"result": "refused", "model": old.model_id, "why": why}
+            self.history.append({"time": t0, "reason": reason} | result)
+            del self.history[:-20]
+            return result
+
+    def request_in_background(self, reason: str) -> None:
+        """For a signal handler: the load runs in its own thread, never in the handler."""
+        threading.Thread(target=self.request, args=(reason,), name="model-swap", daemon=True).start()
+
+    def watch_loop(self, stopped: threading.Event, period: float = 1.0) -> None:
+        """Swap when the configured file has been replaced and then held still for one period."""
+        pending = None
+        while not stopped.wait(period):
+            sig = _signature(self.path)
+            if sig is None or sig == self._seen:
+                pending = None
+            elif sig == pending:
+                self.request("checkpoint file replaced")
+            else:
+                pending = sig
+
+    def on_query(self, query) -> None:
+        """``<base>/predictor/model``: swap to the configured checkpoint now; replies with the result (JSON).
+        The load runs in its own thread: a Zenoh callback thread (which also delivers frames) never waits."""
+        import zenoh
+
+        def answer():
+            try:
+                result = self.request("query")
+                query.reply(str(query.key_expr), json.dumps(result), encoding=zenoh.Encoding.APPLICATION_JSON)
+            except Exception as exc:  # never let one request stop anything
+                log.warning("model query: %s", exc)
+            finally:
+                query.drop()
+
+        threading.Thread(target=answer, name="model-query", daemon=True).start()
+
+    def snapshot(self) -> dict:
+        return {"model": self._stage.model_id, "model_swaps": self.swaps, "model_error": self.error}
