@@ -60,6 +60,13 @@ recording:
   folder: ../recordings
   segment_mb: 256
   segment_minutes: 10
+  max_total_gb: 50                 # oldest segments deleted past this (null: keep everything)
+  # every input frame and filtered frame; every prediction's envelope at every 10th future frame (0.2 s),
+  # and 10 of its hypotheses on every 10th prediction (MB per hour per person: bench/recording.py)
+  frame_every: 10
+  hypotheses: 10
+  hypotheses_every: 10
+  full_predictions: false          # true: every prediction exactly as published (~1 MB each)
   flush_s: 1.0
   scene: true
 

@@ -162,16 +162,26 @@ class RecordingSection:
     segment_minutes: float = 10.0  # ... or this age
     flush_s: float = 1.0  # a killed process loses at most this much
     filtered: bool = True  # record the filtered frames
-    prediction_every: int = 10  # record every n-th prediction of a track (50 hypotheses at 10 Hz is ~10 MB/s)
+    # predictions: every one's envelope (mean, radius), at every n-th future frame; its hypotheses (as many as
+    # `hypotheses`) on every `hypotheses_every`-th prediction only. `full_predictions`: as published (~1 MB each)
+    prediction_every: int = 1  # record every n-th prediction of a track
+    frame_every: int = 10  # of its future frames, every n-th (the message's step says so: step x n)
+    hypotheses: int = 10
+    hypotheses_every: int = 10
+    full_predictions: bool = False
+    max_total_gb: float | None = 50.0  # oldest segments of this folder deleted past this (null: keep everything)
     scene: bool = True  # a thinned foxglove.SceneUpdate channel (skeleton and hypotheses in 3D)
-    scene_rate_hz: float = 5.0
+    scene_rate_hz: float = 2.0
     scene_hypotheses: int = 5
 
     def __post_init__(self):
         require(self.segment_mb > 0, "segment_mb", "must be positive")
         require(self.segment_minutes > 0, "segment_minutes", "must be positive")
         require(0 < self.flush_s <= 1.0, "flush_s", "must be in (0, 1] s")
-        require(self.prediction_every >= 1, "prediction_every", "must be at least 1")
+        for name in ("prediction_every", "frame_every", "hypotheses_every"):
+            require(getattr(self, name) >= 1, name, "must be at least 1")
+        require(self.hypotheses >= 0, "hypotheses", "must be 0 or more")
+        require(self.max_total_gb is None or self.max_total_gb > 0, "max_total_gb", "must be positive (or null)")
 
 
 @dataclass

@@ -89,12 +89,12 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
             done, wall = time.monotonic(), time.time()
             status.computed(wall, results[0].compute_s)
             for r in results:
-                payload = messages.encode(prediction_message(r, joint_names, step, frame_id, stage.model_id,
-                                                             stage.envelope.guarantee), messages.PREDICTION)
+                msg = prediction_message(r, joint_names, step, frame_id, stage.model_id, stage.envelope.guarantee)
+                payload = messages.encode(msg, messages.PREDICTION)
                 key, att = publisher.put_prediction(r.track_id, payload)
                 sent = messages.from_ns(att.source_timestamp)
                 status.predicted(sent, sent - r.stamp)
-                tap.prediction(key, payload, att)
+                tap.prediction(key, payload, att, msg)
                 recorded = tap.wants_scene(r.track_id, wall)
                 newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None
                 if newest is not None and recorded:

@@ -50,6 +50,22 @@ class Record:
     sequence: int = 0
 
 
+def compact_prediction(msg, frame_every: int, hypotheses: int):
+    """The same Prediction, smaller: every ``frame_every``-th future frame (the last one of each group, so that
+    ``step`` x ``frame_every`` keeps "frame f is at stamp + (f + 1) x step" true), its envelope (mean and
+    radius), and the first ``hypotheses`` of its hypotheses (0: the envelope only)."""
+    k, f = int(msg.hypotheses), int(msg.horizon)
+    j = len(msg.joint_names)
+    frames = np.arange(frame_every - 1, f, frame_every)
+    kept = min(hypotheses, k)
+    positions = np.asarray(msg.positions, np.float32).reshape(k, f, j, 3)[:kept, frames]
+    return dataclasses.replace(
+        msg, step=messages.duration(messages.seconds(msg.step) * frame_every), hypotheses=kept, horizon=len(frames),
+        positions=np.ascontiguousarray(positions).reshape(-1),
+        mean=np.ascontiguousarray(np.asarray(msg.mean, np.float32).reshape(f, j, 3)[frames]).reshape(-1),
+        radius90=np.ascontiguousarray(np.asarray(msg.radius90, np.float32).reshape(f, j)[frames]).reshape(-1))
+
+
 class Recorder:
     """Writes :class:`Record` s to ``folder/<session>-NNN.mcap`` from its own thread."""
 
@@ -60,6 +76,7 @@ class Recorder:
         self.metadata = metadata or {}
         self.max_queue, self.max_queue_bytes, self.max_channels = max_queue, max_queue_bytes, max_channels
         self.files: list[Path] = []
+        self.deleted: list[Path] = []  # old segments removed to keep the folder under recording.max_total_gb
         self.dropped = 0  # records not written: queue full, disk failed, or invalid
         self.invalid = 0  # of which invalid (e.g. a time outside MCAP's range)
         self.state = "ok"  # ok | failed
@@ -97,7 +114,8 @@ class Recorder:
     def status(self) -> dict:
         with self._cv:
             return {"state": self.state, "error": self.error, "failed_since": self.failed_since,
-                    "dropped": self.dropped, "channels": len(self._channels), "files": len(self.files)}
+                    "dropped": self.dropped, "channels": len(self._channels), "files": len(self.files),
+                    "deleted": len(self.deleted)}
 
     def close(self, timeout: float = 10.0) -> None:
         if self._thread.is_alive():
@@ -121,6 +139,32 @@ class Recorder:
         self._channels, self._schemas = {}, {}
         self._opened = time.monotonic()
         log.info("recording to %s", path)
+        self._retain()
+
+    def _retain(self) -> None:
+        """Delete the oldest finished segments (edge-*.mcap, this session's or earlier ones) while the folder
+        holds more than ``max_total_gb``; the open segment is never deleted."""
+        if self.cfg.max_total_gb is None:
+            return
+        try:
+            segments = sorted((p for p in self.folder.glob("edge-*.mcap") if p != self.files[-1]),
+                              key=lambda p: p.stat().st_mtime)
+            total = sum(p.stat().st_size for p in segments) + self.files[-1].stat().st_size
+        except OSError as exc:  # a segment vanished meanwhile, say: try again at the next one
+            log.debug("retention: %s", exc)
+            return
+        while segments and total > self.cfg.max_total_gb * 1e9:
+            old = segments.pop(0)
+            try:
+                size = old.stat().st_size
+                old.unlink()
+            except OSError as exc:
+                log.warning("retention: cannot delete %s: %s", old, exc)
+                return
+            total -= size
+            self.deleted.append(old)
+            log.info("retention: deleted %s (%.1f MB; the folder stays under recording.max_total_gb = %g GB)",
+                     old.name, size / 1e6, self.cfg.max_total_gb)
 
     def _finish(self) -> None:
         writer, stream, self._writer, self._stream = self._writer, self._stream, None, None
@@ -323,10 +367,16 @@ class RecordTap:
             self._put(f"/{self.base}/filtered/{track_id}", messages.SKELETON_FRAME,
                       messages.encode(msg, messages.SKELETON_FRAME), now, stamp)
 
-    def prediction(self, key: str, payload: bytes, attachment: messages.Attachment) -> None:
-        if self.recorder and attachment.sequence_number % self.cfg.prediction_every == 0:
+    def prediction(self, key: str, payload: bytes, attachment: messages.Attachment, msg=None) -> None:
+        """A published prediction (``payload``, and ``msg``, its message before encoding): as published with
+        ``full_predictions`` (or without ``msg``), else compact (:func:`compact_prediction`)."""
+        seq = attachment.sequence_number
+        if self.recorder and seq % self.cfg.prediction_every == 0:
             sent = messages.from_ns(attachment.source_timestamp)
-            self._put("/" + key, messages.PREDICTION, payload, sent, sent, attachment.sequence_number)
+            if msg is not None and not self.cfg.full_predictions:
+                k = self.cfg.hypotheses if seq % self.cfg.hypotheses_every == 0 else 0
+                payload = messages.encode(compact_prediction(msg, self.cfg.frame_every, k), messages.PREDICTION)
+            self._put("/" + key, messages.PREDICTION, payload, sent, sent, seq)
 
     def status(self, key: str, payload: bytes, attachment: messages.Attachment, now: float) -> None:
         if self.recorder:
