@@ -28,6 +28,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     setup_logging()
     init_zenoh_log()
+    app = None
+
+    def on_hangup(*_) -> None:
+        if app is None:
+            log.info("SIGHUP received while starting: ignored (nothing serves yet)")
+        else:
+            log.info("SIGHUP received: loading %s", app.models.path)
+            app.models.request_in_background("SIGHUP")
+
+    signal.signal(signal.SIGHUP, on_hangup)  # from the start: SIGHUP never kills the process
     try:
         cfg = load_config(args.config)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen
@@ -38,15 +48,13 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     done = threading.Event()
-    signal.signal(signal.SIGHUP, lambda *_: (log.info("SIGHUP received: loading %s", app.models.path),
-                                             app.models.request_in_background("SIGHUP")))
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _: (log.info("%s received, shutting down", signal.Signals(signum).name),
                                               done.set()))
+    log.info("running: SIGHUP loads %s again (a hot swap), SIGINT or SIGTERM stops", app.models.path)
     done.wait(args.duration)
     app.stop()
     return 0
-
 
 
 if __name__ == "__main__":

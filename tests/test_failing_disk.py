@@ -34,7 +34,7 @@ def _config(tmp_path: Path, listen: str, folder: Path | str, hypotheses: int = 4
 zenoh: {{listen: ["{listen}"], cell: diskcell}}
 source: {{kind: zenoh}}
 predictor: {{checkpoint: {SHIPPED_CHECKPOINT}, hypotheses: {hypotheses}, rate_hz: 5}}
-recording: {{folder: "{folder}", flush_s: 0.25, prediction_every: 1}}
+recording: {{folder: "{folder}", flush_s: 0.25, prediction_every: 1, full_predictions: true}}
 log: {{status_line: false}}
 """)
     return path

@@ -38,7 +38,7 @@ def run(tmp_path_factory):
         # a loaded CI machine can leave the ingest seconds behind during the flood: no track may expire then
         "filter": {"track_timeout_s": 30.0},
         "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": K, "rate_hz": 5, "seed": 0},
-        "recording": {"folder": str(tmp / "rec"), "flush_s": 0.25, "prediction_every": 1},
+        "recording": {"folder": str(tmp / "rec"), "flush_s": 0.25, "prediction_every": 1, "full_predictions": True},
         "log": {"status_line": False},
     }, "test")
     app = EdgeApp(cfg).start()

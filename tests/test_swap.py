@@ -144,7 +144,7 @@ def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
     try:
         for line in proc.stdout:
             lines.append(line)
-            if "edge-predict" in line and "on hrc/cell1/skeleton/*" in line:
+            if "running: SIGHUP loads" in line:
                 break
         proc.send_signal(signal.SIGHUP)
         for line in proc.stdout:
