@@ -67,7 +67,8 @@ def test_replay_source_cannot_join_a_secured_session(tmp_path):
         load_config(path)
 
 
-@pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml"])
+@pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml",
+                                  "finetune-cell.yaml"])
 def test_shipped_trainer_configs_load(name):
     from trainer.config import TrainConfig
     from trainer.distill import DistillConfig

@@ -12,8 +12,22 @@ from edge.typedconfig import ConfigFile, load_yaml, require
 
 
 @dataclass
+class MixConfig:
+    """Another dataset sampled beside ``data.path`` (fine-tuning on a cell without forgetting the original)."""
+
+    path: str
+    weight: float = 0.5  # of each batch, this share comes from here (the rest from data.path and other mixes)
+    meta: str | None = None
+    train_subjects: list[str] | None = None  # default: its metadata's train split
+
+    def __post_init__(self):
+        require(0.0 < self.weight < 1.0, "weight", f"must be in (0, 1), got {self.weight}")
+
+
+@dataclass
 class DataConfig:
     path: str = "../shared/data/cmu/clips.npz"  # relative paths are relative to the config file
+    mix: list[MixConfig] = field(default_factory=list)  # datasets mixed in by weight (same joints, any rate)
     meta: str | None = None  # default: meta.json beside the npz
     joints: list[str] | None = None  # a subset of the metadata's joints (root first); default all
     train_subjects: list[str] | None = None  # default: the metadata's train split
@@ -21,6 +35,8 @@ class DataConfig:
 
     def __post_init__(self):
         require(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
+        require(sum(m.weight for m in self.mix) < 1.0, "mix", "the weights of the mixed datasets must sum below 1 "
+                "(the rest of each batch comes from data.path)")
 
 
 @dataclass(frozen=True)
@@ -72,7 +88,7 @@ class OptimConfig:
 @dataclass
 class RunConfig:
     out: str = "runs/train"  # relative to the current directory
-    init_from: str | None = None  # fine-tune: start from this checkpoint's weights and normalisation
+    init_from: str | None = None  # fine-tune: start from this teacher's weights and normalisation (not a student)
     seed: int = 0
     threads: int | None = None
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: CUDA if torch sees a GPU (each rank its LOCAL_RANK's)

@@ -184,6 +184,8 @@ def distill(cfg: DistillConfig) -> Path:
     it = 0
     for it in range(cfg.iterations):
         if cfg.time_budget_minutes and time.perf_counter() - t0 > cfg.time_budget_minutes * 60:
+            log.warning("time budget of %.1f min reached at iteration %d of %d: the student is saved as it is",
+                        cfg.time_budget_minutes, it, cfg.iterations)
             break
         lr = learning_rate(cfg.lr, it, cfg.iterations, "cosine")
         set_learning_rate(opt, lr)

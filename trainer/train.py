@@ -8,6 +8,7 @@ values only) lets a run resume.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -28,7 +29,7 @@ from edge.model.motion import Normalisation, canonicalise, feature_count, to_fea
 from edge.model.network import ModelConfig, TransFusion
 
 from .config import TrainConfig
-from .data.dataset import MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset
+from .data.dataset import DatasetError, MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset
 from .optim import EMA, learning_rate, parameter_groups, pick_device, set_learning_rate
 
 log = logging.getLogger(__name__)
@@ -97,6 +98,49 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
     return _statistics(target, mode, maker.basis, features), _statistics(reference, cond_mode, maker.basis, features)
 
 
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class MixedSampler:
+    """Training windows drawn from several datasets by weight: ``weights[i]`` of each batch (in expectation)
+    from ``samplers[i]``. The mixed datasets are resampled to the main one's rate and must share its joints."""
+
+    def __init__(self, samplers: list, weights: list[float]):
+        self.samplers, self.weights = samplers, np.asarray(weights, np.float64)
+
+    @classmethod
+    def of(cls, main, data, dataset, frames: int, cfg) -> MixedSampler:
+        from edge.typedconfig import ConfigError
+
+        samplers, weights = [main], [1.0 - sum(m.weight for m in data.mix)]
+        for i, m in enumerate(data.mix):
+            try:
+                other = load_dataset(cfg.resolve(m.path), cfg.resolve(m.meta) if m.meta else None, rate=dataset.rate,
+                                     joints=list(dataset.skeleton.joint_names))
+            except DatasetError as exc:
+                raise ConfigError(cfg.source_file, f"data.mix[{i}].path", str(exc)) from None
+            if list(other.skeleton.parents) != list(dataset.skeleton.parents):
+                raise ConfigError(cfg.source_file, f"data.mix[{i}].path", f"{m.path}: its skeleton's parents differ "
+                                  f"from {data.path}'s")
+            samplers.append(WindowSampler(other, other.subjects(m.train_subjects or "train"), frames))
+            weights.append(m.weight)
+            log.info("mixing %s (weight %.2f, %d windows) into %s", m.path, m.weight, len(samplers[-1]), data.path)
+        return cls(samplers, weights)
+
+    def __len__(self) -> int:
+        return sum(len(s) for s in self.samplers)
+
+    def sample(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        counts = rng.multinomial(batch, self.weights)
+        out = np.concatenate([s.sample(int(n), rng) for s, n in zip(self.samplers, counts) if n])
+        return out[rng.permutation(len(out))]
+
+
 def _checksum(net: torch.nn.Module) -> torch.Tensor:
     return torch.stack([p.detach().double().sum() for p in net.parameters()]).sum().reshape(1)
 
@@ -121,6 +165,8 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     mcfg = ModelConfig.of(cfg.model, feature_count(dataset.skeleton.joints, cfg.model.coordinates))
     train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames)
     sampler = WindowSampler(train_set, list(train_set.clips), mcfg.frames)
+    if data.mix:
+        sampler = MixedSampler.of(sampler, data, dataset, mcfg.frames, cfg)
     rng = np.random.default_rng(cfg.run.seed)
     heading, skeleton, target = cfg.model.heading, dataset.skeleton, cfg.model.target
     norm, cond_norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(
@@ -137,6 +183,11 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         base = load_checkpoint(cfg.resolve(cfg.run.init_from))
         from edge.typedconfig import ConfigError
 
+        if base.info.get("distilled_by"):
+            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} is a distilled one-step student "
+                              f"(trainer distill, from {base.info.get('teacher')}): fine-tune its teacher (for the "
+                              "shipped model: edge/assets/transfusion-cmu-teacher.safetensors), then distil the "
+                              "result again")
         shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}
         if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
             raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} holds a different model "
@@ -148,6 +199,11 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         norm, cond_norm = base.normalisation, base.condition_normalisation
         maker = make(norm, cond_norm)
         log.info("fine-tuning from %s", cfg.run.init_from)
+        provenance = {"checkpoint": str(cfg.run.init_from), "sha256": _sha256(cfg.resolve(cfg.run.init_from)),
+                      "trained_by": base.info.get("trained_by"), "dataset": base.info.get("dataset"),
+                      "iterations": base.info.get("iterations")}
+    else:
+        provenance = None
     ema = EMA(net)
     opt = torch.optim.AdamW(parameter_groups(net, cfg.optim.weight_decay), lr=cfg.optim.lr)
     start, elapsed_before = 0, 0.0
@@ -180,6 +236,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         log.info("model %s: %.2fM parameters; %d training windows, %d ranks", mcfg, n_params / 1e6, len(sampler),
                  world)
     log_file = open(out / "train_log.jsonl", "a") if rank == 0 else None
+    last_metrics: dict = {}  # the last logged training and validation loss, for the checkpoint's provenance
 
     def save(it: int, elapsed: float) -> None:
         in_step = None
@@ -191,8 +248,12 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
             return
         info = {"trained_by": "trainer train", "config": cfg.source_file, "iterations": it, "minutes": elapsed / 60,
                 "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
+                "config_values": asdict(cfg), "mix": [asdict(m) for m in data.mix],
+                "metrics": dict(last_metrics),
                 "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror},
                 "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v)}
+        if provenance is not None:
+            info["fine_tuned_from"] = provenance
         ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
                           {k: v.cpu() for k, v in ema.model.state_dict().items()}, info, heading, target, cond_norm)
         save_checkpoint(out / "model.safetensors", ckpt)
@@ -209,14 +270,15 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 
     t0 = time.perf_counter()
     running, it = [], start
-    budget = cfg.optim.time_budget_minutes
+    budget = cfg.optim.time_budget_minutes  # this run's (a resumed run gets its own budget, not what is left)
     for it in range(start, cfg.optim.iterations):
-        elapsed = elapsed_before + time.perf_counter() - t0
-        stop = torch.tensor([budget is not None and elapsed > budget * 60], dtype=torch.float32, device=device)
+        stop = torch.tensor([budget is not None and time.perf_counter() - t0 > budget * 60], dtype=torch.float32,
+                            device=device)
         if world > 1:
             dist.broadcast(stop, 0)
         if stop.item():
-            log.info("time budget of %.1f min reached at iteration %d", budget, it)
+            log.warning("time budget of %.1f min reached at iteration %d of %d (this run started at %d); saved as it "
+                        "is", budget, it, cfg.optim.iterations, start)
             break
         net.train()
         o = cfg.optim
@@ -242,6 +304,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
             running = []
             if val_batch is not None and done % cfg.run.validate_every == 0:
                 record["val_loss"] = validation_loss(ema.model, schedule, val_batch, mcfg.prediction)
+            last_metrics.update({k: record[k] for k in ("iteration", "loss", "val_loss") if k in record})
             log.info(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
