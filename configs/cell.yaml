@@ -54,6 +54,9 @@ predictor:
   recalibration_rate: 0.03         # log-radius step per scored prediction
   # anchor_frames: 20              # hypotheses continue from the current pose and velocity over this many frames
   # keep_bones: true               # hypotheses keep the bone lengths of the observed window
+  # The checkpoint is swapped without a restart on SIGHUP, when its file is replaced, or on a query on
+  # hrc/<cell>/predictor/model. With swap_gate.data set, `trainer compare` must promote it first:
+  # swap_gate: {data: [../runs/cell.npz, ../../shared/data/cmu/clips.npz], require: [ADE=1%, FDE=1%]}
 
 recording:
   enabled: true

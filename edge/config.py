@@ -127,6 +127,26 @@ class FilterSection:
 
 
 @dataclass
+class SwapGateSection:
+    """A hot swap's promotion gate (:mod:`edge.swap`): ``trainer compare SERVING NEW --data ...`` must promote
+    the new checkpoint (none of ``require``'s metrics worse beyond the seed spread and the tolerance on any
+    dataset's held-out split). Off while ``data`` is empty."""
+
+    data: list[str] = field(default_factory=list)  # datasets (.npz), relative to the cell YAML
+    require: list[str] = field(default_factory=lambda: ["ADE=1%", "FDE=1%", "ADE-M=1%", "FDE-M=1%"])
+    seeds: int = 2
+    samples: int = 50
+    max_windows: int | None = 200  # per dataset (null: all of its test windows)
+    timeout_s: float = 1800.0
+
+    def __post_init__(self):
+        require(self.seeds >= 1 and self.samples >= 2, "seeds", "seeds must be at least 1 and samples at least 2")
+        for r in self.require:
+            require(bool(re.fullmatch(r"[A-Za-z@.\-]+=\d+(\.\d+)?%?", r)), "require",
+                    f"each must look like ADE=1%, got {r!r}")
+
+
+@dataclass
 class PredictorSection(SamplingOverrides):
     """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
     ``precision`` and ``warm_start_step`` (each null: what the checkpoint records; checked there)."""
@@ -136,6 +156,7 @@ class PredictorSection(SamplingOverrides):
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
     max_batch_tracks: int = 8
+    swap_gate: SwapGateSection = field(default_factory=SwapGateSection)
     seed: int | None = None
     envelope: Literal["joint", "body"] = "joint"  # what radius90 promises: each joint inside, or the whole body
     recalibrate: bool = True  # adapt the calibrated radius online to the coverage this cell shows

@@ -5,7 +5,9 @@ when the configured checkpoint file is replaced (its size, mtime or inode change
 for a poll), or by a query on ``<base>/predictor/model`` (the locked-down configuration lets only the
 operator identity query it). The new checkpoint is loaded and checked beside the serving one, in the
 asking thread, while predictions go on: it must be a usable checkpoint of the same skeleton (joint
-names and order), rate, observed window and horizon; it is warmed up, then the reference is swapped, so
+names and order), rate, observed window and horizon; with ``predictor.swap_gate.data`` set, ``trainer
+compare`` of the serving and the new checkpoint on those datasets must promote it (run beside the
+predictor, at a lower priority); it is warmed up, then the reference is swapped, so
 the next prediction is the new model's. The tracks' filters and histories, the scheduler's state and
 the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
 in the status (``model_error``) and in the query's reply. Every prediction names its model (``model``).
@@ -15,6 +17,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -51,6 +57,8 @@ class ModelSlot:
         self.cfg, self._stage = cfg, stage
         self.path = cfg.resolve(cfg.predictor.checkpoint)
         self._seen = _signature(self.path)
+        self._serving = self.path.read_bytes()  # the serving checkpoint, for the gate once its file is replaced
+        self._candidate = b""
         self._lock = threading.Lock()  # one swap at a time
         self.swaps = 0
         self.error = ""  # why the last request was refused ("" after a swap)
@@ -66,6 +74,7 @@ class ModelSlot:
             t0 = time.time()
             self._seen = _signature(self.path)
             old = self._stage
+            self._candidate = self.path.read_bytes() if self.path.is_file() else b""
             try:
                 new = PredictStage.from_config(self.cfg)
                 why = incompatibility(old, new)
@@ -73,9 +82,12 @@ class ModelSlot:
                 new, why = None, str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
             if why is None and new.model_id == old.model_id:
                 why = "it is the model already serving"
+            if why is None and self.cfg.predictor.swap_gate.data:
+                why = self._gate(new)
             if why is None:
                 new.warm_up()
                 self._stage = new  # the predict loop takes it at its next round
+                self._serving = self._candidate
                 self.swaps, self.error = self.swaps + 1, ""
                 log.info("model swapped (%s) in %.2f s: %s -> %s", reason, time.time() - t0, old.model_id,
                          new.model_id)
@@ -87,6 +99,34 @@ class ModelSlot:
             self.history.append({"time": t0, "reason": reason} | result)
             del self.history[:-20]
             return result
+
+    def _gate(self, new: PredictStage) -> str | None:
+        """``trainer compare`` of the serving checkpoint and the candidate, at a lower priority than the
+        predictor (it runs beside it); None if it promotes, else why not (by how much it is worse)."""
+        gate = self.cfg.predictor.swap_gate
+        with tempfile.TemporaryDirectory(prefix="edge-gate-") as tmp:
+            old_file, new_file, out = Path(tmp, "serving.safetensors"), Path(tmp, "candidate.safetensors"), Path(tmp,
+                                                                                                             "r.json")
+            old_file.write_bytes(self._serving)
+            new_file.write_bytes(self._candidate)
+            cmd = [sys.executable, "-m", "trainer.cli", "--log-level", "warning", "compare", str(old_file),
+                   str(new_file), "--data", *[str(self.cfg.resolve(d)) for d in gate.data], "--seeds",
+                   str(gate.seeds), "--samples", str(gate.samples), "--require", *gate.require, "--json", str(out),
+                   "--threads", "1"] + (["--max-windows", str(gate.max_windows)] if gate.max_windows else [])
+            log.info("swap gate: trainer compare of %s against %s on %s", new.model_id, self._stage.model_id,
+                     ", ".join(gate.data))
+            try:
+                run = subprocess.run(cmd, capture_output=True, text=True, timeout=gate.timeout_s,
+                                     preexec_fn=lambda: os.nice(10))
+            except subprocess.TimeoutExpired:
+                return f"the swap gate (trainer compare) did not finish in {gate.timeout_s:g} s"
+            if run.returncode == 0:
+                return None
+            if run.returncode == 1 and out.is_file():
+                refusals = json.loads(out.read_text()).get("refusals") or ["worse"]
+                return "the swap gate refused it: " + "; ".join(refusals)
+            tail = " ".join((run.stderr or run.stdout).split())[-300:]
+            return f"the swap gate could not compare (exit {run.returncode}): {tail}"
 
     def request_in_background(self, reason: str) -> None:
         """For a signal handler: the load runs in its own thread, never in the handler."""

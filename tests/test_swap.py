@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import os
 import shutil
 import signal
@@ -162,3 +163,32 @@ def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
     assert "SIGHUP received" in text and "it is the model already serving" in text
     footer = list(tmp_path.glob("rec/*.mcap"))
     assert footer and all(open(p, "rb").read()[-8:] == b"\x89MCAP0\r\n" for p in footer)  # closed properly
+
+
+def test_the_swap_gate_refuses_a_worse_model_saying_by_how_much_and_promotes_an_equal_one(tmp_path):
+    import torch
+
+    from edge.predict import PredictStage
+    from edge.swap import ModelSlot
+
+    model = tmp_path / "model.safetensors"
+    shutil.copyfile(SHIPPED_CHECKPOINT, model)
+    ckpt = load_checkpoint(SHIPPED_CHECKPOINT)
+    gen = torch.Generator().manual_seed(0)
+    noisy = {k: v + 0.3 * v.std().nan_to_num() * torch.randn(v.shape, generator=gen) if v.is_floating_point() else v
+             for k, v in ckpt.state.items()}
+    worse, same = tmp_path / "worse.safetensors", tmp_path / "same.safetensors"
+    save_checkpoint(worse, dataclasses.replace(ckpt, state=noisy))  # deliberately damaged weights
+    save_checkpoint(same, dataclasses.replace(ckpt, info=ckpt.info | {"note": "the same weights, re-saved"}))
+    cfg = from_dict(CellConfig, {"predictor": {"checkpoint": str(model), "hypotheses": 8, "swap_gate": {
+        "data": [str(SAMPLE)], "seeds": 2, "samples": 8, "max_windows": 24}}, "source": {"kind": "zenoh"}}, "test")
+    slot = ModelSlot(cfg, PredictStage.from_config(cfg))
+    serving = slot.stage.model_id
+    _replace(worse, model)
+    refused = slot.request("test")
+    assert refused["result"] == "refused" and slot.stage.model_id == serving
+    assert "swap gate refused it" in refused["why"] and re.search(r"ADE worse by \d+\.\d+%", refused["why"]), refused
+    _replace(same, model)
+    promoted = slot.request("test")
+    assert promoted["result"] == "swapped", promoted
+    assert slot.stage.model_id != serving and slot.swaps == 1

@@ -217,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("distill", help="distill a many-step sampler into a few-step student checkpoint")
     d.add_argument("--config", required=True)
+    d.add_argument("--teacher", help="override teacher (a path from the current directory)")
+    d.add_argument("--out", help="override out")
     d.set_defaults(func=cmd_distill)
     return p
 

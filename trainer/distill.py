@@ -228,6 +228,11 @@ def _loss(net, pairs, idx, k: int, t_last: int, schedule: NoiseSchedule) -> torc
 
 
 def distill_main(args) -> int:
-    path = distill(load_yaml(args.config, DistillConfig))
+    cfg = load_yaml(args.config, DistillConfig)
+    if getattr(args, "teacher", None):
+        cfg.teacher = str(Path(args.teacher).resolve())
+    if getattr(args, "out", None):
+        cfg.out = args.out
+    path = distill(cfg)
     log.info("student checkpoint: %s", path)
     return 0
