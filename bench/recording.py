@@ -49,6 +49,8 @@ def run(config: Path, seconds: float, tracks: int, name: str, tmp: Path) -> dict
     data["recording"] |= VARIANTS[name]
     data["view"] = {"backend": "none"}
     data["log"] = {"status_line": False}
+    from tests.zenoh_util import free_port
+
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     overrides = tmp / f"{rec.name}.yaml"
     overrides.write_text(yaml.safe_dump(data))
@@ -68,12 +70,6 @@ def run(config: Path, seconds: float, tracks: int, name: str, tmp: Path) -> dict
     raw = sum(by_kind.values())
     return {"file_mb": total / 1e6, "mb_per_hour_per_person": per_hour_person,
             "share_uncompressed": {k: v / raw for k, v in sorted(by_kind.items())}, "messages": dict(messages)}
-
-
-def free_port() -> int:
-    from tests.zenoh_util import free_port as fp
-
-    return fp()
 
 
 def main(argv=None) -> int:

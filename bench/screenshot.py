@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="screenshot-"))
     demo = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", args.config, "--recordings",
                              str(tmp / "rec")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    browser = None
+    browser, status = None, []
     try:
         viewer_url = None
         for line in demo.stdout:
@@ -98,9 +98,14 @@ def main(argv=None) -> int:
                 break
         if viewer_url is None:
             sys.exit("the demo did not start a Rerun live view (is view.backend auto or rerun?)")
-        import threading  # the demo's log goes on: drained, so that a full pipe never blocks it
+        import threading  # the demo's log goes on: drained (a full pipe would block it), its last status line kept
 
-        threading.Thread(target=lambda: [None for _ in demo.stdout], daemon=True).start()
+        def drain():
+            for line in demo.stdout:
+                if " edge: in " in line:
+                    status[:] = [line.strip()]
+
+        threading.Thread(target=drain, daemon=True).start()
         wait_http(viewer_url.split("?")[0], 30)
         time.sleep(args.warm)
         browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp / 'profile'}",
@@ -112,6 +117,7 @@ def main(argv=None) -> int:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         asyncio.run(capture(page, viewer_url, out, [float(w) for w in args.waits.split(",")]))
+        print(f"the demo's status while the viewer rendered: {status[0] if status else 'none yet'}")
     finally:
         if browser is not None:
             browser.terminate()

@@ -222,6 +222,9 @@ class IngestSection:
             require(getattr(self, name) >= 1, name, f"must be at least 1, got {getattr(self, name)}")
 
 
+ROS_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")  # a fully qualified ROS 2 name (always with fullmatch)
+
+
 @dataclass
 class Ros2Section:
     """ROS 2 native mode (:mod:`edge.ros2`): the topics named and announced as rmw_zenoh does. A topic left
@@ -240,11 +243,11 @@ class Ros2Section:
         require(0 <= self.domain_id <= 232, "domain_id", f"must be in 0..232 (ROS_DOMAIN_ID), got {self.domain_id}")
         require(bool(re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", self.node)), "node",
                 f"must be a ROS 2 node name (a letter, then letters, digits or '_'), got {self.node!r}")
-        require(self.namespace == "/" or bool(re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", self.namespace)),
+        require(self.namespace == "/" or bool(ROS_NAME.fullmatch(self.namespace)),
                 "namespace", f"must be '/' or a ROS 2 namespace like /cell1, got {self.namespace!r}")
         for name in ("predictions_topic", "status_topic", "skeletons_topic"):
             value = getattr(self, name)
-            require(value is None or bool(re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", value)), name,
+            require(value is None or bool(ROS_NAME.fullmatch(value)), name,
                     f"must be a fully qualified ROS 2 topic like /hrc/cell1/predictions, got {value!r}")
 
     def fill(self, zenoh_section: ZenohSection) -> str | None:
@@ -253,7 +256,7 @@ class Ros2Section:
                            ("skeletons_topic", "skeletons")):
             if getattr(self, name) is None:
                 topic = f"/{zenoh_section.base}/{leaf}"
-                if not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", topic):
+                if not ROS_NAME.fullmatch(topic):
                     return name
                 setattr(self, name, topic)
         return None

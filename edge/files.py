@@ -5,6 +5,7 @@ No numpy, no torch: only the standard library.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -84,3 +85,12 @@ def _fsync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def sha256_of(path: PathLike) -> str:
+    """The hex sha256 of a file's content, read in blocks (checkpoint ids, fine-tuning provenance)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
 from dataclasses import dataclass
@@ -13,6 +12,7 @@ import torch
 
 from .config import CellConfig
 from .envelope import Envelope
+from .files import sha256_of
 from .ingest import CellRotation
 from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
@@ -24,11 +24,7 @@ log = logging.getLogger(__name__)
 
 def checkpoint_id(path: Path) -> str:
     """How a prediction names the model that made it: the file name and a sha256 prefix of its content."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return f"{path.name}@{h.hexdigest()[:12]}"
+    return f"{path.name}@{sha256_of(path)[:12]}"
 
 
 @dataclass

@@ -32,12 +32,13 @@ from . import messages
 from .config import CellConfig, ReplaySection
 from .files import dataset_meta_path
 from .ingest import TRACK_ID
+from .ros2 import dds_type_name
 from .model.motion import resample
 from .typedconfig import ConfigError
 
 # a ROS 2 native skeletons topic's data key (edge.ros2.topic_key), as recorded by a predictor in ROS 2 mode
-ROS_SKELETONS = re.compile(r"\d+/([A-Za-z_][A-Za-z0-9_]*/)+transfusion_msgs::msg::dds_::SkeletonFrame_/"
-                           r"RIHS01_[0-9a-f]{64}")
+ROS_SKELETONS = re.compile(r"\d+/([A-Za-z_][A-Za-z0-9_]*/)+" + re.escape(dds_type_name(messages.SKELETON_FRAME))
+                           + r"/RIHS01_[0-9a-f]{64}")
 log = logging.getLogger(__name__)
 
 NS = 1_000_000_000

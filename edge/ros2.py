@@ -22,7 +22,6 @@ Every prediction goes to one ``predictions`` topic (each message names its track
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from dataclasses import dataclass
@@ -31,11 +30,11 @@ import xxhash
 import zenoh
 
 from . import messages
+from .config import ROS_NAME
 
 log = logging.getLogger(__name__)
 
 ADMIN_SPACE = "@ros2_lv"
-ROS_TOPIC = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")  # a fully qualified ROS 2 name (always with fullmatch)
 # rmw enums: reliability RELIABLE=1, durability VOLATILE=2, history KEEP_LAST=1; durations left at infinite
 RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
 
@@ -105,7 +104,7 @@ class Ros2Graph:
                 f"{qos_field(depth)}")
 
     def _entity(self, name: str, typename: str, kind: str) -> Ros2Topic:
-        if not ROS_TOPIC.fullmatch(name):
+        if not ROS_NAME.fullmatch(name):
             raise ValueError(f"{name!r} is not a fully qualified ROS 2 topic name (/a/b_c)")
         topic = Ros2Topic(name, typename, topic_key(self.domain_id, name, typename), "", b"")
         topic.token = self._token(self._next_id, kind, topic)

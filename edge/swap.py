@@ -58,7 +58,6 @@ class ModelSlot:
         self.path = cfg.resolve(cfg.predictor.checkpoint)
         self._seen = _signature(self.path)
         self._serving = self.path.read_bytes()  # the serving checkpoint, for the gate once its file is replaced
-        self._candidate = b""
         self._lock = threading.Lock()  # one swap at a time
         self.swaps = 0
         self.error = ""  # why the last request was refused ("" after a swap)
@@ -74,7 +73,7 @@ class ModelSlot:
             t0 = time.time()
             self._seen = _signature(self.path)
             old = self._stage
-            self._candidate = self.path.read_bytes() if self.path.is_file() else b""
+            candidate = self.path.read_bytes() if self.path.is_file() else b""
             try:
                 new = PredictStage.from_config(self.cfg)
                 why = incompatibility(old, new)
@@ -83,11 +82,11 @@ class ModelSlot:
             if why is None and new.model_id == old.model_id:
                 why = "it is the model already serving"
             if why is None and self.cfg.predictor.swap_gate.data:
-                why = self._gate(new)
+                why = self._gate(new, candidate)
             if why is None:
                 new.warm_up()
                 self._stage = new  # the predict loop takes it at its next round
-                self._serving = self._candidate
+                self._serving = candidate
                 self.swaps, self.error = self.swaps + 1, ""
                 log.info("model swapped (%s) in %.2f s: %s -> %s", reason, time.time() - t0, old.model_id,
                          new.model_id)
@@ -100,7 +99,7 @@ class ModelSlot:
             del self.history[:-20]
             return result
 
-    def _gate(self, new: PredictStage) -> str | None:
+    def _gate(self, new: PredictStage, candidate: bytes) -> str | None:
         """``trainer compare`` of the serving checkpoint and the candidate, at a lower priority than the
         predictor (it runs beside it); None if it promotes, else why not (by how much it is worse)."""
         gate = self.cfg.predictor.swap_gate
@@ -108,7 +107,7 @@ class ModelSlot:
             old_file, new_file, out = Path(tmp, "serving.safetensors"), Path(tmp, "candidate.safetensors"), Path(tmp,
                                                                                                              "r.json")
             old_file.write_bytes(self._serving)
-            new_file.write_bytes(self._candidate)
+            new_file.write_bytes(candidate)
             cmd = [sys.executable, "-m", "trainer.cli", "--log-level", "warning", "compare", str(old_file),
                    str(new_file), "--data", *[str(self.cfg.resolve(d)) for d in gate.data], "--seeds",
                    str(gate.seeds), "--samples", str(gate.samples), "--require", *gate.require, "--json", str(out),

@@ -22,6 +22,8 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
+from foxglove.messages import (Color, Duration, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion,
+                               SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +60,6 @@ def scene_update(state: SceneState, parents, frame_id: str, rate: float, lifetim
     """The official ``foxglove.SceneUpdate`` of one track: raw joints (grey spheres), filtered skeleton
     (white), hypotheses' final poses and root paths (orange), the envelope of the head, hands and feet at
     0.5 and 1 s (translucent blue balls)."""
-    from foxglove.messages import (Color, Duration, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion,
-                                   SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
-
     ident = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
     child = [j for j, p in enumerate(parents) if p >= 0]
     pairs = [i for j in child for i in (parents[j], j)]
@@ -104,8 +103,6 @@ def scene_update(state: SceneState, parents, frame_id: str, rate: float, lifetim
 
 def scene_schema():
     """The recording's scene schema: the Foxglove SDK's own (name, encoding, data)."""
-    from foxglove.messages import SceneUpdate
-
     return SceneUpdate.get_schema()
 
 

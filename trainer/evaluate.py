@@ -99,25 +99,19 @@ def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed:
     return out
 
 
-def envelope_extras(hyps: np.ndarray, window: np.ndarray, calibration, observed: int, rate: float) -> dict:
+def envelope_extras(curves: dict, rate: float) -> dict:
     """Coverage of the true joint positions (each, and the whole body at once) by the calibrated envelope and
-    its mean radius, at 0.5/1/1.5/2 s, for the model's ``[K, F, J, 3]`` hypotheses and for zero velocity,
-    in the frame the hypotheses are published in (global positions, root included)."""
-    truth, last = window[observed:], window[observed - 1]
-    mean, spread_ = spread(hyps)
+    its mean radius, at 0.5/1/1.5/2 s, for the model and for zero velocity: one window's
+    :func:`envelope_curves` (global positions, root included, as published) read at those horizons."""
     model, base = {}, {}
     for mode, suffix in (("joint", ""), ("body", "-body")):
-        inside = np.linalg.norm(truth - mean, axis=-1) <= calibration.radius(spread_, mode)  # [F, J]
-        zero_r = calibration.zero_velocity_radius(mode)
-        zero_inside = np.linalg.norm(truth - last, axis=-1) <= zero_r[:, None]
         for s in HORIZON_SECONDS:
             i = int(round(s * rate)) - 1
-            if i >= len(truth):
+            if i >= len(curves[f"radius_{mode}_model"]):
                 continue
-            model[f"coverage{suffix}@{s:g}s"] = float(inside[i].all() if mode == "body" else inside[i].mean())
-            base[f"coverage{suffix}@{s:g}s"] = float(zero_inside[i].all() if mode == "body" else zero_inside[i].mean())
-            model[f"radius{suffix}@{s:g}s"] = float(calibration.radius(spread_, mode)[i].mean())
-            base[f"radius{suffix}@{s:g}s"] = float(zero_r[i])
+            for part, who in ((model, "model"), (base, "zero_velocity")):
+                part[f"coverage{suffix}@{s:g}s"] = float(curves[f"coverage_{mode}_{who}"][i])
+                part[f"radius{suffix}@{s:g}s"] = float(curves[f"radius_{mode}_{who}"][i])
     return {"model": model, "baseline": base}
 
 
@@ -167,10 +161,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
             gt_jitter.append(_extras(future[w][None], future[w], obs_last[w], parents, ckpt.rate)["jitter"])
             curves.append(horizon_curves(hyp_pose[b], future[w], obs_last[w]))
             if calibration is not None:
-                env = envelope_extras(hyps[b], windows[w], calibration, h, ckpt.rate)
+                curves[-1] |= envelope_curves(hyps[b], windows[w], calibration, h)
+                env = envelope_extras(curves[-1], ckpt.rate)
                 extras_model[-1] |= env["model"]
                 extras_base[-1] |= env["baseline"]
-                curves[-1] |= envelope_curves(hyps[b], windows[w], calibration, h)
             if w == example_window:
                 example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),
                            "hypotheses": hyps[b, :example_hypotheses], "rate": ckpt.rate,

@@ -8,7 +8,6 @@ values only) lets a run resume.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -20,7 +19,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from edge.files import atomic_write
+from edge.files import atomic_write, sha256_of
 from edge.model.checkpoint import Checkpoint, save_checkpoint
 from edge.model.codec import MotionCodec
 from edge.model.dct import to_dct
@@ -96,14 +95,6 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
     mode = cfg.model.normalise
     cond_mode = cfg.model.condition_normalise or mode
     return _statistics(target, mode, maker.basis, features), _statistics(reference, cond_mode, maker.basis, features)
-
-
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class MixedSampler:
@@ -199,7 +190,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         norm, cond_norm = base.normalisation, base.condition_normalisation
         maker = make(norm, cond_norm)
         log.info("fine-tuning from %s", cfg.run.init_from)
-        provenance = {"checkpoint": str(cfg.run.init_from), "sha256": _sha256(cfg.resolve(cfg.run.init_from)),
+        provenance = {"checkpoint": str(cfg.run.init_from), "sha256": sha256_of(cfg.resolve(cfg.run.init_from)),
                       "trained_by": base.info.get("trained_by"), "dataset": base.info.get("dataset"),
                       "iterations": base.info.get("iterations")}
     else:
