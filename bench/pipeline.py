@@ -1,18 +1,27 @@
-"""The whole edge pipeline under 120 Hz input from an independent publisher process.
+"""The whole edge pipeline under 120 Hz input per person from an independent publisher process.
 
-    .venv/bin/python bench/pipeline.py [--seconds 30] [--hypotheses 50] [--rate 10] [--tracks 1]
+    .venv/bin/python bench/pipeline.py [--seconds 20] [--tracks 1 2 4 8] [--hypotheses 50] [--rate 10]
 
-Starts ``edge-predict`` (Zenoh source, the shipped model) and ``edge-replay`` (the shipped clips at
-120 Hz) as separate processes, and subscribes from this one, like a robot would. Reports the
-capture-time-to-prediction latency (the prediction's stamp is the capture time of the newest frame it
-used; latency = arrival here minus that stamp, so it includes Zenoh transport), predictions per second,
-and whether any valid frame was lost (frames this subscriber saw vs frames the predictor accepted).
+For each track count, in one run: starts ``edge-predict`` (Zenoh source, the shipped model) and
+``edge-replay`` (the shipped clips at 120 Hz, N people) as separate processes, and subscribes from this
+one, like a robot would. Reports per track count:
+
+- the achieved prediction rate per track (while tracked: the replay's 1 s pauses between clips are left
+  out) for the slowest and the fastest track, and the predictor's ``keeping_up``;
+- capture-time-to-prediction latency p50/p99 (the prediction's stamp is the capture time of the newest
+  frame it used; latency = arrival here minus that stamp, so it includes Zenoh transport both ways);
+- the model call's time inside the pipeline (p50, and tracks per call) against the same call with the
+  same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config);
+- the CPU each of the predictor's threads used over the measured seconds (% of one core), its resident
+  memory and peak, and whether any valid frame was lost (frames published vs frames accepted).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -26,24 +35,46 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+TICK = os.sysconf("SC_CLK_TCK")
 
-def main(argv=None) -> int:
 
+def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """tid -> (OS thread name, CPU seconds so far) of every thread of ``pid``."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # the thread ended
+            continue
+        name = stat[stat.index("(") + 1: stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[int(task.name)] = (name, (int(fields[11]) + int(fields[12])) / TICK)
+    return out
+
+
+def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]:
+    """% of one core per thread group over ``seconds`` (torch's workers are named after the thread that
+    made them, edge-predict; Zenoh's runtime threads are grouped as zenoh)."""
+    groups: dict[str, float] = collections.defaultdict(float)
+    for tid, (name, cpu) in after.items():
+        used = cpu - before.get(tid, (name, 0.0))[1]
+        group = name if name.startswith("edge-") else \
+            "zenoh" if name.split("-")[0] in ("rx", "tx", "app", "net", "acc", "zenoh") else "other"
+        groups[group] += used
+    total = sum(groups.values())
+    return {k: 100 * v / seconds for k, v in sorted(groups.items(), key=lambda kv: -kv[1])} | \
+        {"total": 100 * total / seconds}
+
+
+def memory_mb(pid: int) -> tuple[float, float]:
+    fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
+    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+
+
+def run_once(args, tracks: int) -> dict:
     from edge import messages
     from edge.session import open_peer
     from tests.zenoh_util import free_port
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--warmup", type=float, default=5.0)
-    p.add_argument("--hypotheses", type=int, default=50)
-    p.add_argument("--rate", type=float, default=10.0, help="predictions per second per track")
-    p.add_argument("--tracks", type=int, default=1)
-    p.add_argument("--input-rate", type=float, default=120.0)
-    p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
-    p.add_argument("--extra", default="", help="extra YAML for the predictor section, e.g. 'warm_start_step: 300'")
-    p.add_argument("--json")
-    args = p.parse_args(argv)
 
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
@@ -60,23 +91,18 @@ log: {{status_line: false}}
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     session = open_peer([f"tcp/127.0.0.1:{port}"])
     lock = threading.Lock()
-    preds, frames, status = [], [], []
+    preds, status = [], []
 
     def on_pred(s):
         t = time.time()
         with lock:
-            preds.append((t, s.payload.to_bytes()))
-
-    def on_frame(s):
-        with lock:
-            frames.append(s.payload.to_bytes())
+            preds.append((t, str(s.key_expr), s.payload.to_bytes()))
 
     def on_status(s):
         with lock:
             status.append(s.payload.to_bytes())
 
     subs = [session.declare_subscriber("hrc/bench/prediction/*", on_pred),
-            session.declare_subscriber("hrc/bench/skeleton/*", on_frame),
             session.declare_subscriber("hrc/bench/predictor/status", on_status)]
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -84,63 +110,135 @@ log: {{status_line: false}}
             break
     else:
         edge.kill()
-        print(edge.stdout.read(), file=sys.stderr)
-        return 1
+        raise RuntimeError(edge.stdout.read())
     replay = subprocess.Popen([sys.executable, "-m", "edge.replay", str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--connect", f"tcp/127.0.0.1:{port}", "--cell", "bench",
-                               "--rate", str(args.input_rate), "--loop", "--tracks", str(args.tracks),
-                               "--duration", str(args.seconds + args.warmup)],
+                               "--rate", str(args.input_rate), "--loop", "--tracks", str(tracks),
+                               "--duration", str(args.seconds + args.warmup + 1)],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    replay_out, _ = replay.communicate(timeout=args.seconds + args.warmup + 60)
+    time.sleep(args.warmup)
+    cpu0, t0 = thread_cpu(edge.pid), time.time()
+    time.sleep(args.seconds)
+    cpu1, t1 = thread_cpu(edge.pid), time.time()
+    health = [r.ok.payload.to_string() for r in session.get("hrc/bench/predictor/health", timeout=5) if r.ok]
+    rss, peak = memory_mb(edge.pid)
+    replay_out, _ = replay.communicate(timeout=60)
     time.sleep(1.5)
     edge.send_signal(signal.SIGINT)
-    edge_out, _ = edge.communicate(timeout=60)
+    edge.communicate(timeout=60)
     for s in subs:
         s.undeclare()
     session.close()
 
-    t_start = min(t for t, _ in preds) + args.warmup if preds else 0
-    lat, stamps = [], []
-    for t, payload in preds:
-        if t < t_start:
-            continue
-        m = messages.decode(payload, messages.PREDICTION)
-        stamps.append(t)
-        lat.append(t - messages.seconds(m.header.stamp))
+    snap = json.loads(health[0]) if health else {}
+    by_track: dict[str, list[float]] = collections.defaultdict(list)
+    lat = []
+    for t, key, payload in preds:
+        if t0 <= t <= t1:
+            lat.append(t - messages.seconds(messages.decode(payload, messages.PREDICTION).header.stamp))
+            by_track[key.rsplit("/", 1)[-1]].append(t)
     lat = np.array(lat) * 1e3
-    span = (max(stamps) - min(stamps)) if len(stamps) > 1 else float("nan")
+    rates = {k: rate_while_tracked(v) for k, v in by_track.items() if len(v) > 1}
     last = messages.decode(status[-1], messages.PREDICTOR_STATUS) if status else None
     published = int(replay_out.strip().split("published ")[-1].split()[0]) if "published" in replay_out else -1
-    result = {
-        "hypotheses": args.hypotheses, "target_rate_hz": args.rate, "tracks": args.tracks,
-        "input_rate_hz": args.input_rate, "predictions": len(lat),
-        "predictions_per_s": (len(lat) - 1) / span if len(lat) > 1 else 0.0,  # including the pauses
+    accepted = int(last.frames_accepted) if last else -1
+    return {
+        "tracks": tracks, "seconds": t1 - t0, "predictions": int(len(lat)),
+        "rate_per_track_min": min(rates.values()) if rates else float("nan"),
+        "rate_per_track_max": max(rates.values()) if rates else float("nan"),
+        "rate_per_track": rates,
+        "keeping_up": snap.get("keeping_up"), "achieved_rate_hz_status": snap.get("achieved_rate_hz"),
         "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "latency_max_ms": float(lat.max()) if len(lat) else float("nan"),
-        "longest_gap_between_predictions_ms": float(np.diff(stamps).max() * 1e3) if len(stamps) > 1 else float("nan"),
-        "gaps_over_200ms": int((np.diff(stamps) > 0.2).sum()) if len(stamps) > 1 else 0,
-        # the replay pauses 1 s between clips (the person leaves; the track resets and refills its 0.5 s
-        # window): the rate while a track is there excludes gaps over 0.5 s
-        "predictions_per_s_while_tracked": (len(lat) - 1) / (span - _long_gaps(stamps)) if len(lat) > 1 else 0.0,
-        "frames_published": published,
-        "frames_received_by_predictor": int(last.frames_received) if last else -1,
-        "frames_accepted_by_predictor": int(last.frames_accepted) if last else -1,
+        "compute_p50_ms": snap.get("compute_p50_ms"), "compute_p99_ms": snap.get("compute_p99_ms"),
+        "batch_tracks_mean": snap.get("batch_tracks_mean"),
+        "cpu_percent": cpu_by_thread(cpu0, cpu1, t1 - t0), "rss_mb": rss, "peak_rss_mb": peak,
+        "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
-        "predictor_compute_p50_ms": float(last.compute_p50_ms) if last else float("nan"),
     }
-    lost = result["frames_published"] - result["frames_accepted_by_predictor"]
-    result["valid_frames_lost"] = lost
-    for k, v in result.items():
-        print(f"{k:32s} {v}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
 
 
-def _long_gaps(stamps: list[float], longer_than: float = 0.5) -> float:
+def rate_while_tracked(stamps: list[float], longer_than: float = 1.2) -> float:
+    """Predictions per second, leaving out gaps over ``longer_than``: the replay's pauses between clips (1 s
+    without frames, then 0.5 s to fill the window again: ~1.5 s without a prediction)."""
     gaps = np.diff(stamps)
-    return float(gaps[gaps > longer_than].sum())
+    span = float(gaps[gaps <= longer_than].sum())
+    return float((gaps <= longer_than).sum() / span) if span > 0 else float("nan")
+
+
+def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
+    """p50 ms of ``PredictStage.run`` alone (this process, the predictor's config) per batch of tracks."""
+    from edge.config import load_config
+    from edge.predict import PredictionJob, PredictStage
+    from edge.replay import load_npz_clips
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_file = Path(tmp) / "cell.yaml"
+        extra = f", {args.extra}" if args.extra else ""
+        cfg_file.write_text(f"predictor: {{checkpoint: {args.checkpoint}, hypotheses: {args.hypotheses}{extra}}}\n"
+                            f"recording: {{enabled: false}}\nsource: {{kind: zenoh}}\n")
+        stage = PredictStage.from_config(load_config(cfg_file))
+    clip = load_npz_clips(ROOT / "edge/assets/demo_clips.npz", "S02")[0][0]  # 50 Hz, the model's frame
+    h = stage.predictor.observed
+    out = {}
+    for b in sorted(set(batches)):
+        jobs = [PredictionJob(f"t{i}", 0.0, clip[10 * i: 10 * i + h]) for i in range(b)]
+        stage.warm_up(b)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            stage.run(jobs)
+            times.append(time.perf_counter() - t0)
+        out[b] = float(np.percentile(times, 50) * 1e3)
+    return out
+
+
+def table(rows: list[dict], alone: dict[int, float]) -> str:
+    head = ["tracks", "pred/s per track (min-max)", "keeping up", "latency p50 / p99 ms",
+            "model call in pipeline p50 (tracks/call)", "same call alone p50", "ratio", "CPU % by thread",
+            "RSS / peak MB", "valid frames lost"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        b = max(1, round(r["batch_tracks_mean"] or 1))
+        solo = alone.get(b, float("nan"))
+        cpu = ", ".join(f"{k.removeprefix('edge-')} {v:.0f}" for k, v in r["cpu_percent"].items() if v >= 1)
+        lines.append("| " + " | ".join([
+            str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
+            "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
+            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
+            f"{r['compute_p50_ms'] / solo:.2f}x", cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
+            f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per track count")
+    p.add_argument("--warmup", type=float, default=5.0)
+    p.add_argument("--hypotheses", type=int, default=50)
+    p.add_argument("--rate", type=float, default=10.0, help="predictions per second per track")
+    p.add_argument("--tracks", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--input-rate", type=float, default=120.0)
+    p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
+    p.add_argument("--extra", default="", help="extra YAML for the predictor section, e.g. 'threads: 1'")
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    args.checkpoint = str(Path(args.checkpoint).resolve())
+
+    rows = []
+    for n in args.tracks:
+        print(f"{n} tracks ...", file=sys.stderr, flush=True)
+        rows.append(run_once(args, n))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    alone = isolated(args, [max(1, round(r["batch_tracks_mean"] or 1)) for r in rows])
+    print(table(rows, alone))
+    print(f"\n{args.hypotheses} hypotheses x 2 s, {args.rate:g} predictions/s per track asked, {args.input_rate:g} Hz "
+          f"per person in, {args.seconds:g} s measured per row after {args.warmup:g} s, {os.cpu_count()} CPUs; "
+          f"{'extra: ' + args.extra if args.extra else 'the shipped config'}.")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "alone_ms": alone}, indent=2))
+    return 0
 
 
 if __name__ == "__main__":

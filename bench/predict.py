@@ -51,11 +51,15 @@ def worker(spec: dict) -> dict:
     else:
         ckpt = load_checkpoint(spec["checkpoint"])
     sampling = SamplingConfig.for_checkpoint(ckpt, **spec["sampling"])
+    t0 = time.perf_counter()
     predictor = MotionPredictor(ckpt, sampling)
     if spec.get("compile"):
         predictor.net = torch.compile(predictor.net, dynamic=False)
     rng = np.random.default_rng(0)
-    observed = rng.normal(0, 0.3, (1, ckpt.model.observed, ckpt.skeleton.joints, 3)).astype(np.float32)
+    observed = rng.normal(0, 0.3, (spec.get("tracks", 1), ckpt.model.observed, ckpt.skeleton.joints, 3))
+    observed = observed.astype(np.float32)
+    predictor.predict(observed, spec["hypotheses"], torch.Generator().manual_seed(0))
+    startup = time.perf_counter() - t0
     gen = torch.Generator().manual_seed(0)
     for _ in range(spec["warmup"]):
         predictor.predict(observed, spec["hypotheses"], gen)
@@ -67,6 +71,7 @@ def worker(spec: dict) -> dict:
         times.append(time.perf_counter() - t0)
     t = np.array(times) * 1e3
     return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "runs": len(t),
+            "startup_s": startup,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "model_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss_before}
 
@@ -97,6 +102,8 @@ def main(argv=None) -> int:
                    help="the best model (sampled with 100 steps for the accuracy reference)")
     p.add_argument("--edge", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"),
                    help="the shipped edge default checkpoint")
+    p.add_argument("--four-block", default=str(ROOT / "edge/assets/transfusion-cmu-4block.safetensors"),
+                   help="the previous edge default: the four-block student (configs/distill-cmu.yaml)")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
     p.add_argument("--reference-json", help="a 'trainer eval --json' of the teacher at 100 steps, to reuse")
     p.add_argument("--temperature", type=float,
@@ -116,7 +123,7 @@ def main(argv=None) -> int:
         return {"checkpoint": ckpt, "sampling": sampling, "hypotheses": args.samples, "threads": args.threads,
                 "repeats": repeats or args.repeats, "warmup": 3, "max_seconds": max_seconds} | extra
 
-    T, E = args.teacher, args.edge
+    T, E, S = args.teacher, args.four_block, args.edge
     tau = args.temperature
 
     def teacher(steps: int, **extra) -> dict:
@@ -134,11 +141,18 @@ def main(argv=None) -> int:
                                         teacher(10, sampler="dpmsolver")),
         "best model, 5 DPM-Solver++": (spec(T, teacher(5, sampler="dpmsolver")),
                                        teacher(5, sampler="dpmsolver")),
-        "edge default (distilled, 1 step)": (spec(E, {}), {}),
-        "edge default, 1 thread": (spec(E, {}) | {"threads": 1}, None),
-        "edge default, int8 dynamic": (spec(E, {"precision": "int8"}), None),
-        "edge default, bf16 autocast": (spec(E, {"precision": "bf16"}), None),
-        "edge default, torch.compile": (spec(E, {}, compile=True, warmup=5), None),
+        "four-block student (distilled, 1 step; the previous edge default)": (spec(E, {}), {}),
+        "four-block student, 1 thread": (spec(E, {}) | {"threads": 1}, None),
+        "four-block student, int8 dynamic": (spec(E, {"precision": "int8"}), None),
+        "four-block student, bf16 autocast": (spec(E, {"precision": "bf16"}), None),
+        "four-block student, torch.compile": (spec(E, {}, compile=True, warmup=5), None),
+        "four-block student, ONNX Runtime": (spec(E, {"backend": "onnxruntime"}), None),
+        "four-block student, 4 tracks per call": (spec(E, {}, tracks=4, repeats=30), None),
+        "edge default (two-block student, distilled, 1 step)": (spec(S, {}), {}),
+        "edge default, 1 thread": (spec(S, {}) | {"threads": 1}, None),
+        "edge default, torch.compile": (spec(S, {}, compile=True, warmup=5), None),
+        "edge default, ONNX Runtime": (spec(S, {"backend": "onnxruntime"}), {"backend": "onnxruntime"}),
+        "edge default, 4 tracks per call": (spec(S, {}, tracks=4, repeats=30), None),
     }
     if args.configs:
         configs = {k: v for k, v in configs.items() if any(c in k for c in args.configs)}
@@ -159,12 +173,13 @@ def main(argv=None) -> int:
                 rows[name] |= accuracy(timing["checkpoint"], args.data, acc, args.samples, args.threads)
     base = rows.get("baseline: paper size, 100 DDIM, fp32 eager")
     ref = rows.get("best model, 100 DDIM")
-    head = ["configuration", "p50 ms", "p99 ms", "x faster (p99)", "peak MB"] + \
+    head = ["configuration", "p50 ms", "p99 ms", "x faster (p99)", "start-up s", "peak MB"] + \
            [f"{k}" for k in ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M", "FDE-M")] + ["vs 100-step"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
         ratio = f"{base['p99_ms'] / r['p99_ms']:.0f}x" if base else ""
-        cells = [name, f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", ratio, f"{r['peak_rss_mb']:.0f}"]
+        cells = [name, f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", ratio, f"{r['startup_s']:.1f}",
+                 f"{r['peak_rss_mb']:.0f}"]
         cells += [f"{r[k]:.3f}" if k in r else "" for k in ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M", "FDE-M")]
         if ref and "ADE" in r and "ADE" in ref:
             worst = max((r[k] - ref[k]) / ref[k] for k in ("ADE", "FDE", "MMADE", "MMFDE"))

@@ -43,7 +43,7 @@ ingest:                            # bounds on what arrives, checked before anyt
   untrusted_backlog: 4096          # messages all other keys (new people, floods) may have queued together
 
 predictor:
-  checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled student (see README)
+  checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled two-block student (see README)
   # ddim_steps, sampler, temperature, guidance_scale: default to what the checkpoint records
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track

@@ -21,6 +21,7 @@ from .session import open_session
 from .status import Status
 from .tracks import TrackTable
 from .swap import ModelSlot
+from .threads import start_thread
 from .view import LiveView
 
 log = logging.getLogger("edge")
@@ -75,8 +76,7 @@ class EdgeApp:
                  self.publisher, self.recorder, self.tap, self.status, self.scorer, f"{base}/predictor/status",
                  cfg.skeleton.frame_id, cfg.log.status_line, self.view, self.models),
                 ("model", self.models.watch_loop, self.stopped)):
-            self.threads.append(threading.Thread(target=target, args=args, name=name, daemon=True))
-            self.threads[-1].start()
+            self.threads.append(start_thread(name, target, *args))
         health = f"{base}/predictor/health"
         self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_raw),
                            self.session.declare_queryable(health, loops.health_replier(health, self.snapshot)),

@@ -149,13 +149,15 @@ class SwapGateSection:
 @dataclass
 class PredictorSection(SamplingOverrides):
     """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
-    ``precision`` and ``warm_start_step`` (each null: what the checkpoint records; checked there)."""
+    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records; checked there)."""
 
     checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
-    max_batch_tracks: int = 8
+    # tracks per model call when the model is behind (bench/predict.py: a call of 4 tracks costs more than 4
+    # calls of one on this class of CPU, so 1 unless measured otherwise on the machine that runs it)
+    max_batch_tracks: int = 1
     swap_gate: SwapGateSection = field(default_factory=SwapGateSection)
     seed: int | None = None
     envelope: Literal["joint", "body"] = "joint"  # what radius90 promises: each joint inside, or the whole body

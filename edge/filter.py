@@ -94,10 +94,18 @@ class JointFilter:
 
         dt = max(t - self.t, 1e-6)
         self.t = t
-        F = transition(dt, self.order)
         Q = process_noise(dt, self.order, self.cfg.process_std**2)
-        self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + Q
+        if self.order == 2:  # F P F^T + Q written out for F = [[1, dt], [0, 1]]: the same numbers, fewer calls
+            x, P = self.x, self.P
+            x[:, 0] += dt * x[:, 1]
+            P[:, 0, 0] += dt * (P[:, 0, 1] + P[:, 1, 0] + dt * P[:, 1, 1])
+            P[:, 0, 1] += dt * P[:, 1, 1]
+            P[:, 1, 0] += dt * P[:, 1, 1]
+            P += Q
+        else:
+            F = transition(dt, self.order)
+            self.x = self.x @ F.T
+            self.P = F @ self.P @ F.T + Q
 
         first = valid & ~self.seen  # first measurement of a joint: take it as it is
         if first.any():
@@ -117,11 +125,12 @@ class JointFilter:
                 coords = np.flatnonzero(np.repeat(reinit, 3))
                 self._reset_coords(coords, z[coords], r[coords])
                 self.rejections[reinit] = 0
+            # the update on every coordinate at once, with a gain of zero where nothing is measured (no
+            # fancy indexing: a frame costs a fixed, small number of array operations)
             use = np.repeat(measured & ~gate, 3)
-            if use.any():
-                K = self.P[use, :, 0] / s[use, None]  # [n, order]
-                self.x[use] += K * y[use, None]
-                self.P[use] -= K[:, :, None] * self.P[use, 0, :][:, None, :]
+            K = self.P[:, :, 0] * (use / s)[:, None]  # [3J, order]
+            self.x += K * np.where(use, y, 0.0)[:, None]
+            self.P -= K[:, :, None] * self.P[:, 0, None, :]
         return self._output(outliers, reinit)
 
     def _output(self, outliers, reinit) -> FilterOutput:

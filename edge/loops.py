@@ -87,13 +87,13 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
                 continue
             results = stage.run(jobs)
             done, wall = time.monotonic(), time.time()
-            status.computed(wall, results[0].compute_s)
+            status.computed(wall, results[0].compute_s, len(results))
             for r in results:
                 msg = prediction_message(r, joint_names, step, frame_id, stage.model_id, stage.envelope.guarantee)
                 payload = messages.encode(msg, messages.PREDICTION)
                 key, att = publisher.put_prediction(r.track_id, payload)
                 sent = messages.from_ns(att.source_timestamp)
-                status.predicted(sent, sent - r.stamp)
+                status.predicted(sent, sent - r.stamp, r.track_id)
                 tap.prediction(key, payload, att, msg)
                 recorded = tap.wants_scene(r.track_id, wall)
                 newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None

@@ -22,6 +22,15 @@ from .typedconfig import ConfigError
 log = logging.getLogger(__name__)
 
 
+def default_backend() -> str:
+    """Where the edge runs the network unless ``predictor.backend`` says: ONNX Runtime when it is installed (its
+    session runs the whole network without Python's GIL, so the ingest thread no longer stalls a prediction
+    between torch ops: bench/pipeline.py), else torch."""
+    import importlib.util
+
+    return "onnxruntime" if all(importlib.util.find_spec(m) for m in ("onnxruntime", "onnx")) else "torch"
+
+
 def checkpoint_id(path: Path) -> str:
     """How a prediction names the model that made it: the file name and a sha256 prefix of its content."""
     return f"{path.name}@{sha256_of(path)[:12]}"
@@ -78,7 +87,12 @@ class PredictStage:
             log.warning("%s has no calibration (trainer calibrate): radius90 holds 90%% of the hypotheses, with no "
                         "promise about the truth", path.name)
         torch.set_num_threads(p.threads)
-        predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, p))  # p: the cell's overrides
+        sampling = SamplingConfig.for_checkpoint(ckpt, p, backend=p.backend or default_backend())
+        try:
+            predictor = MotionPredictor(ckpt, sampling)  # p: the cell's overrides
+        except ImportError as exc:
+            raise ConfigError(cfg.source_file, "predictor.backend", f"{sampling.backend}: {exc} (pip install onnxruntime "
+                              f"onnx, or backend: torch)") from None
         envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
                             p.envelope_scale)
         return cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed,
@@ -87,7 +101,7 @@ class PredictStage:
     def describe(self) -> str:
         s = self.predictor.sampling
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
-                f"{s.ddim_steps} steps; envelope {self.envelope.guarantee})")
+                f"{s.ddim_steps} steps, {s.backend}; envelope {self.envelope.guarantee})")
 
     def warm_up(self, batch: int | None = None) -> float:
         """One call at the largest batch the scheduler will make: the allocator reaches its working set at

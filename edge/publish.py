@@ -49,7 +49,11 @@ def status_message(s: dict, t: float, frame_id: str):
         recording_state=rec["state"], recording_error=rec["error"] or "",
         recording_failed_since=num(rec["failed_since"]), recording_dropped=rec["dropped"],
         publishers=s["publishers"], recording_channels=rec["channels"], model=s.get("model", ""),
-        model_swaps=s.get("model_swaps", 0), model_error=s.get("model_error", ""), **_scores(s, num))
+        model_swaps=s.get("model_swaps", 0), model_error=s.get("model_error", ""),
+        achieved_rate_hz=num(s.get("achieved_rate_hz")), rate_tracks=list(s.get("track_rate_hz", {})),
+        track_rate_hz=np.array(list(s.get("track_rate_hz", {}).values()), np.float32),
+        compute_p99_ms=num(s.get("compute_p99_ms")), batch_tracks_mean=num(s.get("batch_tracks_mean")),
+        **_scores(s, num))
 
 
 def _scores(s: dict, num) -> dict:

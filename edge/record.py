@@ -29,6 +29,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from . import messages
+from .threads import name_this_thread
 from .config import CellConfig, RecordingSection
 from .ingest import CellRotation, Fault, RawMessage, escape
 from .view import SceneState, scene_schema, scene_update
@@ -261,6 +262,7 @@ class Recorder:
             return record
 
     def _run(self) -> None:
+        name_this_thread("edge-recorder")
         last_flush = time.monotonic()
         while True:
             record = self._next(max(0.0, self.cfg.flush_s - (time.monotonic() - last_flush)))

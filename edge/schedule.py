@@ -6,14 +6,19 @@ that prediction's hypotheses (for warm starts). It hears of the track table's ch
 (:meth:`on_track_event`): a reset forgets the last prediction, an expiry forgets the track.
 
 Rate: a fixed schedule per track; a slow prediction is made up by starting the next at once, and
-beyond one period behind, the schedule restarts from now (never a queue of stale work). Tracks due
-within half a period are batched into one model call.
+beyond one period behind, the schedule restarts from now (never a queue of stale work). Of the tracks
+due now, the least recently predicted goes first. While the model keeps up, a call holds one track:
+tracks that appeared together drift apart by one call each, and each prediction waits for one call,
+not for everyone's. When it cannot keep up (``keeping_up`` false), every track is overdue and they are
+served in turn, up to ``max_batch`` per call: all get the same reduced rate, none starves, and each
+prediction still uses the newest window, so latency stays bounded (one call) instead of growing.
 """
 
 from __future__ import annotations
 
+import collections
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +30,9 @@ class _TrackState:
     next_due: float = 0.0  # 0: never predicted
     previous: np.ndarray | None = None  # the last prediction's hypotheses (model frame)
     previous_stamp: float | None = None  # capture stamp of the newest frame it used
+    last: float = 0.0  # local monotonic time of its last prediction (0: never)
+    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=11))  # last predictions' times
+    stalled: bool = False  # no frame newer than its last prediction's when last asked (its input stopped)
 
 
 class PredictionScheduler:
@@ -34,8 +42,7 @@ class PredictionScheduler:
         self.step = 1.0 / model_rate
         self._state: dict[str, _TrackState] = {}
         self._lock = threading.Lock()
-        self._behind_since: float | None = None
-        self.keeping_up = True
+        self.keeping_up = True  # every track with input predicted at 90% of the rate or more (its last 11)
 
     def on_track_event(self, event: str, track_id: str) -> None:
         with self._lock:
@@ -46,19 +53,20 @@ class PredictionScheduler:
             elif event == "reset" and track_id in self._state:
                 s = self._state[track_id]
                 s.previous, s.previous_stamp = None, None
+                s.recent.clear()  # a gap in its input is not the model falling behind
 
     def due(self, now: float, ready: dict[str, float]) -> list[str]:
         """Of the ready tracks (id -> newest stamp), those to predict now, most overdue first."""
         with self._lock:
-            fresh = {}
+            due = {}
             for k, newest in ready.items():
                 s = self._state.get(k)  # None: expired since the table was read
-                if s is not None and (s.previous_stamp is None or newest > s.previous_stamp):
-                    fresh[k] = s.next_due
-            if not any(d <= now for d in fresh.values()):
-                return []
-            due = sorted((k for k, d in fresh.items() if d <= now + 0.5 * self.period), key=fresh.__getitem__)
-            return due[: self.max_batch]
+                if s is None:
+                    continue
+                s.stalled = s.previous_stamp is not None and newest <= s.previous_stamp
+                if s.next_due <= now and not s.stalled:
+                    due[k] = s.last
+            return sorted(due, key=due.__getitem__)[: 1 if self.keeping_up else self.max_batch]
 
     def jobs(self, windows: dict[str, tuple[float, np.ndarray]]) -> list[PredictionJob]:
         with self._lock:
@@ -71,15 +79,19 @@ class PredictionScheduler:
 
     def finished(self, results: list[PredictionResult], done: float) -> None:
         """Book the predictions made (``done``: local monotonic time when they were)."""
-        late = False
         with self._lock:
             for r in results:
                 s = self._state.get(r.track_id)
                 if s is None:  # expired while it was being predicted
                     continue
-                late |= done > s.next_due + self.period
                 nxt = s.next_due + self.period
                 s.next_due = (nxt if nxt > done - self.period else done) if s.next_due else done + self.period
-                s.previous, s.previous_stamp = r.model_frame, r.stamp
-            self._behind_since = (self._behind_since or done) if late else None
-            self.keeping_up = self._behind_since is None or done - self._behind_since < 1.0
+                s.previous, s.previous_stamp, s.last = r.model_frame, r.stamp, done
+                s.recent.append(done)
+            slow = False
+            for s in self._state.values():  # a track whose frames stopped is not a sign of being behind
+                if len(s.recent) == s.recent.maxlen and not s.stalled:
+                    # a starved track counts now: waiting beyond one period is added to its span
+                    span = s.recent[-1] - s.recent[0] + max(0.0, done - s.recent[-1] - self.period)
+                    slow |= (len(s.recent) - 1) / span < 0.9 / self.period
+            self.keeping_up = not slow

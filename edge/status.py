@@ -22,6 +22,15 @@ from .ingest import escape
 log = logging.getLogger(__name__)
 
 
+def _track_rates(predicted) -> dict[str, float]:
+    """Predictions per second of each track from (time, latency, track) records: (n - 1) over the time from its
+    first to its last (a track that came or went in the window is not diluted); tracks with one are left out."""
+    times: dict[str, list[float]] = collections.defaultdict(list)
+    for t, _, track in predicted:
+        times[track].append(t)
+    return {k: (len(v) - 1) / (v[-1] - v[0]) for k, v in times.items() if len(v) > 1 and v[-1] > v[0]}
+
+
 def _figure(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -40,8 +49,8 @@ class Status:
         self._fault_unlogged: collections.Counter[str] = collections.Counter()  # counted since that line
         self._fault_last: dict[str, str] = {}  # kind -> the latest unlogged detail
         self._accepted_times: collections.deque[float] = collections.deque()
-        self._predicted: collections.deque[tuple[float, float]] = collections.deque()  # (time, latency s)
-        self._compute: collections.deque[tuple[float, float]] = collections.deque()
+        self._predicted: collections.deque[tuple[float, float, str]] = collections.deque()  # (time, latency s, track)
+        self._compute: collections.deque[tuple[float, float, int]] = collections.deque()  # (time, s, tracks)
         self._lock = threading.Lock()
 
     def fault(self, kind: str, detail: str, track: str | None = None) -> None:
@@ -84,14 +93,15 @@ class Status:
                 self.frames_accepted += 1
                 self._accepted_times.append(now)
 
-    def predicted(self, now: float, latency_s: float) -> None:
+    def predicted(self, now: float, latency_s: float, track_id: str = "") -> None:
         with self._lock:
             self.predictions += 1
-            self._predicted.append((now, latency_s))
+            self._predicted.append((now, latency_s, track_id))
 
-    def computed(self, now: float, seconds: float) -> None:
+    def computed(self, now: float, seconds: float, tracks: int = 1) -> None:
+        """One model call of ``seconds`` for ``tracks`` tracks."""
         with self._lock:
-            self._compute.append((now, seconds))
+            self._compute.append((now, seconds, tracks))
 
     def _trim(self, now: float) -> None:
         edge = now - self.window_s
@@ -110,6 +120,7 @@ class Status:
             span = min(self.window_s, max(now - self.started, 1e-3))
             lat = np.array([x[1] for x in self._predicted]) * 1e3
             comp = np.array([x[1] for x in self._compute]) * 1e3
+            rates = _track_rates(self._predicted)
             return {
                 "input_rate_hz": len(self._accepted_times) / span,
                 "predictions_per_s": len(self._predicted) / span,
@@ -118,6 +129,11 @@ class Status:
                 "latency_p50_ms": _figure(np.percentile(lat, 50)) if len(lat) else None,
                 "latency_p99_ms": _figure(np.percentile(lat, 99)) if len(lat) else None,
                 "compute_p50_ms": _figure(np.percentile(comp, 50)) if len(comp) else None,
+                "compute_p99_ms": _figure(np.percentile(comp, 99)) if len(comp) else None,
+                "batch_tracks_mean": _figure(np.mean([x[2] for x in self._compute])) if comp.size else None,
+                # per track: its predictions per second while it was predicted in the window; the slowest
+                "track_rate_hz": rates,
+                "achieved_rate_hz": min(rates.values()) if rates else None,
                 "active_tracks": active_tracks,
                 "frames_received": self.frames_received,
                 "frames_accepted": self.frames_accepted,
@@ -144,7 +160,9 @@ class Status:
         recording = {"ok": "rec ok", "off": "rec off"}.get(rec["state"], f"REC FAILED ({rec['error']})")
         if rec["dropped"]:
             recording += f" dropped {rec['dropped']}"
-        return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s"
+        each = s.get("achieved_rate_hz")
+        per_track = "" if each is None or s["active_tracks"] < 2 else f" ({each:4.1f}/s each)"
+        return (f"in {s['input_rate_hz']:6.1f} Hz | pred {s['predictions_per_s']:5.1f}/s{per_track}"
                 f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {ms(s['latency_p50_ms'])} ms "
                 f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {Status.score_line(s)}"
                 f"{Status.model_line(s)}{recording} | faults {faults}")

@@ -29,8 +29,8 @@ log = logging.getLogger(__name__)
 
 RAW, FILTERED, HYPOTHESIS, ENVELOPE = (0.6, 0.6, 0.6, 1.0), (1.0, 1.0, 1.0, 1.0), (1.0, 0.5, 0.0, 0.55), \
     (0.2, 0.6, 1.0, 0.18)
-STATUS_SERIES = ("latency_p50_ms", "latency_p99_ms", "compute_p50_ms", "predictions_per_s", "input_rate_hz",
-                 "active_tracks")
+STATUS_SERIES = ("latency_p50_ms", "latency_p99_ms", "compute_p50_ms", "predictions_per_s", "achieved_rate_hz",
+                 "input_rate_hz", "active_tracks")
 
 
 @dataclass

@@ -32,6 +32,7 @@ def test_shipped_default_loads_and_resolves_paths():
     ("recording:\n  flush_s: 5\n", "recording.flush_s", "(0, 1]"),
     ("log: [1, 2]\n", "log", "must be a mapping"),
     ("source:\n  replay:\n    speed: -1\n", "source.replay.speed", "must be positive"),
+    ("predictor:\n  backend: tensorrt\n", "predictor.backend", "one of 'torch', 'onnxruntime'"),
 ])
 def test_errors_name_the_file_and_the_key(tmp_path, text, key, words):
     path = write(tmp_path, text)

@@ -187,3 +187,20 @@ def test_condition_rows_variant_conditions_every_motion_token():
     b = net(x, torch.tensor([5]), net.embed_observation(obs, torch.zeros(2)))  # dropped (classifier-free)
     assert not torch.allclose(a, b)
     assert torch.count_nonzero(net.embed_observation(obs, torch.zeros(2))) == 0
+
+
+def test_onnxruntime_backend_predicts_what_torch_predicts(tiny_checkpoint):
+    """The same weights exported to ONNX at start-up: the same hypotheses to float precision, any batch."""
+    from edge.model.checkpoint import load_checkpoint
+    from edge.model.predictor import MotionPredictor, SamplingConfig
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    eager = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt))
+    onnx = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"))
+    assert type(onnx.net).__name__ == "OnnxRuntimeNetwork"
+    for tracks in (1, 3):
+        observed = np.random.default_rng(tracks).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
+        a = eager.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
+        b = onnx.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
+        assert a.shape == b.shape == (tracks, 6, ckpt.model.horizon, ckpt.skeleton.joints, 3)
+        assert np.abs(a - b).max() < 1e-4

@@ -43,6 +43,7 @@ def cmd_eval(args) -> int:
                       batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
                       progress=not args.no_progress, max_windows=args.max_windows, ddim_steps=args.ddim_steps,
                       sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
+                      backend=args.backend,
                       temperature=args.temperature, anchor_frames=args.anchor_frames,
                       keep_bones=None if args.keep_bones is None else args.keep_bones == "on",
                       guidance=None if args.guidance is None else args.guidance == "on",
@@ -148,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
     e.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
     e.add_argument("--precision", choices=["fp32", "bf16", "int8"])
+    e.add_argument("--backend", choices=["torch", "onnxruntime"], help="where the network runs (default torch)")
     e.add_argument("--anchor-frames", type=int, help="frames over which a hypothesis's start is pulled onto the "
                    "current pose and velocity (0: off; default: the predictor's)")
     e.add_argument("--keep-bones", choices=["on", "off"], help="hypotheses keep the observed bone lengths")

@@ -58,6 +58,10 @@ class DistillConfig(ConfigFile):
     batch_size: int = 64
     iterations: int = 10000
     time_budget_minutes: float | None = None
+    # a shallower student (fewer SE-Transformer blocks, cheaper on the edge): None keeps the teacher's depth.
+    # It starts from ``student_init``'s outer blocks (default: the teacher), long skips paired as they were.
+    student_depth: int | None = None
+    student_init: str | None = None  # a checkpoint of the teacher's width (e.g. the full-depth student)
     lr: float = 1e-4
     ema: float = 0.995
     out: str = "runs/student"  # relative to the current directory
@@ -72,6 +76,8 @@ class DistillConfig(ConfigFile):
         require(self.windows > 0, "windows", "must be positive")
         require(self.noises_per_window > 0, "noises_per_window", "must be positive")
         require(self.iterations > 0, "iterations", "must be positive")
+        require(self.student_depth is None or (isinstance(self.student_depth, int) and self.student_depth > 0),
+                "student_depth", "must be a positive integer or null")
 
 
 def _pairs_key(cfg: DistillConfig, teacher_path: Path) -> str:
@@ -147,9 +153,15 @@ def distill(cfg: DistillConfig) -> Path:
     teacher_path = cfg.resolve(cfg.teacher)
     teacher = load_checkpoint(teacher_path)
     pairs = generate_pairs(cfg, teacher, out, _pairs_key(cfg, teacher_path), device)
-    scfg = replace(teacher.model, prediction="x0", dropout=0.0)
+    init = load_checkpoint(cfg.resolve(cfg.student_init)) if cfg.student_init else teacher
+    if init.model.width != teacher.model.width or init.model.features != teacher.model.features:
+        raise ValueError(f"student_init {cfg.student_init}: width/features differ from the teacher's")
+    depth = cfg.student_depth or init.model.depth
+    if depth > init.model.depth:
+        raise ValueError(f"student_depth {depth} is deeper than the {init.model.depth} blocks it starts from")
+    scfg = replace(teacher.model, prediction="x0", dropout=0.0, depth=depth)
     student = TransFusion(scfg)
-    student.load_state_dict(teacher.state)
+    student.load_state_dict(outer_blocks(init.state, init.model.depth, depth))
     student.to(device)
     ema = EMA(student)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
@@ -171,7 +183,7 @@ def distill(cfg: DistillConfig) -> Path:
         info = dict(teacher.info)
         info.update({"distilled_by": "trainer distill", "teacher": str(cfg.teacher),
                      "teacher_sampling": asdict(cfg.teacher_sampling), "distill_iterations": it,
-                     "distill_pairs": n, "sampling": asdict(RecordedSampling(ddim_steps=1))})
+                     "distill_pairs": n, "student_init": cfg.student_init, "sampling": asdict(RecordedSampling(ddim_steps=1))})
         path = out / "model.safetensors"
         save_checkpoint(path, Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
                                          teacher.normalisation, ema.model.state_dict(), info, teacher.heading,
@@ -214,6 +226,27 @@ def distill(cfg: DistillConfig) -> Path:
     path = save(it)
     log_file.close()
     return path
+
+
+def outer_blocks(state: dict, depth: int, keep: int) -> dict:
+    """A ``depth``-block state dict cut to ``keep`` blocks: the first ``keep // 2`` and the last ``keep // 2``
+    (and the middle one for an odd ``keep``), each long skip still joining the same two blocks' streams."""
+    half, kept_half = depth // 2, keep // 2
+    blocks = list(range(kept_half)) + ([depth // 2] if keep % 2 else []) + list(range(depth - kept_half, depth))
+    skips = {j + half - kept_half: j for j in range(kept_half)}  # teacher's long skip -> the student's
+    out = {}
+    for name, value in state.items():
+        parts = name.split(".")
+        if parts[0] == "blocks":
+            if int(parts[1]) not in blocks:
+                continue
+            parts[1] = str(blocks.index(int(parts[1])))
+        elif parts[0] == "long_skips":
+            if int(parts[1]) not in skips:
+                continue
+            parts[1] = str(skips[int(parts[1])])
+        out[".".join(parts)] = value
+    return out
 
 
 def _loss(net, pairs, idx, k: int, t_last: int, schedule: NoiseSchedule) -> torch.Tensor:

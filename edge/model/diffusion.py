@@ -124,8 +124,11 @@ class Guidance:
     def apply(self, x: torch.Tensor, observed_dct: torch.Tensor, alpha_bar: torch.Tensor,
               generator: torch.Generator | None) -> torch.Tensor:
         """Replace the observed frames of ``x`` by the observation noised to ``alpha_bar``."""
-        noise = _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
-        known = alpha_bar.sqrt() * observed_dct + (1 - alpha_bar).sqrt() * noise
+        if float(alpha_bar) >= 1.0:  # the last step: the observation itself (no noise to draw)
+            known = observed_dct
+        else:
+            noise = _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
+            known = alpha_bar.sqrt() * observed_dct + (1 - alpha_bar).sqrt() * noise
         frames = self.codec.decode(x)
         frames[..., : self.observed, :] = self.codec.decode(known)[..., : self.observed, :]
         return self.codec.encode(frames)

@@ -88,6 +88,9 @@ class Skeleton:
 
     def hip_pair(self) -> tuple[int, int]:
         """(right, left) children of the root that are left/right twins: they define the facing direction."""
+        return _hip_pair(self)
+
+    def _find_hip_pair(self) -> tuple[int, int]:
         perm = self.mirror_permutation()
         for j, p in enumerate(self.parents):
             if p == 0 and perm[j] != j:
@@ -171,6 +174,11 @@ def canonicalise(positions, observed: int, skeleton: Skeleton):
     return rotated, R
 
 
+@functools.lru_cache(maxsize=16)
+def _hip_pair(skeleton: Skeleton) -> tuple[int, int]:  # once per skeleton, not per prediction
+    return skeleton._find_hip_pair()
+
+
 def pose_features(positions):
     """Root-relative pose with the root dropped, the benchmark's evaluation space: ``[..., 3 (J - 1)]``."""
     rel = positions[..., 1:, :] - positions[..., :1, :]
@@ -200,8 +208,21 @@ class Normalisation:
 def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
     """Per-joint, per-frame mean of ``[..., K, F, J, 3]`` hypotheses and the radius holding ``quantile`` of them."""
     mean = hypotheses.mean(axis=-4)
-    radius = np.quantile(np.linalg.norm(hypotheses - np.expand_dims(mean, -4), axis=-1), quantile, axis=-3)
-    return mean, radius
+    d = hypotheses - np.expand_dims(mean, -4)
+    distance = np.sqrt(np.einsum("...i,...i->...", d, d))  # [..., K, F, J]
+    return mean, quantile_along(np.moveaxis(distance, -3, -1), quantile)
+
+
+def quantile_along(values: np.ndarray, q: float) -> np.ndarray:
+    """``np.quantile(values, q, axis=-1)`` (its default, linear interpolation) by partial sorting of the two
+    order statistics it needs: several times faster for the envelope's [F, J, K] (no full sort, no axis moves)."""
+    n = values.shape[-1]
+    h = (n - 1) * q
+    lo = int(np.floor(h))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(values, [lo, hi], axis=-1)
+    a, b = part[..., lo], part[..., hi]
+    return a + (b - a) * (h - lo)
 
 
 def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> np.ndarray:

@@ -29,7 +29,7 @@ class MotionPredictor:
         if self.sampling.warm_start_step >= self.cfg.diffusion_steps:
             raise ValueError(f"warm_start_step must be below the model's {self.cfg.diffusion_steps} diffusion steps, "
                              f"got {self.sampling.warm_start_step}")
-        self.net = _prepare(ckpt.build(), self.sampling.precision)
+        self.net = _prepare(ckpt.build(), self.sampling.precision, self.sampling.backend)
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
@@ -101,7 +101,13 @@ class MotionPredictor:
         return self.codec.encode_window(feats).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
 
 
-def _prepare(net: torch.nn.Module, precision: str) -> torch.nn.Module:
+def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch") -> torch.nn.Module:
+    if backend == "onnxruntime":
+        if precision != "fp32":
+            raise ValueError(f"backend onnxruntime runs fp32 only, got precision {precision}")
+        from .backend import OnnxRuntimeNetwork
+
+        return OnnxRuntimeNetwork(net, torch.get_num_threads())
     if precision == "int8":
         from torch.ao.quantization import quantize_dynamic
 

@@ -20,13 +20,15 @@ from .validate import require
 
 SamplerName = Literal["ddim", "dpmsolver"]  # the keys of edge.model.diffusion.SAMPLERS (a test checks)
 PrecisionName = Literal["fp32", "bf16", "int8"]
+BackendName = Literal["torch", "onnxruntime"]  # edge.model.backend
 SpacingName = Literal["auto", "trailing", "leading"]  # auto: leading for eps-prediction, else trailing
 SAMPLERS: tuple[str, ...] = get_args(SamplerName)
 PRECISIONS: tuple[str, ...] = get_args(PrecisionName)
+BACKENDS: tuple[str, ...] = get_args(BackendName)
 SPACINGS: tuple[str, ...] = get_args(SpacingName)
 
 ANCHOR_FRAMES = 20  # chosen on the validation clips (README, "No jump at the start")
-_IN = {"sampler": SAMPLERS, "precision": PRECISIONS, "spacing": SPACINGS}
+_IN = {"sampler": SAMPLERS, "precision": PRECISIONS, "spacing": SPACINGS, "backend": BACKENDS}
 _AT_LEAST = {"ddim_steps": 1, "warm_start_step": 0, "anchor_frames": 0, "guidance_scale": 0.0, "eta": 0.0}
 
 
@@ -70,6 +72,8 @@ class SamplingConfig(RecordedSampling):
     """A checkpoint's recorded sampling as this process runs it."""
 
     precision: PrecisionName = "fp32"
+    backend: BackendName = "torch"  # onnxruntime: the network exported to ONNX at start-up (edge.model.backend);
+    # the edge takes onnxruntime when it is installed (edge.predict.default_backend)
     warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
     spacing: SpacingName = "auto"
     # after sampling: each hypothesis continues from the current pose and velocity, the offset fading out
@@ -97,6 +101,7 @@ class SamplingOverrides:
     guidance_scale: float | None = None
     temperature: float | None = None
     precision: PrecisionName | None = None
+    backend: BackendName | None = None
     warm_start_step: int | None = None
     anchor_frames: int | None = None
     keep_bones: bool | None = None

@@ -44,3 +44,10 @@ float32[] track_coverage_last_minute
 string model                  # the checkpoint serving now (as in Prediction.model)
 uint32 model_swaps            # hot swaps this session (SIGHUP, the file replaced, or a model query)
 string model_error            # why the last swap asked for was refused ("" if it was not)
+# Compute shared between tracks: when the model cannot keep every track at target_rate_hz, every track is
+# predicted at the same reduced rate (keeping_up false) and latency stays bounded.
+float32 achieved_rate_hz      # predictions per second of the slowest track, last 10 s (NaN: none)
+string[] rate_tracks          # per track, last 10 s:
+float32[] track_rate_hz
+float32 compute_p99_ms        # time in the model per call
+float32 batch_tracks_mean     # tracks per model call

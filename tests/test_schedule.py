@@ -1,0 +1,78 @@
+"""The prediction scheduler alone, on a simulated clock: who is predicted when, with several people."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from edge.schedule import PredictionScheduler
+
+
+def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int = 8, rate: float = 10.0,
+             input_rate: float = 120.0):
+    """Run the predict loop's use of the scheduler: frames arrive at ``input_rate`` for every track, a model
+    call costs ``cost_per_track`` per track in it. Returns per-track prediction times, calls' batch sizes, and
+    each prediction's latency (call end minus the capture time of the newest frame it used)."""
+    s = PredictionScheduler(rate, max_batch, model_rate=50.0)
+    ids = [f"person{k}" for k in range(tracks)]
+    for k in ids:
+        s.on_track_event("appeared", k)
+    now, times, batches, latency, behind = 0.5, {k: [] for k in ids}, [], [], []
+    while now < seconds:
+        newest = np.floor(now * input_rate) / input_rate
+        due = s.due(now, {k: newest for k in ids})
+        if not due:
+            now += 0.002
+            continue
+        jobs = s.jobs({k: (newest, None) for k in due})
+        now += cost_per_track * len(jobs)
+        s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None) for j in jobs], now)
+        batches.append(len(jobs))
+        for j in jobs:
+            times[j.track_id].append(now)
+            latency.append(now - j.stamp)
+        behind.append(not s.keeping_up)
+    return times, batches, np.array(latency), behind
+
+
+def rates(times: dict, skip: float = 2.0) -> np.ndarray:
+    return np.array([(len(t) - 1) / (t[-1] - t[0]) for t in ({k: [x for x in v if x > skip] for k, v in
+                                                             times.items()}).values()])
+
+
+def test_tracks_that_appear_together_are_predicted_one_call_each_at_their_rate():
+    times, batches, latency, behind = simulate(4, 12.0, cost_per_track=0.015)
+    r = rates(times)
+    assert np.all(np.abs(r - 10.0) < 0.3), r
+    assert batches[4:] and set(batches[4:]) == {1}  # after the first round, one track per call
+    assert latency.max() < 0.015 + 1 / 120 + 0.003  # one call's time and at most a frame's age
+    assert not any(behind[10:])
+
+
+def test_overloaded_every_track_gets_the_same_reduced_rate_and_latency_stays_bounded():
+    # 8 tracks at 10/s would need 8 x 10 x 0.02 = 1.6 s of model per second: not possible
+    times, batches, latency, behind = simulate(8, 20.0, cost_per_track=0.02, max_batch=1)
+    r = rates(times)
+    assert r.max() < 9.0  # reduced ...
+    assert r.min() >= 0.9 * r.max(), r  # ... the same for all (within 10%), none starves
+    assert r.sum() == pytest.approx(1 / 0.02, rel=0.05)  # and the model is never idle
+    assert latency.max() < 0.02 + 1 / 120 + 0.003  # the newest window each time: latency does not grow
+    assert all(behind[120:])  # and the status says it is behind (from each track's last 11 predictions)
+
+
+def test_overloaded_with_batching_is_fair_too():
+    times, batches, latency, behind = simulate(8, 20.0, cost_per_track=0.02, max_batch=8)
+    r = rates(times)
+    assert r.min() >= 0.9 * r.max(), r
+    assert latency.max() < 8 * 0.02 + 1 / 120 + 0.003  # at most one call of every track
+
+
+def test_a_stalled_track_is_not_predicted_again_from_the_same_frames():
+    s = PredictionScheduler(10.0, 8, model_rate=50.0)
+    s.on_track_event("appeared", "a")
+    assert s.due(1.0, {"a": 0.9}) == ["a"]
+    s.finished([SimpleNamespace(track_id="a", stamp=0.9, model_frame=None)], 1.01)
+    assert s.due(5.0, {"a": 0.9}) == []  # due long ago, but no new frame
+    assert s.due(5.0, {"a": 4.99}) == ["a"]
+    s.on_track_event("expired", "a")
+    assert s.due(6.0, {"a": 5.99}) == []  # forgotten

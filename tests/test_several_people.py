@@ -1,0 +1,98 @@
+"""Several people and not enough compute for all of them: every track at the same reduced rate, latency
+bounded, and the status saying so. Real Zenoh on loopback, the shipped model, an independent publisher."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from edge import messages
+from edge.app import EdgeApp
+from edge.config import CellConfig
+from edge.publish import status_message
+from edge.typedconfig import from_dict
+from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
+from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
+
+BASE = "hrc/crowd"
+
+
+def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: float, max_batch: int = 8):
+    from trainer.data.dataset import load_dataset
+
+    port = free_port()
+    cfg = from_dict(CellConfig, {
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": "crowd"},
+        "source": {"kind": "zenoh"},
+        "filter": {"track_timeout_s": 30.0},
+        "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": hypotheses, "rate_hz": rate_hz,
+                      "seed": 0, "max_batch_tracks": max_batch},
+        "recording": {"enabled": False},
+        "log": {"status_line": False},
+    }, "test")
+    app = EdgeApp(cfg).start()
+    client = open_client(port)
+    wait_connected(client, f"{BASE}/alive/predictor")
+    preds = Collector(client, f"{BASE}/prediction/*")
+    data = load_dataset(SAMPLE)
+    clip = data.clips["S35"]["35_02"]
+    s = Streamer(client, BASE, list(data.skeleton.joint_names))
+    try:
+        s.stream({f"p{k}": clip + np.float32([1.5 * k, 0, 0]) for k in range(people)}, seconds=seconds)
+        health = json.loads([r.ok.payload.to_string() for r in client.get(f"{BASE}/predictor/health", timeout=5)
+                             if r.ok][0])
+        snapshot = app.status.snapshot()
+        faults = dict(app.status.faults)
+    finally:
+        app.stop()
+        s.close()
+        client.close()
+    times: dict[str, list[float]] = {}
+    lat = []
+    for key, payload, _, t in preds.samples:
+        m = messages.decode(payload, messages.PREDICTION)
+        times.setdefault(key.rsplit("/", 1)[-1], []).append(t)
+        lat.append(t - messages.seconds(m.header.stamp))
+    return health, snapshot, faults, times, np.array(lat), len(s.sent)
+
+
+def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
+    # 6 people x 10/s x 50 hypotheses: about twice what two cores compute with the shipped model
+    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=6, hypotheses=50, rate_hz=10, seconds=8.0)
+    assert snap["frames_accepted"] == sent and not faults  # no valid frame lost while the model is saturated
+    assert health["keeping_up"] is False
+    rates = health["track_rate_hz"]
+    assert set(rates) == {f"p{k}" for k in range(6)}, rates  # none starves
+    assert max(rates.values()) < 9.0  # reduced ...
+    assert min(rates.values()) >= 0.75 * max(rates.values()), rates  # ... alike for every track
+    assert health["achieved_rate_hz"] == min(rates.values())
+    # each prediction waits for one call, whatever the backlog would be by now (8 s x 60 asked, 30 made)
+    assert np.percentile(lat, 99) < health["compute_p99_ms"] / 1e3 + 0.3
+
+
+def test_while_the_model_keeps_up_each_call_holds_one_track(tmp_path):
+    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=3, hypotheses=8, rate_hz=5, seconds=5.0)
+    assert snap["frames_accepted"] == sent and not faults
+    assert health["keeping_up"] is True
+    assert health["batch_tracks_mean"] == 1.0
+    assert all(4.0 < r < 6.0 for r in health["track_rate_hz"].values()), health["track_rate_hz"]
+    st = messages.decode(messages.encode(status_message(snap, time.time(), "cell"), messages.PREDICTOR_STATUS),
+                         messages.PREDICTOR_STATUS)
+    assert sorted(st.rate_tracks) == ["p0", "p1", "p2"] and len(st.track_rate_hz) == 3
+
+
+def test_the_predictor_threads_have_os_names():
+    import threading
+    from pathlib import Path
+
+    from edge.threads import start_thread
+
+    release = threading.Event()
+    thread = start_thread("probe", release.wait)
+    time.sleep(0.1)
+    names = {(t / "comm").read_text().strip() for t in Path("/proc/self/task").iterdir()}
+    release.set()
+    thread.join()
+    assert "edge-probe" in names and thread.name == "probe"
