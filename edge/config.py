@@ -155,9 +155,9 @@ class PredictorSection(SamplingOverrides):
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
-    # tracks per model call when the model is behind (bench/predict.py: a call of 4 tracks costs more than 4
-    # calls of one on this class of CPU, so 1 unless measured otherwise on the machine that runs it)
-    max_batch_tracks: int = 1
+    # tracks per model call when the model is behind (while it keeps up, one per call): a call of 4 tracks
+    # costs about what 4 calls of one cost in the network (bench/predict.py), and saves their Python overhead
+    max_batch_tracks: int = 8
     swap_gate: SwapGateSection = field(default_factory=SwapGateSection)
     seed: int | None = None
     envelope: Literal["joint", "body"] = "joint"  # what radius90 promises: each joint inside, or the whole body

@@ -22,15 +22,6 @@ from .typedconfig import ConfigError
 log = logging.getLogger(__name__)
 
 
-def default_backend() -> str:
-    """Where the edge runs the network unless ``predictor.backend`` says: ONNX Runtime when it is installed (its
-    session runs the whole network without Python's GIL, so the ingest thread no longer stalls a prediction
-    between torch ops: bench/pipeline.py), else torch."""
-    import importlib.util
-
-    return "onnxruntime" if all(importlib.util.find_spec(m) for m in ("onnxruntime", "onnx")) else "torch"
-
-
 def checkpoint_id(path: Path) -> str:
     """How a prediction names the model that made it: the file name and a sha256 prefix of its content."""
     return f"{path.name}@{sha256_of(path)[:12]}"
@@ -87,7 +78,7 @@ class PredictStage:
             log.warning("%s has no calibration (trainer calibrate): radius90 holds 90%% of the hypotheses, with no "
                         "promise about the truth", path.name)
         torch.set_num_threads(p.threads)
-        sampling = SamplingConfig.for_checkpoint(ckpt, p, backend=p.backend or default_backend())
+        sampling = SamplingConfig.for_checkpoint(ckpt, p)
         try:
             predictor = MotionPredictor(ckpt, sampling)  # p: the cell's overrides
         except ImportError as exc:

@@ -32,7 +32,7 @@ class _TrackState:
     previous_stamp: float | None = None  # capture stamp of the newest frame it used
     last: float = 0.0  # local monotonic time of its last prediction (0: never)
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=11))  # last predictions' times
-    stalled: bool = False  # no frame newer than its last prediction's when last asked (its input stopped)
+    stalled: bool = False  # no frame newer than its last prediction's for two periods (its input stopped)
 
 
 class PredictionScheduler:
@@ -63,8 +63,10 @@ class PredictionScheduler:
                 s = self._state.get(k)  # None: expired since the table was read
                 if s is None:
                     continue
-                s.stalled = s.previous_stamp is not None and newest <= s.previous_stamp
-                if s.next_due <= now and not s.stalled:
+                fresh = s.previous_stamp is None or newest > s.previous_stamp
+                # no frame for a while: its input stopped (or the ingest is behind; the filter resets after 0.5 s)
+                s.stalled = not fresh and now - s.last > max(2 * self.period, 0.5)
+                if s.next_due <= now and fresh:
                     due[k] = s.last
             return sorted(due, key=due.__getitem__)[: 1 if self.keeping_up else self.max_batch]
 
@@ -90,8 +92,12 @@ class PredictionScheduler:
                 s.recent.append(done)
             slow = False
             for s in self._state.values():  # a track whose frames stopped is not a sign of being behind
-                if len(s.recent) == s.recent.maxlen and not s.stalled:
-                    # a starved track counts now: waiting beyond one period is added to its span
-                    span = s.recent[-1] - s.recent[0] + max(0.0, done - s.recent[-1] - self.period)
+                if not s.recent or s.stalled:
+                    continue
+                waiting = done - s.recent[-1]
+                if waiting > 2 * self.period:  # starved now
+                    slow = True
+                elif len(s.recent) >= 4:  # its rate over its last (up to 11) predictions, waiting included
+                    span = s.recent[-1] - s.recent[0] + max(0.0, waiting - self.period)
                     slow |= (len(s.recent) - 1) / span < 0.9 / self.period
             self.keeping_up = not slow

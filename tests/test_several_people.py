@@ -39,10 +39,18 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
     data = load_dataset(SAMPLE)
     clip = data.clips["S35"]["35_02"]
     s = Streamer(client, BASE, list(data.skeleton.joint_names))
+    asked = int((seconds - 1.0) * 120)  # the health is asked for while every person is still streaming
+    replies = []
+
+    def ask(i):
+        if i == asked:
+            replies.extend(r.ok.payload.to_string() for r in client.get(f"{BASE}/predictor/health", timeout=5)
+                           if r.ok)
+
     try:
-        s.stream({f"p{k}": clip + np.float32([1.5 * k, 0, 0]) for k in range(people)}, seconds=seconds)
-        health = json.loads([r.ok.payload.to_string() for r in client.get(f"{BASE}/predictor/health", timeout=5)
-                             if r.ok][0])
+        s.stream({f"p{k}": clip + np.float32([1.5 * k, 0, 0]) for k in range(people)}, seconds=seconds, between=ask)
+        time.sleep(0.5)
+        health = json.loads(replies[0])
         snapshot = app.status.snapshot()
         faults = dict(app.status.faults)
     finally:
@@ -59,16 +67,16 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
 
 
 def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
-    # 6 people x 10/s x 50 hypotheses: about twice what two cores compute with the shipped model
-    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=6, hypotheses=50, rate_hz=10, seconds=8.0)
+    # 4 people x 10/s x 100 hypotheses: several times what two cores compute with the shipped model
+    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=4, hypotheses=100, rate_hz=10, seconds=8.0)
     assert snap["frames_accepted"] == sent and not faults  # no valid frame lost while the model is saturated
-    assert health["keeping_up"] is False
+    assert health["keeping_up"] is False, health
     rates = health["track_rate_hz"]
-    assert set(rates) == {f"p{k}" for k in range(6)}, rates  # none starves
+    assert set(rates) == {f"p{k}" for k in range(4)}, rates  # none starves
     assert max(rates.values()) < 9.0  # reduced ...
     assert min(rates.values()) >= 0.75 * max(rates.values()), rates  # ... alike for every track
     assert health["achieved_rate_hz"] == min(rates.values())
-    # each prediction waits for one call, whatever the backlog would be by now (8 s x 60 asked, 30 made)
+    # each prediction waits for one call, whatever the backlog would be by now
     assert np.percentile(lat, 99) < health["compute_p99_ms"] / 1e3 + 0.3
 
 

@@ -1,8 +1,10 @@
-"""Where the network runs: eager torch, or the same weights exported to ONNX and run by ONNX Runtime (the
-edge's default: ``edge.predict.default_backend``; trainer and bench default to torch). The samplers call
+"""Where the network runs: eager torch (the default), or the same weights exported to ONNX and run by ONNX
+Runtime (``predictor.backend: onnxruntime``, ``pip install '.[onnx]'``). The samplers call
 ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot tell the difference. In the
 edge process ONNX Runtime's win is the GIL: one session call runs the whole network in C++, where eager
-torch returns to Python between ~100 small ops, each a chance to wait for the ingest thread.
+torch returns to Python between ~100 small ops, each a chance to wait for the ingest thread. Its cost: the
+export takes ~2 s of Python, holding the GIL, so a hot swap to an exported model stalls predictions that
+long (tests/test_swap.py caught a 0.66 s gap), which is why it is not the default.
 
 The export happens at start-up from the loaded checkpoint (a second or two, nothing written to disk);
 the batch axis is dynamic, so one session serves every number of tracks per call.

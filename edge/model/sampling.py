@@ -72,8 +72,7 @@ class SamplingConfig(RecordedSampling):
     """A checkpoint's recorded sampling as this process runs it."""
 
     precision: PrecisionName = "fp32"
-    backend: BackendName = "torch"  # onnxruntime: the network exported to ONNX at start-up (edge.model.backend);
-    # the edge takes onnxruntime when it is installed (edge.predict.default_backend)
+    backend: BackendName = "torch"  # onnxruntime: the network exported to ONNX at start-up (edge.model.backend)
     warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
     spacing: SpacingName = "auto"
     # after sampling: each hypothesis continues from the current pose and velocity, the offset fading out
