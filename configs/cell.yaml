@@ -48,6 +48,8 @@ predictor:
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track
   threads: 2
+  # backend: torch                 # or onnxruntime (pip install '.[onnx]'): the network in one GIL-free call
+  # max_batch_tracks: 8            # tracks per model call when the model is behind (one per call otherwise)
   envelope: joint                  # radius90 holds each true joint position with the checkpoint's calibrated
                                    # probability (0.9); body: all joints of a frame at once (a larger radius)
   recalibrate: true                # adapt the radius online to the coverage measured in this cell
