@@ -32,7 +32,7 @@ class _TrackState:
     previous_stamp: float | None = None  # capture stamp of the newest frame it used
     last: float = 0.0  # local monotonic time of its last prediction (0: never)
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=11))  # last predictions' times
-    stalled: bool = False  # no frame newer than its last prediction's for two periods (its input stopped)
+    stalled: bool = False  # no frame newer than its last prediction's for max(2 periods, 0.5 s): input stopped
 
 
 class PredictionScheduler:
@@ -56,7 +56,7 @@ class PredictionScheduler:
                 s.recent.clear()  # a gap in its input is not the model falling behind
 
     def due(self, now: float, ready: dict[str, float]) -> list[str]:
-        """Of the ready tracks (id -> newest stamp), those to predict now, most overdue first."""
+        """Of the ready tracks (id -> newest stamp), those to predict now, least recently predicted first."""
         with self._lock:
             due = {}
             for k, newest in ready.items():

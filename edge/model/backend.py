@@ -13,15 +13,10 @@ the batch axis is dynamic, so one session serves every number of tracks per call
 from __future__ import annotations
 
 import io
-import logging
 import warnings
 
 import numpy as np
 import torch
-
-log = logging.getLogger(__name__)
-
-
 
 class _Forward(torch.nn.Module):
     def __init__(self, net: torch.nn.Module):
