@@ -195,12 +195,18 @@ log: {{status_line: false}}
                 elif "/skeleton/" in channel.topic:
                     recorded.add(hash(message.data))
     after_minute = next(s for s in samples if s["t"] >= min(60.0, seconds / 2))
+    streaming = [s for s in samples if s["t"] < seconds - 5]
     lat = np.array(latencies) * 1e3
     result = {
         "minutes": round((time.time() - start) / 60, 1),
         "tracks_at_once": args.tracks, "distinct_track_ids": len(replay_keys),
         "rss_after_1_min_mb": round(after_minute["rss_mb"], 1), "rss_end_mb": round(rss_end, 1),
         "rss_change": f"{(rss_end / after_minute['rss_mb'] - 1) * 100:+.1f}%",
+        # at the same load: the median of the samples (every 5 s) in the second minute and in the last minute of
+        # streaming (the heap is trimmed once a minute: a single sample depends on where in that cycle it fell)
+        "rss_median_second_minute_mb": round(float(np.median([x["rss_mb"] for x in samples if 60 <= x["t"] < 120])), 1),
+        "rss_median_last_streaming_minute_mb": round(float(np.median([x["rss_mb"] for x in streaming
+                                                                       if x["t"] >= streaming[-1]["t"] - 60])), 1),
         "publishers_max": max(s["publishers"] for s in samples), "publishers_end": final["publishers"],
         "mcap_channels_max_per_segment": max(channels_per_segment), "segments": len(channels_per_segment),
         "valid_frames_seen_by_subscriber": len(seen_valid),
@@ -220,6 +226,8 @@ log: {{status_line: false}}
                                   for m in range(int(samples[-1]["t"] // 60) + 1)]
     faults_at = [(round(s["t"]), s["faults"]) for s in samples]
     result["first_faults"] = {k: next(t for t, f in faults_at if k in f) for k in final["faults"]}
+    change = result["rss_median_last_streaming_minute_mb"] / result["rss_median_second_minute_mb"] - 1
+    result["rss_change_streaming"] = f"{change * 100:+.1f}%"
     for k, v in result.items():
         print(f"{k:34s} {v}")
     if args.json:

@@ -35,7 +35,7 @@ filter:
   max_gap_s: 0.5
   track_timeout_s: 3.0
   max_tracks: 16
-  evict_silent_s: 0.5              # at max_tracks, a track silent this long without a full window gives way
+  evict_silent_s: 0.2              # at max_tracks, a track silent this long without a full window gives way
 
 ingest:                            # bounds on what arrives, checked before anything is decoded
   max_payload_bytes: null          # null: twice the largest honest frame of the configured joints + 1 KiB

@@ -112,8 +112,9 @@ class FilterSection:
     track_timeout_s: float = 3.0  # a track with no frame for this long (receive time) expires
     max_tracks: int = 16
     # with max_tracks reached, a track that never filled a window and has sent nothing for this long
-    # (receive time) gives its place to a new one: ids that sent a frame or two cannot keep a person out
-    evict_silent_s: float = 0.5
+    # (receive time, at the newcomer's arrival) gives its place to a new one: ids that sent a frame or two
+    # cannot keep a person out for longer than this
+    evict_silent_s: float = 0.2
     future_tolerance_s: float = 1.0  # capture stamps more than this ahead of the local clock are refused
     max_age_s: float = 10.0  # capture stamps more than this behind the local clock are refused
     max_abs_coordinate: float = 50.0  # m; beyond it a coordinate is absurd

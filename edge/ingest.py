@@ -84,9 +84,11 @@ class Inbox:
     messages (at most ``untrusted_per_key`` a key), served round-robin one message a key, ``max(
     untrusted_quantum, trusted served)`` messages a round; a key whose first message has not been looked at
     yet goes before every other, so a person who appears during a flood is accepted within a round, and
-    until then its messages take room from the longest queue that has been served. When that lane is full, the oldest message of
-    the longest queue of a key already served makes room (a key not yet served is never the one to make
-    room: its first message decides whether it is a track), so a flood costs only its own messages: a
+    until then its messages take room from the longest queue that has been served (or, with none, from the
+    earliest key not yet looked at). When that lane is full, the oldest message of
+    the longest queue of a key already served makes room (a key is not served until the round that held
+    its first message has been handled, and is never the one to make room before: that message decides
+    whether it is a track), so a flood costs only its own messages: a
     known track keeps its rate and latency, and a person who appears during a flood still gets in. What is dropped is returned by
     :meth:`put` (to be counted); the ingest thread never sees it.
     """
@@ -101,6 +103,10 @@ class Inbox:
         self._longest: str | None = None  # of the untrusted keys served before, the one with the most queued
         self._served: set[str] = set()  # untrusted keys with a queue that has been served at least once
         self._fresh: dict[str, None] = {}  # untrusted keys whose first message waits, oldest first
+        # untrusted keys whose first message was handed out by the last round: the ingest stage has not yet
+        # said whether they are tracks, so they do not make room yet (a person's queue grows at its frame rate
+        # while the round that holds its first frame is handled, faster than a flooder's share)
+        self._deciding: set[str] = set()
         self._lock = threading.Condition()
         self._size = 0
         self.overflow = 0
@@ -123,6 +129,7 @@ class Inbox:
             if key not in self._trusted:
                 mine = self._untrusted.pop(key, None) or collections.deque()
                 self._served.discard(key)
+                self._deciding.discard(key)
                 self._fresh.pop(key, None)
                 self._untrusted_size -= len(mine)
                 self._trusted[key] = mine
@@ -194,18 +201,25 @@ class Inbox:
         return dropped
 
     def _from_fresh(self, key: str) -> RawMessage | None:
-        """The newest message of the longest queue of a key not yet looked at (other than ``key``), if that
-        queue holds more than its first message (which decides whether the key is a track). Under the lock."""
-        longest = max((k for k in self._fresh if k != key), key=lambda k: len(self._untrusted[k]), default=None)
-        if longest is None or len(self._untrusted[longest]) < 2:
-            return None
-        return self._untrusted[longest].pop()
+        """The newest message of the earliest key not yet looked at (other than ``key``) whose queue holds more
+        than its first message (which decides whether the key is a track), or None. Under the lock.
+
+        The earliest, not the longest: keys are looked at in the order they came, so the earliest is decided
+        next, while the newest may be a person who appeared after a flood of new keys began (at 120 Hz its
+        queue grows faster than a flooder's share, and would be the longest)."""
+        for k in self._fresh:
+            if k != key and len(self._untrusted[k]) >= 2:
+                return self._untrusted[k].pop()
+        return None
 
     def get_batch(self, timeout: float) -> list[RawMessage]:
         """One round: up to ``quantum`` messages of every known track, then a bounded share of the others."""
         with self._lock:
             if not self._size:
                 self._lock.wait(timeout)
+            # the round before was handled: a key still here whose first message was in it was not accepted
+            self._served.update(k for k in self._deciding if k in self._untrusted)
+            self._deciding.clear()
             out: list[RawMessage] = []
             for q in self._trusted.values():
                 for _ in range(min(self.quantum, len(q))):
@@ -213,19 +227,22 @@ class Inbox:
             budget = min(max(self.untrusted_quantum, len(out)), self._untrusted_size)
             for _ in range(budget):
                 key = next(iter(self._fresh)) if self._fresh else next(iter(self._untrusted))
+                first = key in self._fresh
                 self._fresh.pop(key, None)
                 q = self._untrusted.pop(key)
                 out.append(q.popleft())
                 if q:
                     self._untrusted[key] = q  # to the end of the rotation
-                    self._served.add(key)  # from now on it may have to make room
-                    longest = self._untrusted.get(self._longest) if self._longest in self._served else None
-                    if longest is None or len(q) > len(longest):
-                        self._longest = key
+                    if first:  # once this round is handled it may have to make room
+                        self._deciding.add(key)
+                    elif key not in self._deciding:
+                        self._served.add(key)
                 else:
                     self._served.discard(key)
             self._untrusted_size -= budget
             self._size -= len(out)
+            # the longest served queue, looked for once a round (serving shortens queues)
+            self._longest = max(self._served, key=lambda k: len(self._untrusted[k]), default=None)
         return out
 
     def drain(self) -> list[RawMessage]:
@@ -236,6 +253,7 @@ class Inbox:
                 q.clear()
             self._untrusted.clear()
             self._served.clear()
+            self._deciding.clear()
             self._fresh.clear()
             self._size = self._untrusted_size = 0
         return out

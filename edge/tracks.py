@@ -80,7 +80,11 @@ class TrackTable:
         track = self.tracks.get(frame.track_id)
         faults: list[Fault] = []
         if track is None:
-            if len(self.tracks) >= cfg.max_tracks and not self._evict_silent(frame.track_id, now, events):
+            if not frame.valid.any():  # nothing to start a track from: it would hold a place with no person in it
+                return None, [Fault("no_valid_joint", "a new track's first frame has no valid joint", frame.raw,
+                                    frame.track_id)]
+            arrived = min(now, frame.raw.received) if frame.raw is not None else now
+            if len(self.tracks) >= cfg.max_tracks and not self._evict_silent(frame.track_id, arrived, events):
                 return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
                                     frame.track_id)]
             track = self.tracks[frame.track_id] = self._new(frame.track_id)
@@ -117,7 +121,9 @@ class TrackTable:
 
     def _evict_silent(self, newcomer: str, now: float, events: list) -> bool:
         """Make room for ``newcomer`` by dropping the longest-silent track that never filled a window, if one has
-        been silent for ``evict_silent_s`` (a person being tracked sends frames many times a second)."""
+        been silent for ``evict_silent_s`` (a person being tracked sends frames many times a second). Silence
+        is measured at the newcomer's arrival (``now``), so an ingest stage behind a burst judges every track
+        as it stood when the newcomer came."""
         silent = [(t.last_received, k) for k, t in self.tracks.items()
                   if not t.history.ready() and now - t.last_received > self.cfg.evict_silent_s]
         if not silent:

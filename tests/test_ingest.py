@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -114,10 +116,60 @@ def test_a_person_who_appears_during_a_flood_still_gets_in():
     for i in range(1000):
         box.put(raw(b"f", track=f"flood{i % 3}"))  # the shared lane is full of three flooding keys
         if i == 10:
-            box.get_batch(0)  # each has been served once (and refused, say)
+            box.get_batch(0)  # each has been served once ...
+            box.get_batch(0)  # ... and that round handled (refused, say)
     for i in range(60):  # a newcomer is never the one to make room before its first message is looked at,
         assert "/flood" in box.put(raw(b"new", track="newcomer")).key  # even with a longer queue than theirs
     assert box.get_batch(0)[0].payload == b"new"  # and its first message goes before the flood's
+
+
+def test_a_newcomer_keeps_its_frames_while_its_first_one_is_being_decided():
+    box = Inbox(untrusted=100, untrusted_quantum=10, untrusted_per_key=1000)
+    for i in range(100):  # ten flooding keys fill the lane ...
+        box.put(raw(b"f", track=f"flood{i % 10}"))
+    box.get_batch(0)
+    box.get_batch(0)  # ... and have been served and refused
+    while len(box) < 100:
+        box.put(raw(b"f", track=f"flood{len(box) % 10}"))
+    for i in range(3):
+        box.put(raw(bytes([i]), track="newcomer"))
+    batch = box.get_batch(0)
+    assert batch[0].payload == b"\x00"  # a new key first
+    while len(box) < 100:  # the flood goes on: the lane is full again
+        box.put(raw(b"f", track=f"flood{len(box) % 10}"))
+    # while that round is handled, a person's frames come at its rate, faster than a flooder's share: its
+    # queue becomes the longest, and still it is a flooder's message that makes room
+    for i in range(3, 40):
+        dropped = box.put(raw(bytes([i]), track="newcomer"))
+        assert dropped is not None and "/flood" in dropped.key, i
+    box.trust(f"{BASE}/skeleton/newcomer")  # its first frame was accepted: nothing of it was lost
+    mine = [m.payload for m in box.get_batch(0) if m.key.endswith("/newcomer")]
+    assert mine == [bytes([i]) for i in range(1, 40)]
+    # a key refused once its round was handled makes room like any other when its queue is the longest
+    box.distrust(f"{BASE}/skeleton/newcomer")
+    for i in range(30):
+        box.put(raw(b"n", track="other"))
+    box.get_batch(0)
+    box.get_batch(0)
+    while len(box) < 100:
+        box.put(raw(b"f", track=f"flood{len(box) % 10}"))
+    before = box.drops["own_queue_longest"]
+    for i in range(40):
+        box.put(raw(b"n", track="other"))
+    assert box.drops["own_queue_longest"] > before
+
+
+def test_a_person_who_appears_after_a_flood_of_new_keys_keeps_its_frames_until_it_is_looked_at():
+    box = Inbox(untrusted=100, untrusted_quantum=4, untrusted_per_key=1000)
+    for i in range(100):  # ten new keys fill the lane before any is looked at
+        box.put(raw(b"f", track=f"flood{i % 10}"))
+    for i in range(60):  # a person appears: 120 Hz, faster than the flood's share, while the flood goes on
+        dropped = box.put(raw(bytes([i]), track="person"))
+        assert dropped is not None and "/flood" in dropped.key, i
+        dropped = box.put(raw(b"f", track=f"flood{i % 10}"))
+        assert dropped is None or "/flood" in dropped.key, i
+    mine = [m.payload for m in box.drain() if m.key.endswith("/person")]
+    assert mine == [bytes([i]) for i in range(60)]
 
 
 def test_new_keys_are_looked_at_before_the_flood_that_came_first():
@@ -185,6 +237,28 @@ def test_ids_that_sent_a_frame_or_two_cannot_keep_a_person_out():
     assert table.accept(_frame(later, track="fourth"), later)[0] is not None  # newcomer sent one frame only
     assert [f.kind for f in table.accept(_frame(later, track="fifth"), later)[1]] == ["too_many_tracks"]
     assert sorted(table.tracks) == ["fourth", "other", "person"]  # the person, silent 1.9 s, has a window
+
+
+def test_silence_is_judged_at_the_newcomers_arrival_and_an_empty_frame_starts_no_track():
+    cfg = FilterSection(max_tracks=2, track_timeout_s=30.0, evict_silent_s=0.2, max_age_s=10.0)
+    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    now = 1000.0
+    for k in range(3):  # two people who just appeared (no full window yet), streaming
+        table.accept(_frame(now + 0.02 * k, track="a"), now + 0.02 * k)
+        table.accept(_frame(now + 0.02 * k, track="b"), now + 0.02 * k)
+    # a newcomer that arrived 0.05 s after their last frames, handled 2 s later by an ingest stage behind a
+    # burst: they were not silent when it came, so neither gives way
+    late = _frame(now + 0.09, track="c")
+    assert [f.kind for f in table.accept(late, now + 2.0)[1]] == ["too_many_tracks"]
+    assert sorted(table.tracks) == ["a", "b"]
+    out, _ = table.accept(_frame(now + 0.3, track="c"), now + 2.0)  # arrived 0.26 s after their last frame
+    assert out is not None and sorted(table.tracks) == ["b", "c"]  # the one silent longest made room
+    empty = decoder().decode(raw(frame_bytes(t=now + 0.4, track="d", valid=np.zeros(4, np.uint8)), track="d",
+                                 received=now + 0.4))[0]
+    out, faults = table.accept(empty, now + 2.0)
+    assert out is None and [f.kind for f in faults] == ["no_valid_joint"] and "d" not in table.tracks
+    out, _ = table.accept(dataclasses.replace(empty, track_id="b"), now + 2.0)
+    assert out is not None  # a known track goes on through a frame with every joint missing
 
 
 def test_inbox_keeps_a_keys_order_when_it_becomes_trusted():
