@@ -5,8 +5,15 @@ cell's held-out session and on the CMU test subjects the cell did not use), and 
 when its output exists (``--fresh`` redoes them).
 
 The cell: one CMU test subject the shipped model never saw (``--subject``, default S05, dance), each of
-its clips cut in time: the first 70% played as the training session, the rest as the held-out session,
-through ``edge-replay`` with dropped joints and noise, as a mocap system would deliver them.
+its clips dealt by name, three to the training session, one to the validation session, one to the
+held-out (test) session, repeating; each session played through ``edge-replay`` with dropped joints and
+noise, as a mocap system would deliver it.
+
+The recipe is chosen on validation data only: each candidate in ``RECIPES`` (a fine-tune of the shipped
+teacher, distilled into the serving student) is compared with the serving student on the cell's
+validation session and on the shipped teacher's CMU validation clips (which no fine-tune mixes in and no
+distillation samples); the one within ``--cmu-tolerance`` on CMU with the best ADE on the cell's
+validation session goes on to the test comparisons and the swap.
 
     .venv/bin/python bench/adaptation.py --cmu ../shared/data/cmu/clips.npz --work runs/adaptation
 """
@@ -23,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -46,14 +54,30 @@ def sh(*cmd, **kw) -> subprocess.CompletedProcess:
     return r
 
 
-def sessions(cmu: Path, subject: str, work: Path, cut: float) -> dict[str, Path]:
+# Candidate recipes, decided before any of them was measured: the shipped fine-tune recipe
+# (configs/finetune-cell.yaml), and a gentler one (half its learning rate, three quarters of every batch
+# from CMU). Both are distilled into the serving student (student_init), not into a fresh one.
+RECIPES = {
+    "finetune-cell": {"lr": 1.0e-4, "cmu_weight": 0.5},
+    "gentle": {"lr": 5.0e-5, "cmu_weight": 0.75},
+}
+
+
+SESSION_OF_CLIP = ("train", "train", "train", "validation", "heldout")  # by clip, in name order, repeating
+
+
+def sessions(cmu: Path, subject: str, work: Path) -> dict[str, Path]:
+    """The subject's clips dealt, in name order, three to the training session, one to the validation session
+    and one to the held-out session, repeating (whole clips: cutting each clip in three left most pieces
+    shorter than a window)."""
     with np.load(cmu, allow_pickle=True) as d:
         clips = d["positions_3d"].item()[subject]
     meta = json.loads((cmu.parent / "meta.json").read_text())
     out = {}
-    for name, part in (("train", lambda c: c[: int(len(c) * cut)]), ("heldout", lambda c: c[int(len(c) * cut):])):
+    for name in ("train", "validation", "heldout"):
+        part = {c: clips[c] for i, c in enumerate(sorted(clips)) if SESSION_OF_CLIP[i % len(SESSION_OF_CLIP)] == name}
         path = work / f"session-{name}.npz"
-        np.savez(path, positions_3d=np.array({subject: {k: part(v) for k, v in clips.items()}}, dtype=object))
+        np.savez(path, positions_3d=np.array({subject: part}, dtype=object))
         m = dict(meta, split={"train": [subject], "test": []})
         path.with_suffix(".meta.json").write_text(json.dumps(m))
         out[name] = path
@@ -147,29 +171,95 @@ log: {{status_line: false}}
             "track_events": [ln.split("edge.tracks: ", 1)[1].strip() for ln in lines if "edge.tracks: " in ln][:40]}
 
 
-def merged(cmu: Path, cell: Path, out: Path) -> None:
-    """CMU's training subjects and the cell's sessions in one dataset (the student learns from both)."""
+def cmu_validation(cmu: Path, teacher: Path, out: Path) -> Path:
+    """The shipped teacher's held-out CMU validation clips as a dataset of their own (its test split)."""
+    from edge.model.checkpoint import load_checkpoint
+
+    held = load_checkpoint(teacher).info["validation_clips"]
     with np.load(cmu, allow_pickle=True) as d:
-        a = d["positions_3d"].item()
-    with np.load(cell, allow_pickle=True) as d:
-        b = d["positions_3d"].item()
+        clips = d["positions_3d"].item()
+    picked: dict = {}
+    for sc in held:
+        s, c = sc.split("/", 1)
+        picked.setdefault(s, {})[c] = clips[s][c]
+    np.savez(out, positions_3d=np.array(picked, dtype=object))
     meta = json.loads((cmu.parent / "meta.json").read_text())
-    cell_meta = json.loads(cell.with_suffix(".meta.json").read_text()) if cell.with_suffix(".meta.json").exists() \
-        else json.loads((cell.parent / "meta.json").read_text())
-    train = list(meta["split"]["train"]) + list(cell_meta["split"]["train"])
-    np.savez(out, positions_3d=np.array({**{s: a[s] for s in meta["split"]["train"]}, **b}, dtype=object))
-    out.with_suffix(".meta.json").write_text(json.dumps(dict(meta, split={"train": train, "test": []})))
+    out.with_suffix(".meta.json").write_text(json.dumps(dict(meta, split={"train": [], "test": sorted(picked)})))
+    return out
+
+
+def candidate(name: str, recipe: dict, work: Path, cmu: Path, cell: Path, args) -> Path:
+    """Fine-tune the shipped teacher by ``recipe`` and distil it into the serving student; the student's path."""
+    here = work / "candidates" / name
+    here.mkdir(parents=True, exist_ok=True)
+    teacher = here / "teacher" / "model.safetensors"
+    if step(f"{name}: fine-tune the shipped teacher (lr {recipe['lr']}, CMU weight {recipe['cmu_weight']})", teacher,
+            args.fresh):
+        cfg = here / "finetune.yaml"
+        text = yaml.safe_load((ROOT / "configs" / "finetune-cell.yaml").read_text())  # the recipe, with this
+        text["data"]["path"] = str(cell)  # candidate's learning rate and CMU share
+        text["data"]["mix"] = [{"path": str(cmu), "weight": recipe["cmu_weight"]}]
+        text["optim"].update(iterations=args.finetune_iterations, lr=recipe["lr"])
+        text["run"].update(init_from=str(TEACHER), out=str(here / "teacher"))
+        cfg.write_text(yaml.safe_dump(text, sort_keys=False))
+        sh(PY, "-m", "trainer.cli", "train", "--config", cfg, "--no-resume")
+    student = here / "student" / "model.safetensors"
+    if step(f"{name}: distil it into the serving student (pairs from CMU's and the cell's training data)", student,
+            args.fresh):
+        cfg = here / "distill.yaml"
+        text = yaml.safe_load((ROOT / "configs" / "distill-cell.yaml").read_text())
+        text.update(teacher=str(teacher), student_init=str(SHIPPED), data=str(cmu), extra_data=[str(cell)],
+                    iterations=args.distill_iterations, out=str(here / "student"))
+        cfg.write_text(yaml.safe_dump(text, sort_keys=False))
+        sh(PY, "-m", "trainer.cli", "distill", "--config", cfg)
+    return student
+
+
+def choose(work: Path, students: dict[str, Path], cell: Path, cell_validation: str, cmu_val: Path, args) -> str:
+    """Each candidate against the serving student on validation data only; the choice and why."""
+    rows = {}
+    for name, student in students.items():
+        out = work / "candidates" / name / "compare-validation.json"
+        if step(f"{name}: compare on the cell's validation session and CMU's validation clips", out, args.fresh):
+            from trainer.compare import compare, write_json
+
+            cell_part = compare(str(SHIPPED), str(student), [str(cell)], seeds=args.seeds,
+                                subjects=[cell_validation])
+            cmu_part = compare(str(SHIPPED), str(student), [str(cmu_val)], seeds=args.seeds,
+                               requirements={m: args.cmu_tolerance for m in ("ADE", "FDE", "MMADE", "MMFDE")})
+            write_json({"cell_validation": cell_part, "cmu_validation": cmu_part}, str(out))
+        r = json.loads(out.read_text())
+        cell_m = next(iter(r["cell_validation"]["datasets"].values()))["metrics"]
+        cmu_m = next(iter(r["cmu_validation"]["datasets"].values()))["metrics"]
+        rows[name] = {"cell_validation_ade": cell_m["ADE"]["new"], "cell_validation_ade_change": cell_m["ADE"]["change"],
+                      "cell_validation_verdict": cell_m["ADE"]["verdict"],
+                      "cmu_validation": {k: cmu_m[k]["change"] for k in ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M")},
+                      "within_cmu_tolerance": not r["cmu_validation"]["refusals"]}
+    ok = [n for n, r in rows.items() if r["within_cmu_tolerance"] and r["cell_validation_verdict"] == "better"]
+    chosen = min(ok or rows, key=lambda n: rows[n]["cell_validation_ade"] if ok else
+                 max(float(v.rstrip("%")) for v in rows[n]["cmu_validation"].values()))
+    (work / "choice.json").write_text(json.dumps({"candidates": rows, "chosen": chosen, "rule": (
+        f"within {args.cmu_tolerance:.0%} of the serving student on CMU's validation clips (ADE, FDE, MMADE, MMFDE) "
+        "and better on the cell's validation session beyond the seed spread, the best cell validation ADE; "
+        "if none: the one that loses least on CMU")}, indent=2) + "\n")
+    for n, r in rows.items():
+        print(f"   {n:14s} cell validation ADE {r['cell_validation_ade_change']} ({r['cell_validation_verdict']}); "
+              f"CMU validation {r['cmu_validation']}")
+    print(f"   chosen: {chosen}" + ("" if ok else " (none met the rule: the one that loses least on CMU)"))
+    return chosen
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cmu", default=str(ROOT.parent / "shared" / "data" / "cmu" / "clips.npz"))
     p.add_argument("--subject", default="S05")
-    p.add_argument("--cut", type=float, default=0.7)
     p.add_argument("--work", default="runs/adaptation")
     p.add_argument("--finetune-iterations", type=int, default=1500)
     p.add_argument("--distill-iterations", type=int, default=2000)
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--cmu-tolerance", type=float, default=0.02,
+                   help="how much worse than the serving student a candidate may be on CMU's validation clips")
+    p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     p.add_argument("--fresh", action="store_true")
     args = p.parse_args(argv)
     from tests.zenoh_util import free_port
@@ -178,49 +268,37 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     cmu = Path(args.cmu).resolve()
     rec = work / "recordings"
-    if step("record two sessions through edge-predict", rec / "done", args.fresh):
+    if step("record three sessions through edge-predict", rec / "done", args.fresh):
         shutil.rmtree(rec, ignore_errors=True)
         rec.mkdir()
-        for name, path in sessions(cmu, args.subject, work, args.cut).items():
+        for name, path in sessions(cmu, args.subject, work).items():
             record(path, args.subject, rec / name, free_port())
             time.sleep(1.1)
         (rec / "done").write_text("")
     cell = work / "cell.npz"
+    session_of = {name: sorted((rec / name).glob("*.mcap"))[0].stem.rsplit("-", 1)[0]
+                  for name in ("validation", "heldout")}
     if step("import", cell, args.fresh):
-        heldout = sorted((rec / "heldout").glob("*.mcap"))[0].stem.rsplit("-", 1)[0]
-        sh(PY, "-m", "trainer.cli", "import-recordings", rec, "--out", cell, "--test", heldout, "--report",
-           work / "quality.json")
-    teacher = work / "teacher" / "model.safetensors"
-    if step("fine-tune the shipped teacher", teacher, args.fresh):
-        cfg = work / "finetune.yaml"
-        text = (ROOT / "configs" / "finetune-cell.yaml").read_text()
-        text = text.replace("path: ../runs/cell.npz", f"path: {cell}")
-        text = text.replace("../../shared/data/cmu/clips.npz", str(cmu))
-        text = text.replace("../edge/assets/transfusion-cmu-teacher.safetensors", str(TEACHER))
-        text = text.replace("iterations: 3000", f"iterations: {args.finetune_iterations}")
-        text = text.replace("out: runs/cell-teacher", f"out: {work / 'teacher'}")
-        cfg.write_text(text)
-        sh(PY, "-m", "trainer.cli", "train", "--config", cfg, "--no-resume")
+        sh(PY, "-m", "trainer.cli", "import-recordings", rec, "--out", cell, "--validation", session_of["validation"],
+           "--test", session_of["heldout"], "--report", work / "quality.json")
+    cmu_val = work / "cmu-validation.npz"
+    if step("the shipped teacher's CMU validation clips", cmu_val, args.fresh):
+        cmu_validation(cmu, TEACHER, cmu_val)
+    students = {name: candidate(name, RECIPES[name], work, cmu, cell, args) for name in args.recipes}
+    chosen = choose(work, students, cell, session_of["validation"], cmu_val, args)
     student = work / "student" / "model.safetensors"
-    if step("distil it (pairs from CMU's training subjects and the cell's training session)", student, args.fresh):
-        mix = work / "distill-data.npz"
-        merged(cmu, cell, mix)
-        cfg = work / "distill.yaml"
-        text = (ROOT / "configs" / "distill-cmu.yaml").read_text()
-        text = text.replace("teacher: ../runs/cmu/model.safetensors", f"teacher: {teacher}")
-        text = text.replace("data: ../../shared/data/cmu/clips.npz", f"data: {mix}")
-        text = text.replace("iterations: 4000", f"iterations: {args.distill_iterations}")
-        text = text.replace("out: runs/student", f"out: {work / 'student'}")
-        train = json.loads(mix.with_suffix(".meta.json").read_text())["split"]["train"]
-        text += f"train_subjects: {json.dumps(train)}\nmeta: {mix.with_suffix('.meta.json')}\n"
-        cfg.write_text(text)
-        sh(PY, "-m", "trainer.cli", "distill", "--config", cfg)
-        # the envelope, on the original model's held-out CMU subjects' clips (observations the cell did not add)
-        sh(PY, "-m", "trainer.cli", "calibrate", "--checkpoint", student, "--data", cmu, "--subjects", "S01", "S07",
-           "S16", "S60", "S61", "--max-windows", "400")
+    if step(f"the chosen recipe ({chosen}): calibrate its student", student, args.fresh):
+        student.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(students[chosen], student)
+        # the envelope, on the original model's CMU validation clips (observations the cell did not add)
+        subjects = json.loads(cmu_val.with_suffix(".meta.json").read_text())["split"]["test"]
+        sh(PY, "-m", "trainer.cli", "calibrate", "--checkpoint", student, "--data", cmu_val, "--subjects", *subjects,
+           "--max-windows", "400")
     others = [s for s in json.loads((cmu.parent / "meta.json").read_text())["split"]["test"] if s != args.subject]
     for name, data, extra in (("the cell's held-out session", cell, []),
-                              (f"the CMU test subjects but {args.subject}", cmu, ["--subjects", *others])):
+                              (f"the CMU test subjects but {args.subject}", cmu, [
+                                  "--subjects", *others, "--require",  # the issue's bar: within 2% on CMU
+                                  *(f"{m}={args.cmu_tolerance:.0%}" for m in ("ADE", "FDE", "MMADE", "MMFDE"))])):
         out = work / f"compare-{'cell' if data == cell else 'cmu'}.json"
         if step(f"compare on {name}", out, args.fresh):
             r = subprocess.run([PY, "-m", "trainer.cli", "compare", str(SHIPPED), str(student), "--data", str(data),

@@ -1,7 +1,8 @@
 # Fine-tune the shipped teacher on a cell's own recordings, without forgetting CMU (the recipe; see the
-# README's "Adapting to a cell"). Then distil it (configs/distill-cmu.yaml with teacher: runs/cell-teacher/
-# model.safetensors), calibrate, `trainer compare` against the serving model, and deploy by replacing the
-# configured checkpoint file (edge-predict swaps it in without a restart).
+# README's "Adapting to a cell": lr 5e-5 and CMU at 0.75 were chosen over lr 1e-4 and 0.5 on validation
+# data by bench/adaptation.py). Then distil it (configs/distill-cell.yaml), calibrate, `trainer compare`
+# against the serving model, and deploy by replacing the configured checkpoint file (edge-predict swaps it
+# in without a restart).
 #
 #   trainer import-recordings recordings/ --out runs/cell.npz --report runs/cell-quality.json
 #   trainer train --config configs/finetune-cell.yaml
@@ -12,8 +13,8 @@ data:
   path: ../runs/cell.npz           # the cell's sessions (trainer import-recordings): its train split
   validation_fraction: 0.1         # of the cell's training clips, held out (the validation session stays out)
   mix:
-    - path: ../../shared/data/cmu/clips.npz   # half of every batch from the original data: no forgetting
-      weight: 0.5
+    - path: ../../shared/data/cmu/clips.npz   # three quarters of every batch from the original data: no
+      weight: 0.75                 # forgetting (less the base's validation clips, kept out to measure it)
 model:                             # the shipped teacher's shape (configs/train-cmu.yaml)
   observed: 25
   horizon: 100
@@ -32,8 +33,8 @@ model:                             # the shipped teacher's shape (configs/train-
   condition_rows: true
 optim:
   batch_size: 64
-  iterations: 3000                 # ~9 min on 2 CPU cores
-  lr: 1.0e-4                       # a third of the original's: adapt, do not retrain
+  iterations: 1500                 # ~5 min on 2 CPU cores
+  lr: 5.0e-5                       # a sixth of the original's: adapt, do not retrain
   lr_schedule: cosine
   warmup: 100
   ema: 0.995

@@ -9,6 +9,7 @@ path (``predictor.ddim_steps``).
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -18,6 +19,8 @@ import yaml
 
 from .files import resolve_path
 from .model.validate import Invalid, require  # noqa: F401  (re-exported: what sections raise)
+
+_YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 class ConfigError(ValueError):
@@ -97,6 +100,8 @@ def _convert(value: Any, tp, source: str, key: str):
             raise ConfigError(source, key, f"must be an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _YAML12_FLOAT.fullmatch(value):  # 5e-5: a number in YAML 1.2, a string to
+            return float(value)  # PyYAML (YAML 1.1 wants 5.0e-5)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(source, key, f"must be a number, got {value!r}")
         return float(value)

@@ -69,7 +69,7 @@ def test_replay_source_cannot_join_a_secured_session(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml",
-                                  "finetune-cell.yaml"])
+                                  "distill-cmu-shallow.yaml", "distill-cell.yaml", "finetune-cell.yaml"])
 def test_shipped_trainer_configs_load(name):
     from trainer.config import TrainConfig
     from trainer.distill import DistillConfig
@@ -126,6 +126,18 @@ def test_trainer_errors_name_the_file_and_the_key(tmp_path, cls, text, key, word
         load_yaml(path, TrainConfig if cls == "train" else DistillConfig)
     msg = str(info.value)
     assert str(path) in msg and f"'{key}'" in msg and words in msg, msg
+
+
+def test_numbers_as_yaml_1_2_writes_them(tmp_path):
+    from trainer.config import TrainConfig
+
+    path = tmp_path / "t.yaml"
+    path.write_text("optim: {lr: 5e-5, weight_decay: 1E-2}\n")  # PyYAML (YAML 1.1) reads these as strings
+    cfg = load_yaml(path, TrainConfig)
+    assert cfg.optim.lr == 5e-5 and cfg.optim.weight_decay == 0.01
+    path.write_text("optim: {lr: fast}\n")
+    with pytest.raises(ConfigError, match="'optim.lr': must be a number, got 'fast'"):
+        load_yaml(path, TrainConfig)
 
 
 def _zenoh_cell(tmp_path, zenoh_yaml: str) -> Path:

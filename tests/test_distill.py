@@ -76,8 +76,9 @@ def test_distillation_never_trains_on_the_teachers_validation_clips(tiny_checkpo
     teacher = load_checkpoint(tiny_checkpoint)
     data = load_dataset(SAMPLE)
     every = [f"{s}/{c}" for s, c, _ in data.sequences(data.subjects(teacher.info.get("train_subjects") or "train"))]
-    held = every[::2]  # pretend training held out every other clip
-    teacher.info = dict(teacher.info) | {"validation_clips": held}
+    held = every[::2]  # pretend training held out every other clip: its own, and its base's (a fine-tune's mix)
+    teacher.info = dict(teacher.info) | {"validation_clips": held[:1], "mix_validation_clips": held[1:]}
+    assert len(held) >= 2
     path = tmp_path / "teacher.safetensors"
     save_checkpoint(path, teacher)
     seen = []
@@ -90,3 +91,32 @@ def test_distillation_never_trains_on_the_teachers_validation_clips(tiny_checkpo
     monkeypatch.setattr(trainer.distill, "WindowSampler", watching)
     assert main(["distill", "--config", str(_config(tmp_path, path, tmp_path / "student", iterations=1))]) == 0
     assert seen and not set(seen) & set(held) and set(seen) == set(every) - set(held)
+
+
+def test_extra_data_adds_its_training_subjects_to_the_pairs(tiny_checkpoint, tmp_path, monkeypatch, caplog):
+    import trainer.distill
+    from trainer.data.dataset import load_dataset, load_meta, save_dataset
+
+    sample = load_dataset(SAMPLE)
+    meta = load_meta(SAMPLE.with_suffix(".meta.json"))
+    cell = tmp_path / "cell.npz"  # "the cell's recordings": another dataset, its own subject names
+    save_dataset(cell, {"cellA": sample.clips["S02"]}, dict(meta, split={"train": ["cellA"], "test": []}))
+    seen = []
+    real = trainer.distill.WindowSampler
+
+    def watching(dataset, subjects, frames):
+        seen.extend(f"{s}/{c}" for s, c, _ in dataset.sequences(subjects))
+        return real(dataset, subjects, frames)
+
+    monkeypatch.setattr(trainer.distill, "WindowSampler", watching)
+    cfg = _config(tmp_path, tiny_checkpoint, tmp_path / "student", iterations=1)
+    cfg.write_text(cfg.read_text() + f"extra_data: [{cell}]\n")
+    assert main(["distill", "--config", str(cfg)]) == 0
+    train = load_checkpoint(tiny_checkpoint).info["train_subjects"]
+    assert {s.split("/")[0] for s in seen} == set(train) | {"cellA"}
+    assert {c for c in seen if c.startswith("cellA/")} == {f"cellA/{c}" for c in sample.clips["S02"]}
+    clash = tmp_path / "clash.npz"  # a subject of the same name in both is refused, naming the key
+    save_dataset(clash, {"S01": sample.clips["S02"]}, dict(meta, split={"train": ["S01"], "test": []}))
+    cfg.write_text(cfg.read_text().replace(str(cell), str(clash)))
+    assert main(["distill", "--config", str(cfg)]) == 2
+    assert "'extra_data[0]'" in caplog.text

@@ -52,6 +52,23 @@ def test_fine_tuning_mixes_datasets_and_records_its_provenance(tmp_path, tiny_ch
     assert info["config_values"]["optim"]["lr"] == 1.0e-4
 
 
+def test_the_base_models_validation_clips_stay_out_of_the_mix(tmp_path, tiny_checkpoint, caplog):
+    base = tmp_path / "base.safetensors"  # a base that held out one clip of its training subjects
+    ckpt = load_checkpoint(tiny_checkpoint)
+    save_checkpoint(base, dataclasses.replace(ckpt, info=ckpt.info | {"validation_clips": ["S07/07_01"]}))
+    cell = tmp_path / "cell.npz"
+    from trainer.data.dataset import subset_dataset
+
+    subset_dataset(SAMPLE, cell, ["S01"])
+    cfg = _config(tmp_path, base, f"{{path: {cell}, train_subjects: [S01], validation_fraction: 0.0, "
+                                  f"mix: [{{path: {SAMPLE}, weight: 0.5}}]}}")
+    with caplog.at_level("INFO", logger="trainer"):
+        assert main(["train", "--config", str(cfg)]) == 0
+    assert "1 validation clips of the base left out" in caplog.text
+    info = load_checkpoint(tmp_path / "ft" / "model.safetensors").info
+    assert info["mix_validation_clips"] == ["S07/07_01"]  # its distillation leaves them out too (test_distill)
+
+
 def test_a_distilled_student_is_refused_as_a_base(tmp_path, tiny_checkpoint):
     student = tmp_path / "student.safetensors"
     ckpt = load_checkpoint(tiny_checkpoint)
@@ -105,4 +122,4 @@ def test_the_shipped_recipe_fits_the_shipped_teacher():
         {k: v for k, v in teacher.model.to_dict().items() if k != "dropout"}
     assert (cfg.model.target, cfg.model.heading, cfg.model.coordinates) == (teacher.target, teacher.heading,
                                                                             teacher.coordinates)
-    assert [m.weight for m in cfg.data.mix] == [0.5]
+    assert [m.weight for m in cfg.data.mix] == [0.75]  # the recipe bench/adaptation.py chose on validation data

@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import ROOT, SAMPLE
 from trainer.cli import main
-from trainer.data.dataset import augment
+from trainer.data.dataset import augment, window_frames
 
 
 def tiny_config(tmp_path, out, iterations=30, extra=""):
@@ -69,6 +69,48 @@ def test_augmentation_rotates_about_up_and_mirrors(sample_dataset):
     f = flip[changed.index(True)]
     np.testing.assert_allclose(f[:, perm, 0], -w[0, :, :, 0], atol=1e-6)  # x negated, left<->right swapped
     assert mirrored.shape == w.shape
+
+
+def test_augmentation_scales_bodies_and_changes_speed(sample_dataset):
+    sk = sample_dataset.skeleton
+    clip = sample_dataset.clips["S35"]["35_02"]
+    frames, speed = 50, 0.3
+    long = window_frames(frames, speed)
+    many = np.repeat(clip[None, :long], 32, 0)
+    # scale only: every bone and every step in proportion, the first frame's root fixed
+    scaled = augment(many[:, :frames], sk, np.random.default_rng(0), rotate=False, mirror=False, scale=0.2)
+    ratio = sk.bone_lengths(scaled) / sk.bone_lengths(many[:, :frames])
+    per_window = ratio.reshape(32, -1)
+    np.testing.assert_allclose(per_window, np.broadcast_to(per_window[:, :1], per_window.shape), rtol=1e-4)
+    assert 0.8 <= per_window.min() and per_window.max() <= 1.2 and np.ptp(per_window[:, 0]) > 0.1
+    np.testing.assert_allclose(scaled[:, 0, 0], many[:, 0, 0], atol=1e-6)
+    # speed only: the same path, walked faster or slower; cut to ``frames``; bones untouched
+    fast = augment(many, sk, np.random.default_rng(1), rotate=False, mirror=False, speed=speed, frames=frames)
+    assert fast.shape == (32, frames, 17, 3)
+    np.testing.assert_allclose(fast[:, 0], many[:, 0], atol=1e-6)  # starts where it did
+    travelled = lambda x: np.linalg.norm(np.diff(x[:, :, 0], axis=1), axis=-1).sum(1)  # root path length
+    rel = travelled(fast) / travelled(many[:, :frames])
+    assert rel.min() < 0.9 and rel.max() > 1.1 and 0.6 < rel.min() and rel.max() < 1.45
+    # none asked for: the window as it was (the random stream untouched, as before these options)
+    same = augment(many[:, :frames], sk, np.random.default_rng(2), rotate=False, mirror=False)
+    np.testing.assert_array_equal(same, many[:, :frames])
+
+
+def test_leave_subjects_out_validation(tmp_path):
+    out = tmp_path / "run"
+    cfg = tiny_config(tmp_path, out, 10).read_text().replace("validation_fraction: 0.2",
+                                                              "validation_subjects: [S07]")
+    p = tmp_path / "lso.yaml"
+    p.write_text(cfg.replace("optim: {batch_size: 8,", "optim: {scale: 0.1, speed: 0.2, batch_size: 8,"))
+    assert main(["train", "--config", str(p)]) == 0
+    from edge.model.checkpoint import load_checkpoint
+
+    info = load_checkpoint(out / "model.safetensors").info
+    assert info["validation_clips"] == ["S07/07_01"]  # the whole subject, none of the others
+    assert info["augment"] == {"rotate": True, "mirror": True, "scale": 0.1, "speed": 0.2}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(cfg.replace("validation_subjects: [S07]", "validation_subjects: [S02]"))  # a test subject
+    assert main(["train", "--config", str(bad)]) == 2
 
 
 @pytest.mark.timeout(300)

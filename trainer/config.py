@@ -32,9 +32,14 @@ class DataConfig:
     joints: list[str] | None = None  # a subset of the metadata's joints (root first); default all
     train_subjects: list[str] | None = None  # default: the metadata's train split
     validation_fraction: float = 0.1  # share of training clips held out for validation
+    # leave-subjects-out: these training subjects are held out whole for validation (instead of a fraction
+    # of every subject's clips): validation then measures people the model has not seen
+    validation_subjects: list[str] | None = None
 
     def __post_init__(self):
         require(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
+        require(self.validation_subjects is None or len(self.validation_subjects) > 0, "validation_subjects",
+                "must name at least one subject, or be left out")
         require(sum(m.weight for m in self.mix) < 1.0, "mix", "the weights of the mixed datasets must sum below 1 "
                 "(the rest of each batch comes from data.path)")
 
@@ -73,6 +78,8 @@ class OptimConfig:
     condition_drop: float = 0.2
     rotate: bool = True  # augmentation: random rotation about the up axis
     mirror: bool = True  # augmentation: left-right mirroring
+    scale: float = 0.0  # augmentation: body size scaled by a random factor in [1 - scale, 1 + scale]
+    speed: float = 0.0  # augmentation: motion played at a random speed in [1 - speed, 1 + speed]
 
     def __post_init__(self):
         require(self.batch_size > 0, "batch_size", "must be positive")
@@ -83,6 +90,8 @@ class OptimConfig:
         require(self.lr_decay_every > 0, "lr_decay_every", "must be positive")
         require(self.warmup >= 0, "warmup", "must be at least 0")
         require(self.weight_decay >= 0, "weight_decay", "must be at least 0")
+        require(0.0 <= self.scale < 0.5, "scale", "must be in [0, 0.5)")
+        require(0.0 <= self.speed < 0.5, "speed", "must be in [0, 0.5)")
 
 
 @dataclass

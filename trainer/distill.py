@@ -26,9 +26,9 @@ from edge.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from edge.model.diffusion import Guidance, NoiseSchedule, make_sampler, split_prediction
 from edge.model.network import TransFusion
 from edge.model.sampling import RecordedSampling
-from edge.typedconfig import ConfigFile, load_yaml, require
+from edge.typedconfig import ConfigError, ConfigFile, load_yaml, require
 
-from .data.dataset import WindowSampler, augment, load_dataset
+from .data.dataset import MotionDataset, WindowSampler, augment, load_dataset
 from .optim import EMA, learning_rate, pick_device, set_learning_rate
 from .train import BatchMaker
 
@@ -51,6 +51,10 @@ class DistillConfig(ConfigFile):
     data: str = "../shared/data/cmu/clips.npz"  # relative to this file
     meta: str | None = None
     train_subjects: list[str] | None = None
+    # more datasets whose training subjects (their metadata's train split) the pairs are also drawn from, at
+    # the teacher's rate and joints: a fine-tuned teacher is distilled on what it was trained on, e.g. the
+    # original dataset plus the cell's recordings (relative to this file)
+    extra_data: list[str] = field(default_factory=list)
     teacher_sampling: TeacherSampling = field(default_factory=TeacherSampling)
     windows: int = 8192  # distinct training windows ...
     noises_per_window: int = 8  # ... each with this many noise samples -> pairs
@@ -84,6 +88,7 @@ def _pairs_key(cfg: DistillConfig, teacher_path: Path) -> str:
     """A digest of everything the pairs depend on: ``pairs.pt`` is reused only while it is unchanged."""
     what = {"teacher": hashlib.sha256(teacher_path.read_bytes()).hexdigest(), "data": str(cfg.resolve(cfg.data)),
             "meta": cfg.meta and str(cfg.resolve(cfg.meta)), "train_subjects": cfg.train_subjects,
+            "extra_data": [str(cfg.resolve(p)) for p in cfg.extra_data],
             "teacher_sampling": asdict(cfg.teacher_sampling), "windows": cfg.windows,
             "noises_per_window": cfg.noises_per_window, "generate_batch": cfg.generate_batch, "seed": cfg.seed,
             "without_teacher_validation_clips": True}
@@ -107,7 +112,17 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path, key: str 
     data = load_dataset(cfg.resolve(cfg.data), cfg.resolve(cfg.meta) if cfg.meta else None, rate=teacher.rate,
                         joints=list(teacher.skeleton.joint_names))
     subjects = data.subjects(cfg.train_subjects or teacher.info.get("train_subjects") or "train")
-    held = teacher.info.get("validation_clips") or []  # kept out: they validate, tune and calibrate
+    for i, extra in enumerate(cfg.extra_data):
+        other = load_dataset(cfg.resolve(extra), rate=teacher.rate, joints=list(teacher.skeleton.joint_names))
+        names = other.subjects("train")
+        clash = sorted(set(names) & set(data.clips))
+        if clash:
+            raise ConfigError(cfg.source_file, f"extra_data[{i}]", f"{extra}: subjects {clash} are also in {cfg.data}")
+        data = MotionDataset(data.clips | {s: other.clips[s] for s in names}, data.skeleton, data.rate, data.split,
+                             data.source)
+        subjects = subjects + names
+    # kept out: they validate, tune and calibrate (a fine-tuned teacher's own, and its base's it kept out of its mix)
+    held = list(teacher.info.get("validation_clips") or []) + list(teacher.info.get("mix_validation_clips") or [])
     data = data.without(held)
     subjects = [s for s in subjects if s in data.clips]
     sampler = WindowSampler(data, subjects, mcfg.frames)

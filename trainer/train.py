@@ -28,14 +28,24 @@ from edge.model.motion import Normalisation, canonicalise, feature_count, to_fea
 from edge.model.network import ModelConfig, TransFusion
 
 from .config import TrainConfig
-from .data.dataset import DatasetError, MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset
+from .data.dataset import (DatasetError, MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset,
+                           window_frames)
 from .optim import EMA, learning_rate, parameter_groups, pick_device, set_learning_rate
 
 log = logging.getLogger(__name__)
 
 
-def split_validation(dataset: MotionDataset, subjects: list[str], fraction: float, frames: int):
-    """Hold out every k-th long-enough training clip (deterministic) for validation windows."""
+def split_validation(dataset: MotionDataset, subjects: list[str], fraction: float, frames: int,
+                     held_subjects: list[str] | None = None):
+    """Hold out every k-th long-enough training clip (deterministic) for validation windows; or, with
+    ``held_subjects``, those subjects' clips whole (leave-subjects-out)."""
+    if held_subjects:
+        missing = [s for s in held_subjects if s not in subjects]
+        if missing:
+            raise DatasetError(f"validation subjects {missing} are not among the training subjects {subjects}")
+        mk = lambda names: MotionDataset({s: dict(dataset.clips[s]) for s in names}, dataset.skeleton, dataset.rate,
+                                         {}, dataset.source)
+        return mk([s for s in subjects if s not in held_subjects]), mk(held_subjects)
     long = [(s, c) for s, c, clip in dataset.sequences(subjects) if len(clip) > frames]
     if fraction <= 0 or len(long) < 2:
         return dataset, None
@@ -88,7 +98,9 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
                           rng: np.random.Generator) -> tuple[Normalisation, Normalisation]:
     """Statistics of augmented training windows, per feature (time domain) or per DCT coefficient: of the
     diffusion target (the window, or its residual) and of the condition (the padded observation)."""
-    windows = augment(sampler.sample(4096, rng), skeleton, rng, cfg.optim.rotate, cfg.optim.mirror)
+    o = cfg.optim
+    windows = augment(sampler.sample(4096, rng), skeleton, rng, o.rotate, o.mirror, o.scale, o.speed,
+                      maker.cfg.frames)
     feats = maker.features(windows)
     reference = maker.codec.reference(feats[:, : maker.cfg.observed])
     target = feats - reference if cfg.model.target == "residual" else feats
@@ -105,7 +117,8 @@ class MixedSampler:
         self.samplers, self.weights = samplers, np.asarray(weights, np.float64)
 
     @classmethod
-    def of(cls, main, data, dataset, frames: int, cfg) -> MixedSampler:
+    def of(cls, main, data, dataset, frames: int, cfg, exclude: list[str] = ()) -> MixedSampler:
+        """``exclude``: ``SUBJECT/CLIP`` names left out of the mixed datasets (the base model's validation clips)."""
         from edge.typedconfig import ConfigError
 
         samplers, weights = [main], [1.0 - sum(m.weight for m in data.mix)]
@@ -118,9 +131,13 @@ class MixedSampler:
             if list(other.skeleton.parents) != list(dataset.skeleton.parents):
                 raise ConfigError(cfg.source_file, f"data.mix[{i}].path", f"{m.path}: its skeleton's parents differ "
                                   f"from {data.path}'s")
-            samplers.append(WindowSampler(other, other.subjects(m.train_subjects or "train"), frames))
+            subjects = other.subjects(m.train_subjects or "train")
+            kept = other.without(list(exclude))
+            samplers.append(WindowSampler(kept, [s for s in subjects if s in kept.clips], frames))
             weights.append(m.weight)
-            log.info("mixing %s (weight %.2f, %d windows) into %s", m.path, m.weight, len(samplers[-1]), data.path)
+            log.info("mixing %s (weight %.2f, %d windows, %d validation clips of the base left out) into %s", m.path,
+                     m.weight, len(samplers[-1]), sum(len(v) for v in other.clips.values()) -
+                     sum(len(v) for v in kept.clips.values()), data.path)
         return cls(samplers, weights)
 
     def __len__(self) -> int:
@@ -154,10 +171,24 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
                            rate=cfg.model.rate, joints=data.joints)
     subjects = dataset.subjects(data.train_subjects or "train")
     mcfg = ModelConfig.of(cfg.model, feature_count(dataset.skeleton.joints, cfg.model.coordinates))
-    train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames)
-    sampler = WindowSampler(train_set, list(train_set.clips), mcfg.frames)
+    try:
+        train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames,
+                                              data.validation_subjects)
+    except DatasetError as exc:
+        from edge.typedconfig import ConfigError
+
+        raise ConfigError(cfg.source_file, "data.validation_subjects", str(exc)) from None
+    sampled = window_frames(mcfg.frames, cfg.optim.speed)  # longer when the speed augmentation may play it faster
+    sampler = WindowSampler(train_set, list(train_set.clips), sampled)
+    # a fine-tune keeps the base model's validation clips out of the data it mixes in, so that they still
+    # measure what it forgot (and its distillation keeps them out too)
+    base_held = []
+    if cfg.run.init_from and data.mix:
+        from edge.model.checkpoint import load_checkpoint
+
+        base_held = list(load_checkpoint(cfg.resolve(cfg.run.init_from)).info.get("validation_clips") or [])
     if data.mix:
-        sampler = MixedSampler.of(sampler, data, dataset, mcfg.frames, cfg)
+        sampler = MixedSampler.of(sampler, data, dataset, sampled, cfg, exclude=base_held)
     rng = np.random.default_rng(cfg.run.seed)
     heading, skeleton, target = cfg.model.heading, dataset.skeleton, cfg.model.target
     norm, cond_norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(
@@ -241,8 +272,10 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
                 "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
                 "config_values": asdict(cfg), "mix": [asdict(m) for m in data.mix],
                 "metrics": dict(last_metrics),
-                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror},
-                "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v)}
+                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror,
+                                                           "scale": cfg.optim.scale, "speed": cfg.optim.speed},
+                "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v),
+                "mix_validation_clips": sorted(base_held)}
         if provenance is not None:
             info["fine_tuned_from"] = provenance
         ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
@@ -275,8 +308,8 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         o = cfg.optim
         lr = learning_rate(o.lr, it, o.iterations, o.lr_schedule, o.warmup, o.lr_decay, o.lr_decay_every)
         set_learning_rate(opt, lr)
-        windows = augment(sampler.sample(cfg.optim.batch_size, rng), dataset.skeleton, rng, cfg.optim.rotate,
-                          cfg.optim.mirror)
+        windows = augment(sampler.sample(o.batch_size, rng), dataset.skeleton, rng, o.rotate, o.mirror, o.scale,
+                          o.speed, mcfg.frames)
         x0, obs = maker(windows)
         loss = diffusion_loss(model, schedule, x0.to(device), obs.to(device), mcfg.prediction,
                               cfg.optim.condition_drop, generator=gen)

@@ -153,11 +153,37 @@ class WindowSampler:
         return self.frames_all[s[:, None] + np.arange(self.frames)]  # [B, N, J, 3]
 
 
+def window_frames(frames: int, speed: float = 0.0) -> int:
+    """Frames a sampled window needs so that :func:`augment` can play it up to ``1 + speed`` times as fast."""
+    return frames if speed <= 0 else int(np.floor((frames - 1) * (1 + speed))) + 2
+
+
+def change_speed(windows: np.ndarray, frames: int, rng: np.random.Generator, speed: float) -> np.ndarray:
+    """Each window played at a random speed in ``[1 - speed, 1 + speed]`` (linear interpolation), cut to
+    ``frames``: the same motion, done faster or slower. ``windows`` [B, >= window_frames(frames, speed), J, 3]."""
+    if speed <= 0:
+        return windows[:, :frames]
+    v = rng.uniform(1 - speed, 1 + speed, len(windows))
+    t = v[:, None] * np.arange(frames)[None]  # [B, frames] source frame of each output frame
+    i = np.minimum(np.floor(t).astype(np.int64), windows.shape[1] - 2)
+    w = (t - i)[..., None, None].astype(np.float32)
+    rows = np.arange(len(windows))[:, None]
+    return (1 - w) * windows[rows, i] + w * windows[rows, i + 1]
+
+
 def augment(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, rotate: bool = True,
-            mirror: bool = True) -> np.ndarray:
-    """Random rotation about the up axis and left-right mirroring, per window; ``[B, N, J, 3]``."""
-    out = windows.copy()
+            mirror: bool = True, scale: float = 0.0, speed: float = 0.0, frames: int | None = None) -> np.ndarray:
+    """Per window: a random playback speed in ``[1 - speed, 1 + speed]`` (then cut to ``frames``), body size
+    scaled by a random factor in ``[1 - scale, 1 + scale]`` about the first frame's root (taller or smaller
+    people, every bone and step in proportion), left-right mirroring and rotation about the up axis;
+    ``[B, N, J, 3]``."""
+    frames = frames or windows.shape[1]
+    out = change_speed(windows, frames, rng, speed) if speed > 0 or windows.shape[1] != frames else windows.copy()
     b = len(out)
+    if scale > 0:
+        factor = rng.uniform(1 - scale, 1 + scale, b).astype(np.float32)[:, None, None, None]
+        root = out[:, :1, :1]
+        out = root + factor * (out - root)
     up = skeleton.up_index
     h1, h2 = [a for a in range(3) if a != up]  # the two horizontal axes, right-handed order below
     if mirror:
