@@ -15,11 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.app import EdgeApp
-from edge.config import CellConfig
-from edge.typedconfig import from_dict
-from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
-from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
+from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT
+from tests.zenoh_util import Collector, Streamer, start_cell
 
 BASE = "hrc/testcell"
 K = 8
@@ -31,19 +28,10 @@ def run(tmp_path_factory):
     from trainer.data.dataset import load_dataset
 
     tmp = tmp_path_factory.mktemp("pipeline")
-    port = free_port()
-    cfg = from_dict(CellConfig, {
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": "testcell"},
-        "source": {"kind": "zenoh"},
-        # a loaded CI machine can leave the ingest seconds behind during the flood: no track may expire then
-        "filter": {"track_timeout_s": 30.0},
-        "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": K, "rate_hz": 5, "seed": 0},
-        "recording": {"folder": str(tmp / "rec"), "flush_s": 0.25, "prediction_every": 1, "full_predictions": True},
-        "log": {"status_line": False},
-    }, "test")
-    app = EdgeApp(cfg).start()
-    client = open_client(port)
-    wait_connected(client, f"{BASE}/alive/predictor")
+    app, client = start_cell("testcell", {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": K, "rate_hz": 5,
+                                          "seed": 0},
+                             {"folder": str(tmp / "rec"), "flush_s": 0.25, "prediction_every": 1,
+                              "full_predictions": True})
     preds = Collector(client, f"{BASE}/prediction/*")
     status = Collector(client, f"{BASE}/predictor/status")
     data = load_dataset(SAMPLE)

@@ -9,12 +9,9 @@ import time
 import numpy as np
 
 from edge import messages
-from edge.app import EdgeApp
-from edge.config import CellConfig
 from edge.publish import status_message
-from edge.typedconfig import from_dict
-from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
-from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
+from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT
+from tests.zenoh_util import Collector, Streamer, start_cell
 
 BASE = "hrc/crowd"
 
@@ -22,19 +19,9 @@ BASE = "hrc/crowd"
 def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: float, max_batch: int = 8):
     from trainer.data.dataset import load_dataset
 
-    port = free_port()
-    cfg = from_dict(CellConfig, {
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": "crowd"},
-        "source": {"kind": "zenoh"},
-        "filter": {"track_timeout_s": 30.0},
-        "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": hypotheses, "rate_hz": rate_hz,
-                      "seed": 0, "max_batch_tracks": max_batch},
-        "recording": {"enabled": False},
-        "log": {"status_line": False},
-    }, "test")
-    app = EdgeApp(cfg).start()
-    client = open_client(port)
-    wait_connected(client, f"{BASE}/alive/predictor")
+    app, client = start_cell("crowd", {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": hypotheses,
+                                       "rate_hz": rate_hz, "seed": 0, "max_batch_tracks": max_batch},
+                             {"enabled": False})
     preds = Collector(client, f"{BASE}/prediction/*")
     data = load_dataset(SAMPLE)
     clip = data.clips["S35"]["35_02"]

@@ -114,3 +114,27 @@ class Streamer:
     def close(self) -> None:
         for p in self._pubs.values():
             p.undeclare()
+
+
+def start_cell(cell: str, predictor: dict, recording: dict):
+    """A running ``EdgeApp`` with a Zenoh source on a free loopback port, and a client session connected to
+    it: (app, client). ``predictor`` and ``recording`` are those sections of the cell YAML (the predictor
+    must name its checkpoint). Tracks do not expire for 30 s: a loaded CI machine can leave the ingest
+    seconds behind during a flood."""
+    from edge.app import EdgeApp
+    from edge.config import CellConfig
+    from edge.typedconfig import from_dict
+
+    port = free_port()
+    cfg = from_dict(CellConfig, {
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "cell": cell},
+        "source": {"kind": "zenoh"},
+        "filter": {"track_timeout_s": 30.0},
+        "predictor": predictor,
+        "recording": recording,
+        "log": {"status_line": False},
+    }, "test")
+    app = EdgeApp(cfg).start()
+    client = open_client(port)
+    wait_connected(client, f"hrc/{cell}/alive/predictor")
+    return app, client
