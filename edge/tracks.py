@@ -79,11 +79,13 @@ class TrackTable:
                                 f"(limit {cfg.max_age_s} s)", frame.raw, frame.track_id)]
         track = self.tracks.get(frame.track_id)
         faults: list[Fault] = []
+        # when the frame arrived, not when it was processed: a track whose frames wait in the inbox behind a
+        # burst is not gone, and a newcomer judges the others' silence as it stood when it came
+        arrived = min(now, frame.raw.received) if frame.raw is not None else now
         if track is None:
             if not frame.valid.any():  # nothing to start a track from: it would hold a place with no person in it
                 return None, [Fault("no_valid_joint", "a new track's first frame has no valid joint", frame.raw,
                                     frame.track_id)]
-            arrived = min(now, frame.raw.received) if frame.raw is not None else now
             if len(self.tracks) >= cfg.max_tracks and not self._evict_silent(frame.track_id, arrived, events):
                 return None, [Fault("too_many_tracks", f"{len(self.tracks)} tracks already (max_tracks)", frame.raw,
                                     frame.track_id)]
@@ -108,9 +110,7 @@ class TrackTable:
                 events.append(("reset", frame.track_id))
                 log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
         track.last_stamp = frame.stamp
-        # when the frame arrived, not when it was processed: a track whose frames wait in the inbox behind a
-        # burst is not gone
-        track.last_received = min(now, frame.raw.received) if frame.raw is not None else now
+        track.last_received = arrived
         out = track.filter.step(frame.stamp, frame.positions, frame.valid, frame.variance)
         if out.outliers.any():
             faults.append(Fault("outlier", f"joints {np.flatnonzero(out.outliers).tolist()} rejected by the "

@@ -182,11 +182,10 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     sampler = WindowSampler(train_set, list(train_set.clips), sampled)
     # a fine-tune keeps the base model's validation clips out of the data it mixes in, so that they still
     # measure what it forgot (and its distillation keeps them out too)
-    base_held = []
-    if cfg.run.init_from and data.mix:
-        from edge.model.checkpoint import load_checkpoint
+    from edge.model.checkpoint import load_checkpoint
 
-        base_held = list(load_checkpoint(cfg.resolve(cfg.run.init_from)).info.get("validation_clips") or [])
+    base = load_checkpoint(cfg.resolve(cfg.run.init_from)) if cfg.run.init_from else None  # checked below
+    base_held = list(base.info.get("validation_clips") or []) if base is not None and data.mix else []
     if data.mix:
         sampler = MixedSampler.of(sampler, data, dataset, sampled, cfg, exclude=base_held)
     rng = np.random.default_rng(cfg.run.seed)
@@ -199,10 +198,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 
     torch.manual_seed(cfg.run.seed)  # same initial weights on every rank
     net = TransFusion(mcfg).to(device)
-    if cfg.run.init_from:
-        from edge.model.checkpoint import load_checkpoint
-
-        base = load_checkpoint(cfg.resolve(cfg.run.init_from))
+    if base is not None:
         from edge.typedconfig import ConfigError
 
         if base.info.get("distilled_by"):
