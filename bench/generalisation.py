@@ -26,11 +26,18 @@ PY = sys.executable
 # chosen before any run (every sixth of the seventeen training subjects in the metadata's order, from the
 # fourth): held out whole, so validation measures people the runs never saw
 VALIDATION_SUBJECTS = ["S08", "S16", "S60"]
+# each variant is the shipped recipe with these optim / model keys changed: the augmentations, then the
+# recipe's own choices, one at a time (its ablation, rerun here on validation subjects, not test windows)
 VARIANTS = {
     "baseline": {},
-    "scale 0.1": {"scale": 0.1},
-    "speed 0.2": {"speed": 0.2},
-    "scale 0.1 + speed 0.2": {"scale": 0.1, "speed": 0.2},
+    "scale 0.1": {"optim": {"scale": 0.1}},
+    "speed 0.2": {"optim": {"speed": 0.2}},
+    "scale 0.1 + speed 0.2": {"optim": {"scale": 0.1, "speed": 0.2}},
+    "eps prediction": {"model": {"prediction": "eps"}},
+    "heading none": {"model": {"heading": "none"}},
+    "target window": {"model": {"target": "window"}},
+    "no condition rows": {"model": {"condition_rows": False}},
+    "root-relative": {"model": {"coordinates": "root_relative"}},
 }
 METRICS = ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M", "FDE-M")
 
@@ -55,7 +62,8 @@ def main(argv=None) -> int:
         ckpt = here / "model.safetensors"
         cfg = dict(base, data=dict(base["data"], path=str(Path(args.data).resolve()),
                                    validation_subjects=args.validation_subjects),
-                   optim=dict(base["optim"], iterations=args.iterations, **VARIANTS[name]),
+                   model=dict(base["model"], **VARIANTS[name].get("model", {})),
+                   optim=dict(base["optim"], iterations=args.iterations, **VARIANTS[name].get("optim", {})),
                    sampling=dict(base["sampling"], ddim_steps=20),
                    run=dict(base["run"], out=str(here), validate_every=args.iterations, log_every=500))
         cfg["data"].pop("validation_fraction", None)

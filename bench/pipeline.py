@@ -13,7 +13,8 @@ one, like a robot would. Reports per track count:
 - the model call's time inside the pipeline (p50, and tracks per call) against the same call with the
   same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config);
 - the CPU each of the predictor's threads used over the measured seconds (% of one core), its resident
-  memory and peak, and whether any valid frame was lost (frames published vs frames accepted).
+  memory and peak (with its model process: the sum of each process's), and whether any valid frame was lost
+  (frames published vs frames accepted).
 """
 
 from __future__ import annotations
@@ -38,15 +39,29 @@ sys.path.insert(0, str(ROOT))
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
-    """tid -> (OS thread name, CPU seconds so far) of every thread of ``pid``."""
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (edge-predict's model process)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            continue
+    return out
+
+
+def thread_cpu(pid: int, group: str | None = None) -> dict[int, tuple[str, float]]:
+    """tid -> (OS thread name, CPU seconds so far) of every thread of ``pid`` and of its child processes
+    (whose threads are grouped as ``model process``: it runs nothing else)."""
     out = {}
+    for child in children(pid):
+        out |= thread_cpu(child, "model process")
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             stat = (task / "stat").read_text()
         except OSError:  # the thread ended
             continue
-        name = stat[stat.index("(") + 1: stat.rindex(")")]
+        name = group or stat[stat.index("(") + 1: stat.rindex(")")]
         fields = stat[stat.rindex(")") + 2:].split()
         out[int(task.name)] = (name, (int(fields[11]) + int(fields[12])) / TICK)
     return out
@@ -58,7 +73,7 @@ def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]
     groups: dict[str, float] = collections.defaultdict(float)
     for tid, (name, cpu) in after.items():
         used = cpu - before.get(tid, (name, 0.0))[1]
-        group = name if name.startswith("edge-") else \
+        group = name if name.startswith("edge-") or name == "model process" else \
             "zenoh" if name.split("-")[0] in ("rx", "tx", "app", "net", "acc", "zenoh") else "other"
         groups[group] += used
     total = sum(groups.values())
@@ -67,8 +82,13 @@ def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]
 
 
 def memory_mb(pid: int) -> tuple[float, float]:
+    """Resident memory and its peak, MB, of ``pid`` and its child processes together."""
     fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
-    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+    rss, peak = int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+    for child in children(pid):
+        more = memory_mb(child)
+        rss, peak = rss + more[0], peak + more[1]
+    return rss, peak
 
 
 def run_once(args, tracks: int) -> dict:
@@ -168,7 +188,8 @@ def rate_while_tracked(stamps: list[float], longer_than: float = 1.2) -> float:
 
 
 def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
-    """p50 ms of ``PredictStage.run`` alone (this process, the predictor's config) per batch of tracks."""
+    """p50 ms of ``PredictStage.run`` alone (from this process, the predictor's config: its model in its own
+    process by default, as in the pipeline) per batch of tracks."""
     from edge.config import load_config
     from edge.predict import PredictionJob, PredictStage
     from edge.replay import load_npz_clips
@@ -180,7 +201,7 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
                             f"recording: {{enabled: false}}\nsource: {{kind: zenoh}}\n")
         stage = PredictStage.from_config(load_config(cfg_file))
     clip = load_npz_clips(ROOT / "edge/assets/demo_clips.npz", "S02")[0][0]  # 50 Hz, the model's frame
-    h = stage.predictor.observed
+    h = stage.checkpoint.model.observed
     out = {}
     for b in sorted(set(batches)):
         jobs = [PredictionJob(f"t{i}", 0.0, clip[10 * i: 10 * i + h]) for i in range(b)]
@@ -191,6 +212,7 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
             stage.run(jobs)
             times.append(time.perf_counter() - t0)
         out[b] = float(np.percentile(times, 50) * 1e3)
+    stage.close()
     return out
 
 

@@ -23,22 +23,32 @@ from .tracks import TrackTable
 from .swap import ModelSlot
 from .threads import start_thread
 from .view import LiveView
+from .worker import ModelHost
 
 log = logging.getLogger("edge")
 
 
 class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
-        self.cfg, stage = cfg, PredictStage.from_config(cfg)  # the model: checkpoint, sampling, threads
-        self.models = ModelSlot(cfg, stage)  # which model serves (hot swaps keep skeleton, rate and window)
-        self.ckpt, self.predictor, self.rotation = stage.checkpoint, stage.predictor, stage.rotation
+        self.cfg = cfg
+        self.host = ModelHost(cfg.predictor.threads) if cfg.predictor.process else None  # the models' process
+        try:
+            self._build(cfg, PredictStage.from_config(cfg, self.host), session)  # checkpoint, sampling
+        except BaseException:
+            if self.host is not None:
+                self.host.close()  # no model process is left behind by a configuration error
+            raise
+
+    def _build(self, cfg: CellConfig, stage: PredictStage, session: zenoh.Session | None) -> None:
+        self.models = ModelSlot(cfg, stage, self.host)  # which model serves (hot swaps keep skeleton, rate, window)
+        self.ckpt, self.rotation = stage.checkpoint, stage.rotation
         self.model_joints = list(self.ckpt.skeleton.joint_names)
         self.decoder = FrameDecoder.from_config(cfg, self.model_joints, self.rotation)
         self.inbox = Inbox.from_config(cfg.ingest)
-        p, step = self.predictor, 1.0 / self.predictor.rate
-        self.tracks = TrackTable(len(self.model_joints), p.observed, p.rate, cfg.filter, p.horizon * step + 0.5)
-        self.scorer = SelfScorer(p.horizon, step, lambda: self.models.stage.envelope)  # tracks retain its truth
-        self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, p.rate)
+        m, rate = self.ckpt.model, self.ckpt.rate
+        self.tracks = TrackTable(len(self.model_joints), m.observed, rate, cfg.filter, m.horizon / rate + 0.5)
+        self.scorer = SelfScorer(m.horizon, 1.0 / rate, lambda: self.models.stage.envelope)  # tracks keep its truth
+        self.scheduler = PredictionScheduler(cfg.predictor.rate_hz, cfg.predictor.max_batch_tracks, rate)
         self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
         self.recorder = self.publisher = self.source = self.tap = self.ros2 = self.view = None  # built by start()
@@ -57,7 +67,7 @@ class EdgeApp:
         self.session = self.session or open_session(cfg)
         self.recorder = open_recorder(cfg, self.ckpt, self.models.stage.model_id) if cfg.recording.enabled else None
         on_raw = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes, cfg.ingest.kept_payload_bytes)
-        self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.predictor.rate, self.rotation)
+        self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.ckpt.rate, self.rotation)
         self.ros2 = Ros2Bridge.open(cfg, self.session, on_raw)  # None unless ros2.enabled
         self.publisher = Publisher(self.session, base, ros2=self.ros2, per_track_keys=cfg.ros2.per_track_keys)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
@@ -108,6 +118,9 @@ class EdgeApp:
         self.running.clear()
         for t in self.threads:
             t.join(10)
+        self.models.close()
+        if self.host is not None:
+            self.host.close()  # the models' process
         for closing in (self.view, self.ros2, self.publisher, self.recorder):
             if closing is not None:
                 closing.close()

@@ -156,6 +156,9 @@ class PredictorSection(SamplingOverrides):
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
+    # the model in a process of its own (edge/worker.py): its own GIL, so the ingest thread's Python never
+    # slows a model call; false: in edge-predict's process
+    process: bool = True
     # tracks per model call when the model is behind (while it keeps up, one per call): a call of 4 tracks
     # costs about what 4 calls of one cost in the network (bench/predict.py), and saves their Python overhead
     max_batch_tracks: int = 8

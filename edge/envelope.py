@@ -51,7 +51,11 @@ class Envelope:
 
     def __call__(self, hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``[B, K, F, J, 3]`` -> (mean ``[B, F, J, 3]``, radius ``[B, F, J]``)."""
-        mean, spread_ = spread(hypotheses)
+        return self.of_spread(*spread(hypotheses))
+
+    def of_spread(self, mean: np.ndarray, spread_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same from the hypotheses' mean and spread (:func:`~edge.model.calibration.spread`), computed where
+        the hypotheses were (the model's process)."""
         if self.calibration is None:
             return mean, spread_
         return mean, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32))

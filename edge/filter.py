@@ -47,29 +47,38 @@ class FilterOutput:
 
 
 class JointFilter:
+    """The state lies component-major (``_x`` [order, 3J], ``_P`` [order, order, 3J]) so that every step is a
+    few operations on contiguous rows; ``x`` and ``P`` are filterpy's per-coordinate views of it."""
+
     def __init__(self, joints: int, cfg: FilterSection):
         self.joints, self.cfg = joints, cfg
         self.order = 2 if cfg.motion_model == "constant_velocity" else 3
         self.r = cfg.measurement_std**2
-        self.x: np.ndarray | None = None  # [3J, order]
-        self.P: np.ndarray | None = None  # [3J, order, order]
+        self._r = np.full(3 * joints, self.r)  # the measurement variance when a frame gives none
+        self._x: np.ndarray | None = None  # [order, 3J]
+        self._P: np.ndarray | None = None  # [order, order, 3J]
         self.t: float | None = None
         self.seen = np.zeros(joints, bool)
         self.rejections = np.zeros(joints, int)
 
-    def _initial_cov(self, pos_var: np.ndarray) -> np.ndarray:
-        n = len(pos_var)
-        P = np.zeros((n, self.order, self.order))
-        P[:, 0, 0] = pos_var
-        P[:, 1, 1] = INITIAL_VELOCITY_VAR
-        if self.order == 3:
-            P[:, 2, 2] = INITIAL_ACCEL_VAR
-        return P
+    @property
+    def x(self) -> np.ndarray | None:
+        """[3J, order]: each coordinate's state (a view)."""
+        return None if self._x is None else self._x.T
+
+    @property
+    def P(self) -> np.ndarray | None:
+        """[3J, order, order]: each coordinate's covariance (a view)."""
+        return None if self._P is None else self._P.transpose(2, 0, 1)
 
     def _reset_coords(self, coords: np.ndarray, z: np.ndarray, pos_var: np.ndarray) -> None:
-        self.x[coords] = 0.0
-        self.x[coords, 0] = z
-        self.P[coords] = self._initial_cov(pos_var)
+        self._x[:, coords] = 0.0
+        self._x[0, coords] = z
+        self._P[:, :, coords] = 0.0
+        self._P[0, 0, coords] = pos_var
+        self._P[1, 1, coords] = INITIAL_VELOCITY_VAR
+        if self.order == 3:
+            self._P[2, 2, coords] = INITIAL_ACCEL_VAR
 
     def step(self, t: float, positions: np.ndarray, valid: np.ndarray, measurement_var: np.ndarray | None = None
              ) -> FilterOutput:
@@ -77,16 +86,15 @@ class JointFilter:
         j = self.joints
         valid = valid.astype(bool) & np.isfinite(positions).all(axis=1)
         z = positions.reshape(-1).astype(np.float64)
-        r = np.full(3 * j, self.r) if measurement_var is None else np.repeat(np.maximum(measurement_var, 1e-8), 3)
-        outliers = np.zeros(j, bool)
-        reinit = np.zeros(j, bool)
-        if self.x is None:
+        r = self._r if measurement_var is None else np.repeat(np.maximum(measurement_var, 1e-8), 3)
+        outliers, reinit = np.zeros(j, bool), np.zeros(j, bool)
+        if self._x is None:
             if not valid.any():
                 return FilterOutput(np.full((j, 3), np.nan), np.full(j, np.inf), outliers, reinit)
             centroid = positions[valid].mean(axis=0)
             start = np.where(valid[:, None], positions, centroid[None, :]).reshape(-1)
-            self.x = np.zeros((3 * j, self.order))
-            self.P = np.zeros((3 * j, self.order, self.order))
+            self._x = np.zeros((self.order, 3 * j))
+            self._P = np.zeros((self.order, self.order, 3 * j))
             self._reset_coords(np.arange(3 * j), start, np.where(np.repeat(valid, 3), r, UNSEEN_POSITION_VAR))
             self.seen = valid.copy()
             self.t = t
@@ -95,45 +103,51 @@ class JointFilter:
         dt = max(t - self.t, 1e-6)
         self.t = t
         Q = process_noise(dt, self.order, self.cfg.process_std**2)
+        x, P = self._x, self._P
         if self.order == 2:  # F P F^T + Q written out for F = [[1, dt], [0, 1]]: the same numbers, fewer calls
-            x, P = self.x, self.P
-            x[:, 0] += dt * x[:, 1]
-            P[:, 0, 0] += dt * (P[:, 0, 1] + P[:, 1, 0] + dt * P[:, 1, 1])
-            P[:, 0, 1] += dt * P[:, 1, 1]
-            P[:, 1, 0] += dt * P[:, 1, 1]
-            P += Q
+            x[0] += dt * x[1]
+            P[0, 0] += dt * (P[0, 1] + P[1, 0] + dt * P[1, 1])
+            P[0, 1] += dt * P[1, 1]
+            P[1, 0] += dt * P[1, 1]
+            P += Q[:, :, None]
         else:
             F = transition(dt, self.order)
-            self.x = self.x @ F.T
-            self.P = F @ self.P @ F.T + Q
+            self._x = x = F @ x
+            self._P = P = np.einsum("ab,bcn,dc->adn", F, P, F) + Q[:, :, None]
 
         first = valid & ~self.seen  # first measurement of a joint: take it as it is
         if first.any():
             coords = np.flatnonzero(np.repeat(first, 3))
             self._reset_coords(coords, z[coords], r[coords])
             self.seen |= first
-        measured = valid & ~first
+            measured = valid & ~first
+        else:
+            measured = valid
         if measured.any():
-            y = z - self.x[:, 0]
-            s = self.P[:, 0, 0] + r
+            y = z - x[0]
+            s = P[0, 0] + r
             d2 = (y * y / s).reshape(j, 3).sum(axis=1)
             gate = measured & (d2 > self.cfg.gate_sigma**2)
-            self.rejections = np.where(gate, self.rejections + 1, np.where(measured, 0, self.rejections))
-            reinit = gate & (self.rejections >= self.cfg.reinit_after)
-            outliers = gate & ~reinit
-            if reinit.any():
-                coords = np.flatnonzero(np.repeat(reinit, 3))
-                self._reset_coords(coords, z[coords], r[coords])
-                self.rejections[reinit] = 0
+            if gate.any():
+                self.rejections = np.where(gate, self.rejections + 1, np.where(measured, 0, self.rejections))
+                reinit = gate & (self.rejections >= self.cfg.reinit_after)
+                outliers = gate & ~reinit
+                if reinit.any():
+                    coords = np.flatnonzero(np.repeat(reinit, 3))
+                    self._reset_coords(coords, z[coords], r[coords])
+                    self.rejections[reinit] = 0
+                use = np.repeat(measured & ~gate, 3)
+            else:
+                self.rejections[measured] = 0
+                use = np.repeat(measured, 3)
             # the update on every coordinate at once, with a gain of zero where nothing is measured (no
             # fancy indexing: a frame costs a fixed, small number of array operations)
-            use = np.repeat(measured & ~gate, 3)
-            K = self.P[:, :, 0] * (use / s)[:, None]  # [3J, order]
-            self.x += K * np.where(use, y, 0.0)[:, None]
-            self.P -= K[:, :, None] * self.P[:, 0, None, :]
+            K = P[:, 0] * (use / s)  # [order, 3J]
+            x += K * np.where(use, y, 0.0)
+            P -= K[:, None, :] * P[0][None, :, :]
         return self._output(outliers, reinit)
 
     def _output(self, outliers, reinit) -> FilterOutput:
-        pos = self.x[:, 0].reshape(self.joints, 3)
-        var = self.P[:, 0, 0].reshape(self.joints, 3).mean(axis=1)
+        pos = self._x[0].reshape(self.joints, 3)
+        var = self._P[0, 0].reshape(self.joints, 3).mean(axis=1)
         return FilterOutput(pos.astype(np.float32), var.astype(np.float32), outliers, reinit)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import messages
+from .messages.skeleton_cdr import CdrError, SkeletonReader
 
 TRACK_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")  # always with fullmatch: '$' would accept a final newline
 MAX_KEY_BYTES = 256  # a longer key cannot be ours; refused before anything else looks at it
@@ -332,6 +333,7 @@ class FrameDecoder:
         self.take = np.array([mapped.index(n) for n in self.model_joints])
         self.prefix = f"{self.base}/skeleton/"
         self.expected = list(self.input_joints)
+        self.reader = SkeletonReader(self.expected)  # the configured names take its fast path
         if self.max_payload_bytes is None:
             self.max_payload_bytes = frame_size_limit(self.expected)
 
@@ -374,10 +376,10 @@ class FrameDecoder:
             return None, [Fault("oversized", f"{raw.size} bytes on {raw.key}, over the limit of "
                                 f"{self.max_payload_bytes} (ingest.max_payload_bytes); not decoded", raw, key_track)]
         try:
-            msg = messages.decode(raw.payload, messages.SKELETON_FRAME)
-        except messages.MessageError as exc:
-            return None, [Fault("malformed", f"{len(raw.payload)} bytes on {raw.key}: {escape(str(exc), 200)}", raw,
-                                key_track)]
+            msg = self.reader.read(raw.payload)
+        except CdrError as exc:
+            return None, [Fault("malformed", f"{len(raw.payload)} bytes on {raw.key}: not a CDR SkeletonFrame: "
+                                f"{escape(str(exc), 200)}", raw, key_track)]
         track = msg.track_id
         if ros:  # one topic carries every track: the message names its own, checked as a whole string
             if not TRACK_ID.fullmatch(track):
@@ -386,11 +388,11 @@ class FrameDecoder:
         elif track != key_track:
             return None, [Fault("unknown_track", f"track_id {escape(track)} does not match the key's track "
                                 f"{key_track!r}", raw, key_track)]
-        names = list(msg.joint_names)
         j = len(self.expected)
-        if len(names) != j:
+        names = msg.joint_names  # None: the configured ones, byte for byte
+        if names is not None and len(names) != j:
             return None, [Fault("joint_count", f"{len(names)} joint names, expected {j}", raw, track)]
-        if names != self.expected:
+        if names is not None and names != self.expected:
             wrong = [f"{i}:{escape(a, 32)}!={b!r}" for i, (a, b) in enumerate(zip(names, self.expected)) if a != b][:4]
             return None, [Fault("joint_names", f"joint names differ from the configured ones at {', '.join(wrong)}",
                                 raw, track)]
@@ -400,16 +402,16 @@ class FrameDecoder:
         if len(msg.valid) != j or len(msg.variance) not in (0, j):
             return None, [Fault("malformed", f"valid has {len(msg.valid)} and variance {len(msg.variance)} entries "
                                 f"for {j} joints", raw, track)]
-        t = messages.seconds(msg.header.stamp)
-        pos = np.asarray(msg.positions, np.float32).reshape(j, 3)[self.take]
-        valid = (np.asarray(msg.valid)[self.take] != 0)
-        variance = np.asarray(msg.variance, np.float32)[self.take] if len(msg.variance) else None
+        t = messages.from_ns(msg.sec * messages.NS_PER_S + msg.nanosec)
+        pos = msg.positions.reshape(j, 3)[self.take]
+        valid = msg.valid[self.take] != 0
+        variance = msg.variance[self.take] if len(msg.variance) else None
         finite = np.isfinite(pos).all(axis=1)
         bad = valid & ~finite
         if bad.any():
             faults.append(Fault("nan", f"non-finite coordinates at joints {self._names(bad)}; used as missing", raw,
                                 track, refused=False))
-        absurd = valid & finite & (np.abs(np.nan_to_num(pos)) > self.max_abs_coordinate).any(axis=1)
+        absurd = valid & finite & (np.abs(pos) > self.max_abs_coordinate).any(axis=1)  # NaN compares false
         if absurd.any():
             faults.append(Fault("absurd", f"|coordinate| > {self.max_abs_coordinate} m at joints "
                                 f"{self._names(absurd)}; used as missing", raw, track, refused=False))

@@ -79,33 +79,43 @@ def predict_loop(running: threading.Event, scheduler: PredictionScheduler, track
     step = scheduler.step
     while running.is_set():
         try:
-            stage = models.stage  # the serving model, for this round (a hot swap takes effect at the next)
-            due = scheduler.due(time.monotonic(), tracks.ready())
-            jobs = scheduler.jobs(tracks.windows(due)) if due else []
-            if not jobs:
+            with models.serving() as stage:  # the serving model, for this round (a hot swap: at the next)
+                busy = _round(stage, scheduler, tracks, publisher, tap, status, scorer, joint_names, frame_id, step,
+                              view)
+            if not busy:
                 time.sleep(0.002)
-                continue
-            results = stage.run(jobs)
-            done, wall = time.monotonic(), time.time()
-            status.computed(wall, results[0].compute_s, len(results))
-            for r in results:
-                msg = prediction_message(r, joint_names, step, frame_id, stage.model_id, stage.envelope.guarantee)
-                payload = messages.encode(msg, messages.PREDICTION)
-                key, att = publisher.put_prediction(r.track_id, payload)
-                sent = messages.from_ns(att.source_timestamp)
-                status.predicted(sent, sent - r.stamp, r.track_id)
-                tap.prediction(key, payload, att, msg)
-                recorded = tap.wants_scene(r.track_id, wall)
-                newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None
-                if newest is not None and recorded:
-                    tap.scene(r, newest, 1.0 / step, wall)
-                if view is not None:
-                    view.prediction(r, newest, wall)
-            scheduler.finished(results, done)
-            scorer.submit(results)
         except Exception as exc:
             _internal(status, "predict", exc)
             time.sleep(0.1)
+
+
+def _round(stage, scheduler: PredictionScheduler, tracks: TrackTable, publisher: Publisher, tap: RecordTap,
+           status: Status, scorer: SelfScorer, joint_names: list[str], frame_id: str, step: float, view) -> bool:
+    """One round of the predict loop: the due tracks' windows -> the model -> published, recorded, scored.
+    False when no track was due."""
+    due = scheduler.due(time.monotonic(), tracks.ready())
+    jobs = scheduler.jobs(tracks.windows(due)) if due else []
+    if not jobs:
+        return False
+    results = stage.run(jobs)
+    done, wall = time.monotonic(), time.time()
+    status.computed(wall, results[0].compute_s, len(results))
+    for r in results:
+        msg = prediction_message(r, joint_names, step, frame_id, stage.model_id, stage.envelope.guarantee)
+        payload = messages.encode(msg, messages.PREDICTION)
+        key, att = publisher.put_prediction(r.track_id, payload)
+        sent = messages.from_ns(att.source_timestamp)
+        status.predicted(sent, sent - r.stamp, r.track_id)
+        tap.prediction(key, payload, att, msg)
+        recorded = tap.wants_scene(r.track_id, wall)
+        newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None
+        if newest is not None and recorded:
+            tap.scene(r, newest, 1.0 / step, wall)
+        if view is not None:
+            view.prediction(r, newest, wall)
+    scheduler.finished(results, done)
+    scorer.submit(results)
+    return True
 
 
 def score_loop(running: threading.Event, scorer: SelfScorer, tracks: TrackTable, status: Status,

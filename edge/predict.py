@@ -16,8 +16,9 @@ from .files import sha256_of
 from .ingest import CellRotation
 from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from .model.predictor import MotionPredictor, SamplingConfig
+from .model.predictor import SamplingConfig
 from .typedconfig import ConfigError
+from .worker import HostedModel, InProcessModel, ModelHost, ModelSpec
 
 log = logging.getLogger(__name__)
 
@@ -49,25 +50,32 @@ class PredictionResult:
 
 
 class PredictStage:
-    def __init__(self, predictor: MotionPredictor, hypotheses: int, rotation: CellRotation,
-                 seed: int | None = None, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None):
-        self.predictor, self.hypotheses = predictor, hypotheses
-        self.rotation = rotation
-        self.generator = torch.Generator()
-        self.generator.manual_seed(seed if seed is not None else int(time.time_ns() % 2**62))
-        self.checkpoint: Checkpoint = predictor.ckpt
+    """The serving model (a checkpoint, its sampling, and the call: :mod:`edge.worker`, in its own process by
+    default) and the envelope of its hypotheses."""
+
+    def __init__(self, checkpoint: Checkpoint, sampling: SamplingConfig, model, hypotheses: int,
+                 rotation: CellRotation, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None):
+        self.checkpoint, self.sampling, self.model = checkpoint, sampling, model
+        self.hypotheses, self.rotation = hypotheses, rotation
         self.model_id = model_id  # how predictions name the model (checkpoint_id)
         self.max_batch = max_batch  # the most windows one call will get (the scheduler's batch)
-        self.envelope = envelope or Envelope(checkpoint_calibration(self.checkpoint), predictor.horizon)
+        self.envelope = envelope or Envelope(checkpoint_calibration(checkpoint), checkpoint.model.horizon)
+        self._own_host: ModelHost | None = None  # a model process made for this stage alone (from_config)
 
     @classmethod
-    def from_config(cls, cfg: CellConfig) -> PredictStage:
+    def from_config(cls, cfg: CellConfig, host: ModelHost | None = None) -> PredictStage:
         """The cell's model: its checkpoint (an unusable one is a configuration error), its sampling with the
-        cell's overrides, and torch's thread count."""
+        cell's overrides, torch's thread count, and where it runs: loaded into ``host`` (the app's model
+        process), or, with ``predictor.process`` and no host, into a host of its own that ``close`` ends."""
         p = cfg.predictor
         path = cfg.resolve(p.checkpoint)
         try:
-            ckpt = load_checkpoint(path)
+            model_id = checkpoint_id(path) if path.is_file() else None  # named by what is loaded, even if the
+            ckpt = load_checkpoint(path)  # file is replaced meanwhile (a swap's build takes seconds after this)
+            if checkpoint_id(path) != model_id:
+                raise CheckpointError(f"{path} was replaced while it was being loaded")
+        except OSError as exc:
+            raise ConfigError(cfg.source_file, "predictor.checkpoint", f"{path}: {exc}") from None
         except CheckpointError as exc:
             raise ConfigError(cfg.source_file, "predictor.checkpoint", str(exc)) from None
         try:
@@ -78,29 +86,37 @@ class PredictStage:
             log.warning("%s has no calibration (trainer calibrate): radius90 holds 90%% of the hypotheses, with no "
                         "promise about the truth", path.name)
         torch.set_num_threads(p.threads)
-        sampling = SamplingConfig.for_checkpoint(ckpt, p)
+        sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
+        spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62))
+        own = ModelHost(p.threads) if p.process and host is None else None
         try:
-            predictor = MotionPredictor(ckpt, sampling)  # p: the cell's overrides
-        except ImportError as exc:
-            raise ConfigError(cfg.source_file, "predictor.backend", f"{sampling.backend}: {exc} (pip install onnxruntime "
-                              f"onnx, or backend: torch)") from None
+            model = (host or own).load(spec) if p.process else InProcessModel(spec)
+        except BaseException as exc:
+            if own is not None:
+                own.close()
+            if isinstance(exc, ImportError):
+                raise ConfigError(cfg.source_file, "predictor.backend", f"{sampling.backend}: {exc} (pip install "
+                                  f"onnxruntime onnx, or backend: torch)") from None
+            raise
         envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
                             p.envelope_scale)
-        return cls(predictor, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), p.seed,
-                   checkpoint_id(path), min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
+        stage = cls(ckpt, sampling, model, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis),
+                    model_id, min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
+        stage._own_host = own
+        return stage
 
     def describe(self) -> str:
-        s = self.predictor.sampling
+        s, where = self.sampling, "own process" if isinstance(self.model, HostedModel) else "in process"
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
-                f"{s.ddim_steps} steps, {s.backend}; envelope {self.envelope.guarantee})")
+                f"{s.ddim_steps} steps, {s.backend}, {where}; envelope {self.envelope.guarantee})")
 
     def warm_up(self, batch: int | None = None) -> float:
         """One call at the largest batch the scheduler will make: the allocator reaches its working set at
         start-up, not in the middle of a session (flat memory, no first-time latency spike). Seconds taken."""
         t0, batch = time.perf_counter(), batch or self.max_batch
         joints = len(self.checkpoint.skeleton.joint_names)
-        window = np.random.default_rng(0).normal(0.0, 0.3, (batch, self.predictor.observed, joints, 3))
-        self.predictor.predict(window.astype(np.float32), self.hypotheses, torch.Generator().manual_seed(0))
+        window = np.random.default_rng(0).normal(0.0, 0.3, (batch, self.checkpoint.model.observed, joints, 3))
+        self.model(window.astype(np.float32), self.hypotheses)
         return time.perf_counter() - t0
 
     def run(self, jobs: list[PredictionJob]) -> list[PredictionResult]:
@@ -108,12 +124,19 @@ class PredictStage:
             return []
         t0 = time.perf_counter()
         observed = np.stack([j.window for j in jobs])
-        warm = all(j.previous is not None for j in jobs) and self.predictor.sampling.warm_start_step > 0
+        warm = all(j.previous is not None for j in jobs) and self.sampling.warm_start_step > 0
         previous = np.stack([j.previous for j in jobs]) if warm else None
         shift = np.array([j.shift for j in jobs]) if warm else 0
-        hyps = self.predictor.predict(observed, self.hypotheses, self.generator, previous=previous, shift=shift)
+        hyps, mean, spread_ = self.model(observed, self.hypotheses, previous, shift)
         cell = self.rotation.to_cell(hyps)
-        mean, radius = self.envelope(cell)
+        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_)  # distances do not turn
         dt = time.perf_counter() - t0
         return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1])
                 for i, j in enumerate(jobs)]
+
+    def close(self) -> None:
+        """Unload the model (and end its process if it was this stage's own); the envelope and the metadata
+        stay readable."""
+        self.model.close()
+        if self._own_host is not None:
+            self._own_host.close()

@@ -29,6 +29,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from . import messages
+from .messages import skeleton_cdr
 from .threads import name_this_thread
 from .config import CellConfig, RecordingSection
 from .ingest import CellRotation, Fault, RawMessage, escape
@@ -337,6 +338,7 @@ class RecordTap:
         self.recorder, self.cfg, self.base, self.frame_id = recorder, cfg, base, frame_id
         self.model_joints, self.parents, self.rotation = list(model_joints), list(parents), rotation
         self._all_valid = np.ones(len(self.model_joints), np.uint8)
+        self._names_block = skeleton_cdr.names_block(self.model_joints)  # every filtered frame's joint names
         self._scene_due: dict[str, float] = {}
 
     def _put(self, topic: str, schema: str, data: bytes, log_time: float, publish_time: float | None = None,
@@ -364,10 +366,10 @@ class RecordTap:
 
     def filtered(self, track_id: str, stamp: float, positions: np.ndarray, variance: np.ndarray, now: float) -> None:
         if self.recorder and self.cfg.filtered:
-            msg = messages.skeleton_frame(stamp, track_id, self.model_joints, self.rotation.to_cell(positions),
-                                          self._all_valid, variance, self.frame_id)
-            self._put(f"/{self.base}/filtered/{track_id}", messages.SKELETON_FRAME,
-                      messages.encode(msg, messages.SKELETON_FRAME), now, stamp)
+            sec, nanosec = divmod(messages.to_ns(stamp), messages.NS_PER_S)
+            payload = skeleton_cdr.write(sec, nanosec, self.frame_id, track_id, self._names_block,
+                                         self.rotation.to_cell(positions), self._all_valid, variance)
+            self._put(f"/{self.base}/filtered/{track_id}", messages.SKELETON_FRAME, payload, now, stamp)
 
     def prediction(self, key: str, payload: bytes, attachment: messages.Attachment, msg=None) -> None:
         """A published prediction (``payload``, and ``msg``, its message before encoding): as published with

@@ -15,6 +15,7 @@ in the status (``model_error``) and in the query's reply. Every prediction names
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -53,12 +54,16 @@ def incompatibility(old: PredictStage, new: PredictStage) -> str | None:
 
 
 class ModelSlot:
-    def __init__(self, cfg, stage: PredictStage):
+    def __init__(self, cfg, stage: PredictStage, host=None):
         self.cfg, self._stage = cfg, stage
+        self.host = host  # the model process new models are loaded into (None: each stage has its own, or none)
         self.path = cfg.resolve(cfg.predictor.checkpoint)
         self._seen = _signature(self.path)
         self._serving = self.path.read_bytes()  # the serving checkpoint, for the gate once its file is replaced
         self._lock = threading.Lock()  # one swap at a time
+        self._use_lock = threading.Lock()  # guards _users and _retired: who still calls which stage
+        self._users: dict[int, int] = {}  # id(stage) -> rounds in progress with it
+        self._retired: list[PredictStage] = []  # replaced stages whose process ends once their last round has
         self.swaps = 0
         self.error = ""  # why the last request was refused ("" after a swap)
         self.history: list[dict] = []  # every request: when, why, result
@@ -66,6 +71,42 @@ class ModelSlot:
     @property
     def stage(self) -> PredictStage:
         return self._stage
+
+    @contextlib.contextmanager
+    def serving(self):
+        """The serving stage for one round of the predict loop: a swap during the round retires the old stage
+        (its model process ends) only when the round is over."""
+        with self._use_lock:
+            stage = self._stage
+            self._users[id(stage)] = self._users.get(id(stage), 0) + 1
+        try:
+            yield stage
+        finally:
+            with self._use_lock:
+                self._users[id(stage)] -= 1
+                if not self._users[id(stage)]:
+                    del self._users[id(stage)]
+            self._close_retired()
+
+    def _switch(self, new: PredictStage) -> None:
+        with self._use_lock:
+            self._retired.append(self._stage)
+            self._stage = new
+        self._close_retired()
+
+    def _close_retired(self) -> None:
+        with self._use_lock:
+            idle = [s for s in self._retired if id(s) not in self._users]
+            self._retired = [s for s in self._retired if id(s) in self._users]
+        for stage in idle:  # off the calling thread: ending a process may take a moment
+            threading.Thread(target=stage.close, name="model-retire", daemon=True).start()
+
+    def close(self) -> None:
+        """End every model process: the serving one's and any retired one's (at shutdown)."""
+        with self._use_lock:
+            stages, self._retired = [self._stage, *self._retired], []
+        for stage in stages:
+            stage.close()
 
     def request(self, reason: str) -> dict:
         """Load the configured checkpoint beside the serving one and swap it in if it is usable."""
@@ -75,7 +116,7 @@ class ModelSlot:
             old = self._stage
             candidate = self.path.read_bytes() if self.path.is_file() else b""
             try:
-                new = PredictStage.from_config(self.cfg)
+                new = PredictStage.from_config(self.cfg, self.host)
                 why = incompatibility(old, new)
             except ConfigError as exc:
                 new, why = None, str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
@@ -85,13 +126,15 @@ class ModelSlot:
                 why = self._gate(new, candidate)
             if why is None:
                 new.warm_up()
-                self._stage = new  # the predict loop takes it at its next round
+                self._switch(new)  # the predict loop takes it at its next round
                 self._serving = candidate
                 self.swaps, self.error = self.swaps + 1, ""
                 log.info("model swapped (%s) in %.2f s: %s -> %s", reason, time.time() - t0, old.model_id,
                          new.model_id)
                 result = {"result": "swapped", "model": new.model_id, "previous": old.model_id}
             else:
+                if new is not None:
+                    new.close()
                 self.error = f"{self.path.name} refused ({reason}): {why}"
                 log.warning("model swap refused: %s; still serving %s", self.error, old.model_id)
                 result = {"result": "refused", "model": old.model_id, "why": why}

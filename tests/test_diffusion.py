@@ -73,6 +73,28 @@ def test_sampler_shapes_and_determinism(sampler_cls):
     assert torch.isfinite(a).all()
 
 
+@pytest.mark.parametrize("per_coefficient", [False, True])
+@pytest.mark.parametrize("target", ["window", "residual"])
+def test_observed_frames_are_replaced_in_dct_space_as_in_the_time_domain(per_coefficient, target):
+    """The guidance's closed form (one [L, L] product) equals decoding, replacing the observed frames and
+    encoding again, for both normalisations; decoding only the future equals slicing the whole window."""
+    cfg = ModelConfig(observed=10, horizon=30, dct_rows=12, features=6, width=32, heads=4, depth=2, ff_width=64)
+    g = torch.Generator().manual_seed(3)
+    shape = (cfg.dct_rows, cfg.features) if per_coefficient else (cfg.features,)
+    norm = Normalisation((torch.randn(shape, generator=g) * 0.5).numpy(), (torch.rand(shape, generator=g) + 0.5).numpy())
+    codec = MotionCodec(cfg, norm, target)
+    x, known = torch.randn(4, 7, cfg.dct_rows, cfg.features, generator=g), torch.randn(4, 1, cfg.dct_rows, cfg.features,
+                                                                                     generator=g)
+    frames = codec.decode(x)
+    frames[..., : cfg.observed, :] = codec.decode(known.expand_as(x))[..., : cfg.observed, :]
+    expected = codec.encode(frames)
+    assert torch.allclose(codec.replace_observed(x, known), expected, atol=1e-5)
+    assert not torch.allclose(codec.replace_observed(x, known, 4), expected, atol=1e-3)  # the frame count is used
+    observed = torch.randn(4, cfg.observed, cfg.features, generator=g)
+    assert torch.allclose(codec.decode_future(x, observed), codec.decode_window(x, observed)[..., cfg.observed:, :],
+                          atol=1e-5)
+
+
 def test_observation_guidance_pins_the_observed_frames():
     """With a full DCT basis the replacement is exact: guided samples reproduce the observation, unguided do not."""
     cfg, net, codec, obs, obs_dct = _setup("x0", dct_rows=40)

@@ -204,3 +204,46 @@ def test_onnxruntime_backend_predicts_what_torch_predicts(tiny_checkpoint):
         b = onnx.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
         assert a.shape == b.shape == (tracks, 6, ckpt.model.horizon, ckpt.skeleton.joints, 3)
         assert np.abs(a - b).max() < 1e-4
+
+
+@pytest.mark.parametrize("coordinates", ["global", "root_relative"])
+@pytest.mark.parametrize("heading", ["none", "canonical"])
+@pytest.mark.parametrize("target", ["window", "residual"])
+@pytest.mark.parametrize("per_coefficient", [False, True])
+def test_positions_are_decoded_on_dct_rows_as_frame_by_frame(coordinates, heading, target, per_coefficient):
+    """The predictor's fused decode (tree, rotation and time decode on the L rows, one offset per window) gives
+    the positions of decoding every frame, making them positions and turning them back, in every layout."""
+    from edge.model.motion import canonicalise
+
+    sk = Skeleton(("Hip", "RHip", "LHip", "Spine"), (-1, 0, 0, 0))
+    features = 12 if coordinates == "global" else 9
+    cfg = small(features=features)
+    g = np.random.default_rng(1)
+    shape = (cfg.dct_rows, features) if per_coefficient else (features,)
+    norm = Normalisation(g.normal(0, 0.3, shape).astype(np.float32), g.uniform(0.5, 1.5, shape).astype(np.float32))
+    ckpt = Checkpoint(cfg, sk, 50.0, coordinates, norm, TransFusion(cfg).state_dict(), {}, heading, target)
+    p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=1))
+    obs = torch.as_tensor(g.normal(0, 0.3, (3, cfg.observed, 4, 3)).astype(np.float32))
+    R = None
+    if heading == "canonical":
+        obs, R = canonicalise(obs, cfg.observed, sk)
+    feats, anchor = p._window_features(obs)
+    coeffs = torch.as_tensor(g.normal(0, 1, (3, 7, cfg.dct_rows, features)).astype(np.float32))
+    expected = from_features(p.codec.decode_window(coeffs, feats)[..., cfg.observed:, :], anchor[:, None, :], coordinates)
+    if R is not None:
+        expected = expected @ R[:, None, None]
+    got = p._positions(coeffs, feats, anchor, R)
+    assert got.shape == (3, 7, cfg.horizon, 4, 3)
+    np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("quantile", [0.0, 0.5, 0.9, 1.0])
+def test_envelope_is_the_mean_and_numpys_quantile_of_the_distances(quantile):
+    from edge.model.motion import envelope
+
+    h = np.random.default_rng(int(quantile * 10)).normal(0, 1, (3, 50, 7, 4, 3)).astype(np.float32)
+    mean, radius = envelope(h, quantile)
+    expected = np.quantile(np.linalg.norm(h - h.mean(axis=1, keepdims=True), axis=-1), quantile, axis=1)
+    np.testing.assert_allclose(mean, h.mean(axis=1), atol=1e-6)
+    np.testing.assert_allclose(radius, expected, atol=1e-5)
+    assert radius.shape == (3, 7, 4) and radius.dtype == np.float32

@@ -44,10 +44,22 @@ class _Affine:
             return (to_dct(frames, self.basis) - self.mean) / self.std
         return to_dct((frames - self.mean) / self.std, self.basis)
 
-    def decode(self, coeffs: torch.Tensor) -> torch.Tensor:
+    def decode(self, coeffs: torch.Tensor, basis: torch.Tensor | None = None) -> torch.Tensor:
+        """DCT rows -> frames; ``basis`` (columns of ``self.basis``) decodes only those frames."""
+        basis = self.basis if basis is None else basis
         if self.per_coefficient:
-            return from_dct(coeffs * self.std + self.mean, self.basis)
-        return from_dct(coeffs, self.basis) * self.std + self.mean
+            return from_dct(coeffs * self.std + self.mean, basis)
+        return from_dct(coeffs, basis) * self.std + self.mean
+
+    def replace_frames(self, coeffs: torch.Tensor, known: torch.Tensor, projector: torch.Tensor) -> torch.Tensor:
+        """``encode(decode(coeffs) with some frames taken from decode(known))`` without leaving DCT space:
+        the rows of the basis are orthonormal, so with ``projector`` = the basis restricted to those frames
+        times its transpose (``[L, L]``) it is ``coeffs + projector (known - coeffs)``, in the normalised space
+        of either normalisation (per feature: the affine map commutes with the time axis; per coefficient:
+        the gap is scaled by ``std`` on the way and back)."""
+        if self.per_coefficient:
+            return coeffs + torch.matmul(projector, (known - coeffs) * self.std) / self.std
+        return coeffs + torch.matmul(projector, known - coeffs)
 
 
 class MotionCodec:
@@ -57,6 +69,7 @@ class MotionCodec:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         self.cfg, self.target = cfg, target
         self.basis = dct_basis(cfg.frames, cfg.dct_rows)
+        self._projectors: dict[int, torch.Tensor] = {}  # frames -> projector (replace_observed)
         self.x = _Affine(norm, self.basis)
         self.c = _Affine(condition_norm or norm, self.basis)
 
@@ -64,6 +77,7 @@ class MotionCodec:
         """A copy whose basis and normalisation live on ``device`` (for sampling with the network on a GPU)."""
         moved = copy.copy(self)
         moved.basis, moved.x, moved.c = self.basis.to(device), self.x.to(device), self.c.to(device)
+        moved._projectors = {n: m.to(device) for n, m in self._projectors.items()}
         return moved
 
     # the diffusion space (what guidance replaces in): encode/decode of target frames
@@ -72,6 +86,17 @@ class MotionCodec:
 
     def decode(self, coeffs: torch.Tensor) -> torch.Tensor:
         return self.x.decode(coeffs)
+
+    def replace_observed(self, coeffs: torch.Tensor, known: torch.Tensor, frames: int | None = None) -> torch.Tensor:
+        """Diffusion samples whose first ``frames`` (default: the observed ones) are those of ``known`` (same
+        space, broadcast): what ``encode`` of ``decode(coeffs)`` with those frames replaced by
+        ``decode(known)``'s gives, as one ``[L, L]`` product instead of three passes over every frame."""
+        frames = self.cfg.observed if frames is None else frames
+        projector = self._projectors.get(frames)
+        if projector is None:
+            part = dct_basis(self.cfg.frames, self.cfg.dct_rows, torch.float64)[:, :frames]
+            projector = self._projectors[frames] = (part @ part.T).to(self.basis.dtype).to(self.basis.device)
+        return self.x.replace_frames(coeffs, known, projector)
 
     def reference(self, observed: torch.Tensor) -> torch.Tensor:
         """The observation padded with its last frame: ``[..., N, D]`` (the zero of the residual target)."""
@@ -90,6 +115,28 @@ class MotionCodec:
             ref = self.reference(observed)
             frames = frames + (ref.unsqueeze(-3) if frames.dim() > ref.dim() else ref)
         return frames
+
+    def decode_future(self, coeffs: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+        """``decode_window(coeffs, observed)[..., observed:, :]``, decoding only the future frames."""
+        frames = self.x.decode(coeffs, self.future_basis)
+        if self.target == "residual":  # the padded observation's future part: the last observed frame
+            last = observed[..., -1:, :]
+            frames = frames + (last.unsqueeze(-3) if frames.dim() > last.dim() else last)
+        return frames
+
+    def future_parts(self, coeffs: torch.Tensor, observed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``decode_future`` in two parts, ``from_dct(rows, future_basis) + offset``: ``rows`` (``[..., K, L, D]``,
+        linear in the samples, still ``L`` rows) and ``offset`` (``[..., 1, F, D]``, the same for every sample of
+        a window: the normalisation's and the target's share). Whatever is linear in the frames (the joints'
+        tree, a rotation) can then be applied to ``L`` rows and one offset instead of ``F`` frames per sample."""
+        rows = coeffs * self.x.std
+        offset = self.decode_future(coeffs.new_zeros(coeffs.shape[:-3] + (1,) + coeffs.shape[-2:]), observed)
+        return rows, offset
+
+    @property
+    def future_basis(self) -> torch.Tensor:
+        """The DCT basis restricted to the future frames: ``[L, F]``."""
+        return self.basis[:, self.cfg.observed:]
 
     def condition(self, observed: torch.Tensor) -> torch.Tensor:
         """The network's condition: DCT rows of the padded observation ``[..., L, D]``."""

@@ -115,8 +115,9 @@ def sampling_steps(total: int, steps: int, spacing: str = "trailing") -> list[in
 
 @dataclass
 class Guidance:
-    """The paper's noisy-observation guidance (Eq. 11). ``codec`` maps the network's DCT rows to feature
-    frames and back (``decode``/``encode``); ``observed`` is the number of observed frames."""
+    """The paper's noisy-observation guidance (Eq. 11): the observed frames of the sample are replaced by the
+    observation noised to the step's level. ``codec`` (:class:`~edge.model.codec.MotionCodec`) does the
+    replacing in DCT space (``replace_observed``); ``observed`` is the number of observed frames."""
 
     codec: object  # edge.model.codec.MotionCodec (anything with encode/decode)
     observed: int  # H
@@ -129,9 +130,7 @@ class Guidance:
         else:
             noise = _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
             known = alpha_bar.sqrt() * observed_dct + (1 - alpha_bar).sqrt() * noise
-        frames = self.codec.decode(x)
-        frames[..., : self.observed, :] = self.codec.decode(known)[..., : self.observed, :]
-        return self.codec.encode(frames)
+        return self.codec.replace_observed(x, known, self.observed)
 
 
 class Sampler:

@@ -206,23 +206,22 @@ class Normalisation:
 
 
 def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
-    """Per-joint, per-frame mean of ``[..., K, F, J, 3]`` hypotheses and the radius holding ``quantile`` of them."""
-    mean = hypotheses.mean(axis=-4)
-    d = hypotheses - np.expand_dims(mean, -4)
-    distance = np.sqrt(np.einsum("...i,...i->...", d, d))  # [..., K, F, J]
-    return mean, quantile_along(np.moveaxis(distance, -3, -1), quantile)
+    """Per-joint, per-frame mean of ``[..., K, F, J, 3]`` hypotheses and the radius holding ``quantile`` of them
+    (``np.quantile``'s linear interpolation between two order statistics over the K distances). In torch, on
+    the array's memory: its reductions and top-k run on torch's threads over the hypothesis axis as it lies
+    (numpy's partition needed that axis moved last, a copy of every distance), about twice as fast."""
+    import torch
 
-
-def quantile_along(values: np.ndarray, q: float) -> np.ndarray:
-    """``np.quantile(values, q, axis=-1)`` (its default, linear interpolation) by partial sorting of the two
-    order statistics it needs: several times faster for the envelope's [F, J, K] (no full sort, no axis moves)."""
-    n = values.shape[-1]
-    h = (n - 1) * q
-    lo = int(np.floor(h))
-    hi = min(lo + 1, n - 1)
-    part = np.partition(values, [lo, hi], axis=-1)
-    a, b = part[..., lo], part[..., hi]
-    return a + (b - a) * (h - lo)
+    h = torch.from_numpy(np.ascontiguousarray(hypotheses))
+    mean = h.mean(dim=-4)
+    distance = torch.linalg.vector_norm(h - mean.unsqueeze(-4), dim=-1)  # [..., K, F, J]
+    k = distance.shape[-3]
+    at = (k - 1) * quantile
+    lo = int(np.floor(at))
+    hi = min(lo + 1, k - 1)
+    top = torch.topk(distance, k - lo, dim=-3).values  # the k - lo largest, descending: index k - 1 - i is the
+    a, b = top.select(-3, k - 1 - lo), top.select(-3, k - 1 - hi)  # i-th smallest (0-based)
+    return mean.numpy(), (a + (b - a) * (at - lo)).numpy()
 
 
 def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> np.ndarray:
@@ -236,8 +235,11 @@ def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> n
         return hypotheses
     start = 2 * observed[:, -1] - observed[:, -2]  # [B, J, 3]
     offset = start[:, None] - hypotheses[:, :, 0]  # [B, K, J, 3]
-    weight = np.clip(1.0 - np.arange(hypotheses.shape[2], dtype=hypotheses.dtype) / frames, 0.0, 1.0)
-    return hypotheses + offset[:, :, None] * weight[:, None, None]
+    n = min(frames, hypotheses.shape[2])  # the weight is zero from frame ``frames`` on
+    weight = (1.0 - np.arange(n, dtype=hypotheses.dtype) / frames)
+    out = hypotheses.copy()
+    out[:, :, :n] += offset[:, :, None] * weight[:, None, None]
+    return out
 
 
 @functools.lru_cache(maxsize=16)

@@ -76,11 +76,23 @@ class MotionPredictor:
             init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
         coeffs = self.sampler.sample(self.net, condition, hypotheses, generator, init=init, start_step=start,
                                      known=known)
-        future = self.codec.decode_window(coeffs, feats)[..., self.cfg.observed:, :]
-        positions = from_features(future, anchor[:, None, :], self.ckpt.coordinates)
+        return self._continue_observed(self._positions(coeffs, feats, anchor, R).numpy(),
+                                       np.asarray(observed, np.float32))
+
+    def _positions(self, coeffs: torch.Tensor, feats: torch.Tensor, anchor: torch.Tensor, R: torch.Tensor | None):
+        """Samples ``[B, K, L, D]`` -> future positions ``[B, K, F, J, 3]`` in the input's frame: the decoded
+        future's features made positions (``from_features``) and turned back from the canonical heading. All of
+        it is linear but for a per-window offset, so it runs on the ``L`` DCT rows of each sample and on one
+        offset per window, and only the final time decode touches every frame of every hypothesis."""
+        rows, offset = self.codec.future_parts(coeffs, feats)
+        coordinates = self.ckpt.coordinates
+        rows = from_features(rows, torch.zeros_like(anchor)[:, None, :], coordinates)  # linear: no anchor
+        offset = from_features(offset, anchor[:, None, :], coordinates)  # [B, 1, F, J, 3]
         if R is not None:
-            positions = positions @ R[:, None, None]
-        return self._continue_observed(positions.numpy(), np.asarray(observed, np.float32))
+            rows, offset = rows @ R[:, None, None], offset @ R[:, None, None]
+        b, k, n, j, _ = rows.shape
+        future = torch.matmul(self.codec.future_basis.T, rows.reshape(b, k, n, j * 3))
+        return (future.view(b, k, -1, j, 3) + offset)
 
     def _continue_observed(self, hypotheses: np.ndarray, observed: np.ndarray) -> np.ndarray:
         """No jump at the start, and the person's own bones (``anchor_frames``, ``keep_bones``)."""

@@ -1,0 +1,215 @@
+"""The model call, in this process or in a process of its own (``predictor.process``, on by default).
+
+Both are callables ``model(observed [B, H, J, 3], hypotheses, previous, shift) -> (hypotheses [B, K, F, J, 3],
+mean [B, F, J, 3], spread [B, F, J])`` in the model's frame (``spread``: the radius holding 90% of the
+hypotheses, which the envelope calibrates), so :class:`~edge.predict.PredictStage` cannot tell them apart.
+
+Why a process: in ``edge-predict`` the ingest thread decodes, filters and records every input frame in
+Python, ~500 a second with four people at 120 Hz, while the predict thread samples. Both need Python's
+GIL, so each waited for the other (the model call took 1.3-1.7x its time alone, ``bench/pipeline.py``).
+A :class:`ModelHost` is one child process (``multiprocessing``, spawn) with a GIL of its own, started once
+(importing torch there takes a few seconds of CPU, which a running cell must not pay at every swap). Models
+are loaded into it (the loaded checkpoint is handed over, not its file, so it serves what the parent
+checked), called, and unloaded; a swap loads the new model beside the serving one. A host whose process
+died is started again, with its models, at the next request (a call in flight when it died fails: the
+predict loop counts an ``internal`` fault and goes on).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import multiprocessing
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .model.calibration import spread
+from .model.checkpoint import Checkpoint
+from .model.predictor import MotionPredictor, SamplingConfig
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 120.0  # importing torch on a loaded machine
+CALL_TIMEOUT_S = 120.0  # one call of the largest batch, or a load (an ONNX export), with margin
+
+
+class ModelProcessError(RuntimeError):
+    """The model's process could not start or stopped answering (the message says how)."""
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What a model needs, in a form a child process can be handed (the checkpoint pickles with its tensors)."""
+
+    checkpoint: Checkpoint
+    sampling: SamplingConfig
+    seed: int
+
+
+class InProcessModel:
+    """The model called in the calling thread (``predictor.process: false``)."""
+
+    def __init__(self, spec: ModelSpec):
+        self.predictor = MotionPredictor(spec.checkpoint, spec.sampling)
+        self.generator = torch.Generator()
+        self.generator.manual_seed(spec.seed)
+
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
+        hyps = self.predictor.predict(observed, hypotheses, self.generator, previous=previous, shift=shift)
+        return (hyps, *spread(hyps))
+
+    def close(self) -> None:
+        pass
+
+
+class ModelHost:
+    """A child process that holds models and answers calls to them, one request at a time."""
+
+    def __init__(self, threads: int):
+        self.threads = threads
+        self._lock = threading.Lock()
+        self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
+        self._process = self._conn = None
+        self._specs: dict[int, ModelSpec] = {}  # what is loaded, to load again into a restarted process
+        self._keys = itertools.count(1)
+        self.restarts = 0
+        self._start()
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    def load(self, spec: ModelSpec) -> HostedModel:
+        """Build ``spec``'s model in the host; a setting the model cannot take raises as in this process
+        (ValueError; ImportError for a backend that is not installed)."""
+        key = next(self._keys)
+        with self._lock:
+            self._request(("load", key, spec))
+            self._specs[key] = spec
+        return HostedModel(self, key)
+
+    def call(self, key: int, observed: np.ndarray, hypotheses: int, previous, shift):
+        with self._lock:
+            return self._request(("call", key, np.ascontiguousarray(observed, np.float32), hypotheses, previous,
+                                  shift))
+
+    def unload(self, key: int) -> None:
+        with self._lock:
+            if self._specs.pop(key, None) is not None and self._process is not None:
+                self._request(("unload", key))
+
+    def close(self) -> None:
+        with self._lock:
+            self._specs.clear()
+            self._end()
+
+    def _start(self) -> None:
+        parent, child = self._ctx.Pipe()
+        process = self._ctx.Process(target=_serve, args=(child, self.threads), name="edge-model", daemon=True)
+        t0 = time.monotonic()
+        process.start()
+        child.close()
+        self._process, self._conn = process, parent
+        try:
+            self._receive(START_TIMEOUT_S, "start")
+        except BaseException:
+            self._end()
+            raise
+        log.info("model process %d started in %.1f s", process.pid, time.monotonic() - t0)
+
+    def _request(self, request):
+        """Send one request and return its answer. A process found dead is started again first, with every
+        model loaded so far; one that dies during the request fails it (and is started at the next)."""
+        if self._process is None or not self._process.is_alive():
+            code = None if self._process is None else self._process.exitcode
+            self._end()
+            self.restarts += 1
+            log.warning("model process ended (exit code %s): starting it again with its %d models", code,
+                        len(self._specs))
+            self._start()
+            for key, spec in self._specs.items():
+                self._exchange(("load", key, spec))
+        try:
+            return self._exchange(request)
+        except (ModelProcessError, OSError, EOFError) as exc:
+            self._end()  # the next request starts a new one
+            raise ModelProcessError(f"the model's process failed: {exc}") from None
+
+    def _exchange(self, request):
+        self._conn.send(request)
+        reply = self._receive(CALL_TIMEOUT_S, request[0])
+        if reply[0] == "ok":
+            return reply[1]
+        kind, detail = reply[1], reply[2]
+        if kind in ("ImportError", "ModuleNotFoundError"):
+            raise ImportError(detail)
+        if kind == "ValueError":  # e.g. a sampling setting the checkpoint cannot take, as in this process
+            raise ValueError(detail)
+        raise RuntimeError(f"the model's process raised {kind}: {detail}")
+
+    def _receive(self, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        while not self._conn.poll(0.5):
+            if not self._process.is_alive():
+                raise ModelProcessError(f"it exited (code {self._process.exitcode}) during a {what}")
+            if time.monotonic() > deadline:
+                raise ModelProcessError(f"it did not answer a {what} within {timeout:g} s")
+        return self._conn.recv()
+
+    def _end(self) -> None:
+        process, conn, self._process, self._conn = self._process, self._conn, None, None
+        if process is None:
+            return
+        try:
+            conn.send(None)
+        except (OSError, ValueError):
+            pass
+        process.join(5)
+        if process.is_alive():
+            process.kill()
+            process.join(5)
+        conn.close()
+
+
+class HostedModel:
+    """One model loaded in a :class:`ModelHost`, as a callable; ``close`` unloads it."""
+
+    def __init__(self, host: ModelHost, key: int):
+        self.host, self.key = host, key
+
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
+        return self.host.call(self.key, observed, hypotheses, previous, shift)
+
+    def close(self) -> None:
+        self.host.unload(self.key)
+
+
+def _serve(conn, threads: int) -> None:  # the child process
+    for sig in (signal.SIGINT, signal.SIGHUP):  # the parent decides when this process ends (and swaps on SIGHUP)
+        signal.signal(sig, signal.SIG_IGN)
+    torch.set_num_threads(threads)
+    models: dict[int, InProcessModel] = {}
+    conn.send(("ok", None))
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if request is None:
+            return
+        try:
+            answer = None
+            if request[0] == "load":
+                models[request[1]] = InProcessModel(request[2])
+            elif request[0] == "unload":
+                models.pop(request[1], None)
+            else:
+                answer = models[request[1]](*request[2:])
+            conn.send(("ok", answer))
+        except Exception as exc:  # one bad request is answered, not fatal
+            conn.send(("error", type(exc).__name__, str(exc)))

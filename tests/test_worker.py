@@ -1,0 +1,72 @@
+"""The model's own process (edge/worker.py): the same hypotheses as in this process, a second model beside the
+first, a dead process started again with its models, settings refused as they are in this process."""
+
+import dataclasses
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from edge.model.checkpoint import load_checkpoint
+from edge.model.predictor import SamplingConfig
+from edge.worker import InProcessModel, ModelHost, ModelSpec
+
+
+@pytest.fixture(scope="module")
+def host():
+    h = ModelHost(1)
+    yield h
+    h.close()
+
+
+def _window(ckpt, tracks=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3)).astype(np.float32)
+
+
+def test_a_hosted_model_predicts_what_the_same_model_predicts_here(host, tiny_checkpoint):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=7)
+    hosted, local = host.load(spec), InProcessModel(spec)
+    for tracks in (1, 3):  # the same seed, the same sequence of calls: the same random stream
+        window = _window(ckpt, tracks, tracks)
+        a, b = hosted(window, 6), local(window, 6)
+        assert a[0].shape == (tracks, 6, ckpt.model.horizon, ckpt.skeleton.joints, 3)
+        assert a[1].shape == (tracks, ckpt.model.horizon, ckpt.skeleton.joints, 3)
+        assert a[2].shape == (tracks, ckpt.model.horizon, ckpt.skeleton.joints)
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x, y, atol=1e-5)
+    other = host.load(dataclasses.replace(spec, seed=8))  # a second model beside the first (a swap's)
+    assert not np.allclose(other(_window(ckpt), 6)[0], hosted(_window(ckpt), 6)[0])
+    other.close()
+    with pytest.raises(RuntimeError, match="KeyError"):
+        other(_window(ckpt), 6)  # unloaded
+
+
+def test_a_setting_the_model_cannot_take_is_refused_as_in_this_process(host, tiny_checkpoint):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    bad = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=5000), 0)
+    with pytest.raises(ValueError, match="warm_start_step"):
+        InProcessModel(bad)
+    with pytest.raises(ValueError, match="warm_start_step"):
+        host.load(bad)
+    good = host.load(ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), 0))
+    assert good(_window(ckpt), 2)[0].shape[1] == 2  # the host still serves
+
+
+def test_a_killed_model_process_is_started_again_with_its_models(tiny_checkpoint):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    host = ModelHost(1)
+    try:
+        model = host.load(ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), 0))
+        model(_window(ckpt), 2)
+        first = host.pid
+        os.kill(first, signal.SIGKILL)
+        time.sleep(0.5)
+        assert model(_window(ckpt), 2)[0].shape[1] == 2  # the next call starts it again, the model reloaded
+        assert host.pid != first and host.restarts == 1
+    finally:
+        host.close()
+    assert host.pid is None
