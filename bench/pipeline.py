@@ -40,12 +40,19 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 
 def children(pid: int) -> list[int]:
-    """The child processes of ``pid`` (edge-predict's model process)."""
+    """edge-predict's model process: its children started by multiprocessing's spawn (not the resource
+    tracker that multiprocessing may start beside it)."""
     out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for task in tasks:
         try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
+            for child in (task / "children").read_text().split():
+                if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                    out.append(int(child))
+        except OSError:  # a thread or a child that ended meanwhile
             continue
     return out
 
@@ -56,7 +63,11 @@ def thread_cpu(pid: int, group: str | None = None) -> dict[int, tuple[str, float
     out = {}
     for child in children(pid):
         out |= thread_cpu(child, "model process")
-    for task in Path(f"/proc/{pid}/task").iterdir():
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:  # the process ended
+        return out
+    for task in tasks:
         try:
             stat = (task / "stat").read_text()
         except OSError:  # the thread ended

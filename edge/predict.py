@@ -98,10 +98,17 @@ class PredictStage:
                 raise ConfigError(cfg.source_file, "predictor.backend", f"{sampling.backend}: {exc} (pip install "
                                   f"onnxruntime onnx, or backend: torch)") from None
             raise
-        envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
-                            p.envelope_scale)
-        stage = cls(ckpt, sampling, model, p.hypotheses, CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis),
-                    model_id, min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
+        try:
+            envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
+                                p.envelope_scale)
+            stage = cls(ckpt, sampling, model, p.hypotheses,
+                        CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), model_id,
+                        min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
+        except BaseException:
+            model.close()
+            if own is not None:
+                own.close()
+            raise
         stage._own_host = own
         return stage
 

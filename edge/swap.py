@@ -8,7 +8,10 @@ asking thread, while predictions go on: it must be a usable checkpoint of the sa
 names and order), rate, observed window and horizon; with ``predictor.swap_gate.data`` set, ``trainer
 compare`` of the serving and the new checkpoint on those datasets must promote it (run beside the
 predictor, at a lower priority); it is warmed up, then the reference is swapped, so
-the next prediction is the new model's. The tracks' filters and histories, the scheduler's state and
+the next prediction is the new model's. In the model process (edge/worker.py) the new model is loaded
+beside the serving one; the process answers one request at a time, so the load (tens of milliseconds for
+torch; the export, seconds, for ``backend: onnxruntime``) and a one-track warm-up call delay one of the
+serving model's calls. The old model is unloaded once the round that used it is over. The tracks' filters and histories, the scheduler's state and
 the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
 in the status (``model_error``) and in the query's reply. Every prediction names its model (``model``).
 """
@@ -26,7 +29,7 @@ import threading
 import time
 from pathlib import Path
 
-from .predict import PredictStage
+from .predict import PredictStage, checkpoint_id
 from .typedconfig import ConfigError
 
 log = logging.getLogger(__name__)
@@ -61,6 +64,7 @@ class ModelSlot:
         self._seen = _signature(self.path)
         self._serving = self.path.read_bytes()  # the serving checkpoint, for the gate once its file is replaced
         self._lock = threading.Lock()  # one swap at a time
+        self._closed = False
         self._use_lock = threading.Lock()  # guards _users and _retired: who still calls which stage
         self._users: dict[int, int] = {}  # id(stage) -> rounds in progress with it
         self._retired: list[PredictStage] = []  # replaced stages whose process ends once their last round has
@@ -102,39 +106,53 @@ class ModelSlot:
             threading.Thread(target=stage.close, name="model-retire", daemon=True).start()
 
     def close(self) -> None:
-        """End every model process: the serving one's and any retired one's (at shutdown)."""
-        with self._use_lock:
-            stages, self._retired = [self._stage, *self._retired], []
-        for stage in stages:
-            stage.close()
+        """At shutdown: unload every model (the serving one and any retired one); swaps are refused from now
+        on (a swap under way finishes first)."""
+        with self._lock:
+            self._closed = True
+            with self._use_lock:
+                stages, self._retired = [self._stage, *self._retired], []
+            for stage in stages:
+                stage.close()
 
     def request(self, reason: str) -> dict:
         """Load the configured checkpoint beside the serving one and swap it in if it is usable."""
         with self._lock:
+            if self._closed:
+                return {"result": "refused", "model": self._stage.model_id, "why": "the predictor is stopping"}
             t0 = time.time()
             self._seen = _signature(self.path)
-            old = self._stage
+            old, new, switched = self._stage, None, False
             candidate = self.path.read_bytes() if self.path.is_file() else b""
             try:
-                new = PredictStage.from_config(self.cfg, self.host)
-                why = incompatibility(old, new)
-            except ConfigError as exc:
-                new, why = None, str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
-            if why is None and new.model_id == old.model_id:
-                why = "it is the model already serving"
-            if why is None and self.cfg.predictor.swap_gate.data:
-                why = self._gate(new, candidate)
-            if why is None:
-                new.warm_up()
-                self._switch(new)  # the predict loop takes it at its next round
+                if self.path.is_file() and checkpoint_id(self.path) == old.model_id:
+                    why = "it is the model already serving"  # known before anything is loaded
+                else:
+                    try:
+                        new = PredictStage.from_config(self.cfg, self.host)
+                        why = incompatibility(old, new)
+                    except ConfigError as exc:
+                        why = str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
+                if why is None and new.model_id == old.model_id:
+                    why = "it is the model already serving"
+                if why is None and self.cfg.predictor.swap_gate.data:
+                    why = self._gate(new, candidate)
+                if why is None:
+                    # in the shared model process a call of one track is warm-up enough (the allocator already
+                    # holds the serving model's working set), and it delays the serving model's calls least
+                    new.warm_up(1 if self.host is not None else None)
+                    self._switch(new)  # the predict loop takes it at its next round
+                    switched = True
+            finally:
+                if new is not None and not switched:
+                    new.close()  # a refused (or failed) candidate leaves nothing loaded
+            if switched:
                 self._serving = candidate
                 self.swaps, self.error = self.swaps + 1, ""
                 log.info("model swapped (%s) in %.2f s: %s -> %s", reason, time.time() - t0, old.model_id,
                          new.model_id)
                 result = {"result": "swapped", "model": new.model_id, "previous": old.model_id}
             else:
-                if new is not None:
-                    new.close()
                 self.error = f"{self.path.name} refused ({reason}): {why}"
                 log.warning("model swap refused: %s; still serving %s", self.error, old.model_id)
                 result = {"result": "refused", "model": old.model_id, "why": why}

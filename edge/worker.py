@@ -17,6 +17,7 @@ predict loop counts an ``internal`` fault and goes on).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import multiprocessing
@@ -40,6 +41,14 @@ CALL_TIMEOUT_S = 120.0  # one call of the largest batch, or a load (an ONNX expo
 
 class ModelProcessError(RuntimeError):
     """The model's process could not start or stopped answering (the message says how)."""
+
+
+class _Answered(Exception):
+    """An error the child process answered with (its process is sound: the request itself failed)."""
+
+    def __init__(self, error: Exception):
+        super().__init__(str(error))
+        self.error = error
 
 
 @dataclass(frozen=True)
@@ -77,6 +86,7 @@ class ModelHost:
         self._process = self._conn = None
         self._specs: dict[int, ModelSpec] = {}  # what is loaded, to load again into a restarted process
         self._keys = itertools.count(1)
+        self._closed = False
         self.restarts = 0
         self._start()
 
@@ -100,13 +110,18 @@ class ModelHost:
 
     def unload(self, key: int) -> None:
         with self._lock:
-            if self._specs.pop(key, None) is not None and self._process is not None:
+            if self._specs.pop(key, None) is not None and self._alive():  # a dead process holds nothing
                 self._request(("unload", key))
 
     def close(self) -> None:
+        """End the process; the host refuses every request from now on (it is never started again)."""
         with self._lock:
+            self._closed = True
             self._specs.clear()
             self._end()
+
+    def _alive(self) -> bool:
+        return self._process is not None and self._process.is_alive()
 
     def _start(self) -> None:
         parent, child = self._ctx.Pipe()
@@ -124,33 +139,44 @@ class ModelHost:
 
     def _request(self, request):
         """Send one request and return its answer. A process found dead is started again first, with every
-        model loaded so far; one that dies during the request fails it (and is started at the next)."""
-        if self._process is None or not self._process.is_alive():
-            code = None if self._process is None else self._process.exitcode
-            self._end()
-            self.restarts += 1
-            log.warning("model process ended (exit code %s): starting it again with its %d models", code,
-                        len(self._specs))
-            self._start()
-            for key, spec in self._specs.items():
-                self._exchange(("load", key, spec))
+        model loaded so far (each with a new seed: the restart does not replay the random stream). Whatever
+        goes wrong but an error the child answered (a pipe, a timeout, a failed reload, an interrupt) ends
+        the process, so the next request starts a fresh one rather than read a stale answer."""
+        if self._closed:
+            raise ModelProcessError("the model process was closed")
         try:
+            if not self._alive():
+                code = None if self._process is None else self._process.exitcode
+                self._end()
+                self.restarts += 1
+                log.warning("model process ended (exit code %s): starting it again with its %d models", code,
+                            len(self._specs))
+                self._start()
+                for key, spec in self._specs.items():
+                    self._exchange(("load", key, dataclasses.replace(spec, seed=spec.seed + self.restarts)),
+                                   reload=True)
             return self._exchange(request)
-        except (ModelProcessError, OSError, EOFError) as exc:
-            self._end()  # the next request starts a new one
-            raise ModelProcessError(f"the model's process failed: {exc}") from None
+        except _Answered as answered:
+            raise answered.error from None
+        except BaseException as exc:
+            self._end()
+            if isinstance(exc, Exception):
+                raise ModelProcessError(f"the model's process failed: {type(exc).__name__}: {exc}") from None
+            raise
 
-    def _exchange(self, request):
+    def _exchange(self, request, reload: bool = False):
         self._conn.send(request)
         reply = self._receive(CALL_TIMEOUT_S, request[0])
         if reply[0] == "ok":
             return reply[1]
         kind, detail = reply[1], reply[2]
+        if reload:  # a model that loaded before and not now: the process is not sound
+            raise ModelProcessError(f"reloading a model failed: {kind}: {detail}")
         if kind in ("ImportError", "ModuleNotFoundError"):
-            raise ImportError(detail)
+            raise _Answered(ImportError(detail))
         if kind == "ValueError":  # e.g. a sampling setting the checkpoint cannot take, as in this process
-            raise ValueError(detail)
-        raise RuntimeError(f"the model's process raised {kind}: {detail}")
+            raise _Answered(ValueError(detail))
+        raise _Answered(RuntimeError(f"the model's process raised {kind}: {detail}"))
 
     def _receive(self, timeout: float, what: str):
         deadline = time.monotonic() + timeout
@@ -190,7 +216,9 @@ class HostedModel:
 
 
 def _serve(conn, threads: int) -> None:  # the child process
-    for sig in (signal.SIGINT, signal.SIGHUP):  # the parent decides when this process ends (and swaps on SIGHUP)
+    # the parent decides when this process ends (it swaps on SIGHUP; a service manager's SIGTERM to the whole
+    # group must not end it under the parent's last round: the parent ends it, or its pipe's EOF does)
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     torch.set_num_threads(threads)
     models: dict[int, InProcessModel] = {}
