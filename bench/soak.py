@@ -72,10 +72,15 @@ print(json.dumps(sent), flush=True)
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """Resident MB of ``pid`` and its model process (bench/pipeline.py's ``children``) together."""
+    from pipeline import children
+
+    total = float("nan")
+    for one in [pid, *children(pid)]:
+        for line in Path(f"/proc/{one}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total = (0.0 if total != total else total) + int(line.split()[1]) / 1024
+    return total
 
 
 def main(argv=None) -> int:
