@@ -13,7 +13,6 @@ loop goes on.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import sys
 import threading
@@ -27,6 +26,7 @@ from .schedule import PredictionScheduler
 from .score import SelfScorer
 from .status import Status
 from .swap import ModelSlot
+from .threads import release_memory
 from .tracks import TrackTable
 
 log = logging.getLogger("edge")
@@ -165,15 +165,6 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
             _internal(status, "status", exc)
     if interactive:
         sys.stderr.write("\n")
-
-
-def release_memory() -> None:
-    """glibc's ``malloc_trim(0)`` where there is one: a long session's resident memory follows what it uses,
-    not the high-water mark of a burst (elsewhere: nothing)."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,

@@ -1,7 +1,8 @@
 """Threads that the operating system knows by name (``top -H``, ``/proc/<pid>/task/*/comm``,
 ``bench/pipeline.py``'s CPU per thread): ``edge-ingest``, ``edge-predict``, ... Torch's intra-op
 workers are created by the first parallel region of the thread that runs the model and inherit its
-name (``edge-predict``); Zenoh's runtime names its own (``rx-0``, ``tx-0``, ``app-0``, ``net-0``)."""
+name (``edge-predict``); Zenoh's runtime names its own (``rx-0``, ``tx-0``, ``app-0``, ``net-0``).
+Also the one piece of process housekeeping both of edge-predict's processes do: :func:`release_memory`."""
 
 from __future__ import annotations
 
@@ -39,3 +40,12 @@ def start_thread(name: str, target, *args) -> threading.Thread:
     thread = threading.Thread(target=run, name=name, daemon=True)
     thread.start()
     return thread
+
+
+def release_memory() -> None:
+    """glibc's ``malloc_trim(0)`` where there is one: a long session's resident memory follows what it uses,
+    not the high-water mark of a burst (elsewhere: nothing)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

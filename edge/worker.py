@@ -32,11 +32,13 @@ import torch
 from .model.calibration import spread
 from .model.checkpoint import Checkpoint
 from .model.predictor import MotionPredictor, SamplingConfig
+from .threads import release_memory
 
 log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 120.0  # importing torch on a loaded machine
 CALL_TIMEOUT_S = 120.0  # one call of the largest batch, or a load (an ONNX export), with margin
+TRIM_PERIOD_S = 60.0  # freed heap handed back to the OS at most this often (between two requests)
 
 
 class ModelProcessError(RuntimeError):
@@ -223,6 +225,7 @@ def _serve(conn, threads: int) -> None:  # the child process
     torch.set_num_threads(threads)
     models: dict[int, InProcessModel] = {}
     conn.send(("ok", None))
+    trimmed = time.monotonic()
     while True:
         try:
             request = conn.recv()
@@ -230,6 +233,9 @@ def _serve(conn, threads: int) -> None:  # the child process
             return
         if request is None:
             return
+        if time.monotonic() - trimmed > TRIM_PERIOD_S:  # as edge-predict's status loop does for its own heap
+            trimmed = time.monotonic()
+            release_memory()
         try:
             answer = None
             if request[0] == "load":
