@@ -54,13 +54,14 @@ class PredictStage:
     default) and the envelope of its hypotheses."""
 
     def __init__(self, checkpoint: Checkpoint, sampling: SamplingConfig, model, hypotheses: int,
-                 rotation: CellRotation, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None):
+                 rotation: CellRotation, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None,
+                 own_host: ModelHost | None = None):
         self.checkpoint, self.sampling, self.model = checkpoint, sampling, model
         self.hypotheses, self.rotation = hypotheses, rotation
         self.model_id = model_id  # how predictions name the model (checkpoint_id)
         self.max_batch = max_batch  # the most windows one call will get (the scheduler's batch)
         self.envelope = envelope or Envelope(checkpoint_calibration(checkpoint), checkpoint.model.horizon)
-        self._own_host: ModelHost | None = None  # a model process made for this stage alone (from_config)
+        self._own_host = own_host  # a model process made for this stage alone (from_config), ended by close
 
     @classmethod
     def from_config(cls, cfg: CellConfig, host: ModelHost | None = None) -> PredictStage:
@@ -103,13 +104,12 @@ class PredictStage:
                                 p.envelope_scale)
             stage = cls(ckpt, sampling, model, p.hypotheses,
                         CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), model_id,
-                        min(p.max_batch_tracks, cfg.filter.max_tracks), envelope)
+                        min(p.max_batch_tracks, cfg.filter.max_tracks), envelope, own)
         except BaseException:
             model.close()
             if own is not None:
                 own.close()
             raise
-        stage._own_host = own
         return stage
 
     def describe(self) -> str:
