@@ -104,6 +104,8 @@ def main(argv=None) -> int:
                    help="the shipped edge default checkpoint")
     p.add_argument("--four-block", default=str(ROOT / "edge/assets/transfusion-cmu-4block.safetensors"),
                    help="the previous edge default: the four-block student (configs/distill-cmu.yaml)")
+    p.add_argument("--one-block", default=str(ROOT / "runs/student-oneblock/model.safetensors"),
+                   help="a one-block student (configs/distill-cmu-oneblock.yaml)")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
     p.add_argument("--reference-json", help="a 'trainer eval --json' of the teacher at 100 steps, to reuse")
     p.add_argument("--temperature", type=float,
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
         return {"checkpoint": ckpt, "sampling": sampling, "hypotheses": args.samples, "threads": args.threads,
                 "repeats": repeats or args.repeats, "warmup": 3, "max_seconds": max_seconds} | extra
 
-    T, E, S = args.teacher, args.four_block, args.edge
+    T, E, S, O = args.teacher, args.four_block, args.edge, args.one_block
     tau = args.temperature
 
     def teacher(steps: int, **extra) -> dict:
@@ -153,6 +155,8 @@ def main(argv=None) -> int:
         "edge default, torch.compile": (spec(S, {}, compile=True, warmup=5), None),
         "edge default, ONNX Runtime": (spec(S, {"backend": "onnxruntime"}), {"backend": "onnxruntime"}),
         "edge default, 4 tracks per call": (spec(S, {}, tracks=4, repeats=30), None),
+        "one-block student (distilled, 1 step)": (spec(O, {}), {}),
+        "one-block student, 4 tracks per call": (spec(O, {}, tracks=4, repeats=30), None),
     }
     if args.configs:
         configs = {k: v for k, v in configs.items() if any(c in k for c in args.configs)}

@@ -4,6 +4,10 @@ Both are callables ``model(observed [B, H, J, 3], hypotheses, previous, shift) -
 mean [B, F, J, 3], spread [B, F, J])`` in the model's frame (``spread``: the radius holding 90% of the
 hypotheses, which the envelope calibrates), so :class:`~edge.predict.PredictStage` cannot tell them apart.
 
+The hypotheses (~1 MB per person) come back through a file in shared memory that both processes map (its
+name is removed as soon as both have it open), the rest through the pipe; writing a megabyte into a pipe
+took several context switches between the two processes per call.
+
 Why a process: in ``edge-predict`` the ingest thread decodes, filters and records every input frame in
 Python, ~500 a second with four people at 120 Hz, while the predict thread samples. Both need Python's
 GIL, so each waited for the other (the model call took 1.3-1.7x its time alone, ``bench/pipeline.py``).
@@ -20,8 +24,11 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import mmap
 import multiprocessing
+import os
 import signal
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -39,6 +46,8 @@ log = logging.getLogger(__name__)
 START_TIMEOUT_S = 120.0  # importing torch on a loaded machine
 CALL_TIMEOUT_S = 120.0  # one call of the largest batch, or a load (an ONNX export), with margin
 TRIM_PERIOD_S = 60.0  # freed heap handed back to the OS at most this often (between two requests)
+BUFFER_BYTES = 64 << 20  # the hypotheses' way back (16 people's 50 x 100 frames); pages cost only once touched
+SHARED_DIR = "/dev/shm"
 
 
 class ModelProcessError(RuntimeError):
@@ -81,11 +90,11 @@ class InProcessModel:
 class ModelHost:
     """A child process that holds models and answers calls to them, one request at a time."""
 
-    def __init__(self, threads: int):
-        self.threads = threads
+    def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES):
+        self.threads, self.buffer_bytes = threads, buffer_bytes
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
-        self._process = self._conn = None
+        self._process = self._conn = self._buffer = None
         self._specs: dict[int, ModelSpec] = {}  # what is loaded, to load again into a restarted process
         self._keys = itertools.count(1)
         self._closed = False
@@ -107,8 +116,11 @@ class ModelHost:
 
     def call(self, key: int, observed: np.ndarray, hypotheses: int, previous, shift):
         with self._lock:
-            return self._request(("call", key, np.ascontiguousarray(observed, np.float32), hypotheses, previous,
-                                  shift))
+            hyps, *rest = self._request(("call", key, np.ascontiguousarray(observed, np.float32), hypotheses,
+                                         previous, shift))
+            if isinstance(hyps, _InBuffer):  # copied out before the next call writes over it
+                hyps = np.frombuffer(self._buffer, hyps.dtype, int(np.prod(hyps.shape))).reshape(hyps.shape).copy()
+            return (hyps, *rest)
 
     def unload(self, key: int) -> None:
         with self._lock:
@@ -127,17 +139,26 @@ class ModelHost:
 
     def _start(self) -> None:
         parent, child = self._ctx.Pipe()
-        process = self._ctx.Process(target=_serve, args=(child, self.threads), name="edge-model", daemon=True)
+        path = _shared_file(self.buffer_bytes) if self.buffer_bytes > 0 else None
+        process = self._ctx.Process(target=_serve, args=(child, self.threads, path, self.buffer_bytes),
+                                    name="edge-model", daemon=True)
         t0 = time.monotonic()
-        process.start()
-        child.close()
-        self._process, self._conn = process, parent
         try:
+            if path is not None:
+                with open(path, "r+b") as fh:
+                    self._buffer = mmap.mmap(fh.fileno(), self.buffer_bytes)
+            process.start()
+            child.close()
+            self._process, self._conn = process, parent
             self._receive(START_TIMEOUT_S, "start")
         except BaseException:
             self._end()
             raise
-        log.info("model process %d started in %.1f s", process.pid, time.monotonic() - t0)
+        finally:
+            if path is not None:  # both processes have it mapped (or the start failed): no name left behind
+                os.unlink(path)
+        log.info("model process %d started in %.1f s (hypotheses back through %s)", process.pid,
+                 time.monotonic() - t0, "shared memory" if self._buffer is not None else "the pipe")
 
     def _request(self, request):
         """Send one request and return its answer. A process found dead is started again first, with every
@@ -191,6 +212,9 @@ class ModelHost:
 
     def _end(self) -> None:
         process, conn, self._process, self._conn = self._process, self._conn, None, None
+        buffer, self._buffer = self._buffer, None
+        if buffer is not None:
+            buffer.close()
         if process is None:
             return
         try:
@@ -217,13 +241,42 @@ class HostedModel:
         self.host.unload(self.key)
 
 
-def _serve(conn, threads: int) -> None:  # the child process
+@dataclass(frozen=True)
+class _InBuffer:
+    """A reply's hypotheses lie in the shared buffer (``shape``, ``dtype``), not in the message."""
+
+    shape: tuple
+    dtype: str
+
+
+def _shared_file(size: int) -> str | None:
+    """A new file of ``size`` bytes in shared memory for the hypotheses' way back, or None (then the pipe)."""
+    try:
+        fd, path = tempfile.mkstemp(prefix="edge-model-", dir=SHARED_DIR)
+    except OSError as exc:
+        log.info("no shared memory for the model process (%s): hypotheses come back through the pipe", exc)
+        return None
+    try:
+        os.ftruncate(fd, size)
+    except OSError:
+        os.unlink(path)
+        return None
+    finally:
+        os.close(fd)
+    return path
+
+
+def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None:  # the child process
     # the parent decides when this process ends (it swaps on SIGHUP; a service manager's SIGTERM to the whole
     # group must not end it under the parent's last round: the parent ends it, or its pipe's EOF does)
     for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     torch.set_num_threads(threads)
     models: dict[int, InProcessModel] = {}
+    buffer = None
+    if path is not None:
+        with open(path, "r+b") as fh:
+            buffer = mmap.mmap(fh.fileno(), size)
     conn.send(("ok", None))
     trimmed = time.monotonic()
     while True:
@@ -243,7 +296,11 @@ def _serve(conn, threads: int) -> None:  # the child process
             elif request[0] == "unload":
                 models.pop(request[1], None)
             else:
-                answer = models[request[1]](*request[2:])
+                hyps, *rest = models[request[1]](*request[2:])
+                if buffer is not None and hyps.nbytes <= size:  # else (more people than it holds) the pipe
+                    np.copyto(np.frombuffer(buffer, hyps.dtype, hyps.size).reshape(hyps.shape), hyps)
+                    hyps = _InBuffer(hyps.shape, hyps.dtype.str)
+                answer = (hyps, *rest)
             conn.send(("ok", answer))
         except Exception as exc:  # one bad request is answered, not fatal
             conn.send(("error", type(exc).__name__, str(exc)))

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from edge.envelope import Envelope
 from edge.model.calibration import Calibration, conformal_quantile, scores, spread
@@ -97,15 +98,30 @@ def test_an_uncalibrated_envelope_is_the_hypotheses_spread_and_says_so():
     assert np.all(env.multiplier() == 1.0)
 
 
+def _joint_major(x: np.ndarray) -> torch.Tensor:
+    """``[..., J, 3]`` -> ``[J, 3, ...]`` (a copy), the layout the predictor's continuation and bones work in."""
+    return torch.from_numpy(np.moveaxis(x, (-2, -1), (0, 1)).copy())
+
+
+def _joints_last(x: torch.Tensor) -> np.ndarray:
+    return np.moveaxis(x.numpy(), (0, 1), (-2, -1))
+
+
 def test_hypotheses_continue_from_the_current_pose_and_velocity():
     rng = np.random.default_rng(4)
     observed = np.cumsum(rng.normal(0, 0.01, (2, 25, 17, 3)), axis=1).astype(np.float32)
     hyps = rng.normal(0, 0.3, (2, 5, 100, 17, 3)).astype(np.float32)
-    out = anchor_start(hyps, observed, frames=20)
+    out = _joints_last(anchor_start(_joint_major(hyps), torch.from_numpy(observed), frames=20))
     np.testing.assert_allclose(out[:, :, 0], np.broadcast_to(2 * observed[:, None, -1] - observed[:, None, -2],
                                                              out[:, :, 0].shape), atol=1e-6)
     np.testing.assert_array_equal(out[:, :, 20:], hyps[:, :, 20:])  # the correction has faded out
-    assert anchor_start(hyps, observed, frames=0) is hyps
+    weight = 1 - np.arange(20, dtype=np.float32) / 20  # ... linearly, from all of the first frame's offset
+    offset = (2 * observed[:, -1] - observed[:, -2])[:, None] - hyps[:, :, 0]
+    np.testing.assert_allclose(out[:, :, :20], hyps[:, :, :20] + offset[:, :, None] * weight[:, None, None],
+                               atol=1e-6)
+    unchanged = _joint_major(hyps)
+    assert anchor_start(unchanged, torch.from_numpy(observed), frames=0) is unchanged
+    np.testing.assert_array_equal(_joints_last(unchanged), hyps)
 
 
 def test_hypotheses_keep_the_persons_bones():
@@ -114,7 +130,7 @@ def test_hypotheses_keep_the_persons_bones():
     pose = rng.normal(0, 0.3, (17, 3)).astype(np.float32)
     lengths = sk.bone_lengths(pose)
     stretched = pose * rng.uniform(0.8, 1.2, (3, 4, 1, 1)).astype(np.float32)  # [3, 4, J, 3] limbs too long/short
-    out = keep_bone_lengths(stretched, lengths[None, None], PARENTS)
+    out = _joints_last(keep_bone_lengths(_joint_major(stretched), torch.from_numpy(lengths)[:, None, None], PARENTS))
     np.testing.assert_allclose(sk.bone_lengths(out), np.broadcast_to(lengths, (3, 4, 16)), rtol=1e-4)
     np.testing.assert_array_equal(out[..., 0, :], stretched[..., 0, :])  # the root stays
     child, parent = np.arange(1, 17), np.asarray(PARENTS[1:])

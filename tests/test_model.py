@@ -29,6 +29,20 @@ def test_network_structure_and_zero_output():
     assert a.shape == (3, 8, 12) and torch.count_nonzero(a) > 0
 
 
+def test_attention_is_torchs_softmax_attention():
+    """The block's attention, written out for few tokens, computes what torch's fused kernel does."""
+    import torch.nn.functional as F
+
+    from edge.model.network import attention
+
+    q, k, v = torch.randn(3, 5, 8, 21, 16).unbind(0)
+    torch.testing.assert_close(attention(q, k, v), F.scaled_dot_product_attention(q, k, v), atol=1e-5, rtol=1e-5)
+    torch.manual_seed(0)
+    dropped = attention(q, k, v, dropout=0.5)  # training: a different result, still finite
+    assert dropped.shape == q.shape and torch.isfinite(dropped).all()
+    assert not torch.allclose(dropped, attention(q, k, v))
+
+
 def test_paper_size_parameter_count():
     """The paper's Human3.6M network: 9 layers, width 512, about 20M parameters."""
     n = sum(p.numel() for p in TransFusion(ModelConfig()).parameters())
@@ -232,7 +246,7 @@ def test_positions_are_decoded_on_dct_rows_as_frame_by_frame(coordinates, headin
     expected = from_features(p.codec.decode_window(coeffs, feats)[..., cfg.observed:, :], anchor[:, None, :], coordinates)
     if R is not None:
         expected = expected @ R[:, None, None]
-    got = p._positions(coeffs, feats, anchor, R)
+    got = p._positions(coeffs, feats, anchor, R).permute(2, 3, 4, 0, 1)  # joint-major [J, 3, B, K, F]
     assert got.shape == (3, 7, cfg.horizon, 4, 3)
     np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=1e-5)
 

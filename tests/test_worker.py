@@ -26,6 +26,25 @@ def _window(ckpt, tracks=2, seed=0):
     return rng.normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3)).astype(np.float32)
 
 
+@pytest.mark.parametrize("buffer_bytes", [None, 4096, 0])  # shared memory; too small for these: the pipe; none
+def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_pipe(tiny_checkpoint, buffer_bytes):
+    ckpt = load_checkpoint(tiny_checkpoint)
+    spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=3)
+    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    h = ModelHost(1) if buffer_bytes is None else ModelHost(1, buffer_bytes)
+    try:
+        assert (h._buffer is not None) == (buffer_bytes != 0 and os.path.isdir("/dev/shm"))
+        hosted, local = h.load(spec), InProcessModel(spec)
+        first = hosted(_window(ckpt, 2, 0), 6)[0]
+        second = hosted(_window(ckpt, 3, 1), 6)[0]  # written where the first one lay
+        np.testing.assert_allclose(first, local(_window(ckpt, 2, 0), 6)[0], atol=1e-5)  # not overwritten
+        np.testing.assert_allclose(second, local(_window(ckpt, 3, 1), 6)[0], atol=1e-5)
+    finally:
+        h.close()
+    after = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    assert not {n for n in after - before if n.startswith("edge-model-")}  # no name left behind
+
+
 def test_a_hosted_model_predicts_what_the_same_model_predicts_here(host, tiny_checkpoint):
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=7)

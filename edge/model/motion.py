@@ -224,50 +224,53 @@ def envelope(hypotheses: np.ndarray, quantile: float = 0.9):
     return mean.numpy(), (a + (b - a) * (at - lo)).numpy()
 
 
-def anchor_start(hypotheses: np.ndarray, observed: np.ndarray, frames: int) -> np.ndarray:
-    """Continue every hypothesis from the person's current pose and velocity.
+def anchor_start(positions: torch.Tensor, observed: torch.Tensor, frames: int) -> torch.Tensor:
+    """Continue every hypothesis from the person's current pose and velocity, in place.
 
-    ``hypotheses`` [B, K, F, J, 3] and ``observed`` [B, H, J, 3]: the offset between each hypothesis's first
-    frame and the constant-velocity step from the last observed frame (``2 x[-1] - x[-2]``) is added in full
-    at the first frame and fades linearly to nothing over ``frames`` frames (0: unchanged).
+    ``positions`` joint-major ``[J, 3, B, K, F]`` (as :meth:`MotionPredictor._positions` makes them) and
+    ``observed`` ``[B, H, J, 3]``: the offset between each hypothesis's first frame and the constant-velocity
+    step from the last observed frame (``2 x[-1] - x[-2]``) is added in full at the first frame and fades
+    linearly to nothing over ``frames`` frames (0: unchanged). Returns ``positions``.
     """
+    import torch
+
     if frames <= 0:
-        return hypotheses
-    start = 2 * observed[:, -1] - observed[:, -2]  # [B, J, 3]
-    offset = start[:, None] - hypotheses[:, :, 0]  # [B, K, J, 3]
-    n = min(frames, hypotheses.shape[2])  # the weight is zero from frame ``frames`` on
-    weight = (1.0 - np.arange(n, dtype=hypotheses.dtype) / frames)
-    out = hypotheses.copy()
-    out[:, :, :n] += offset[:, :, None] * weight[:, None, None]
-    return out
+        return positions
+    start = (2 * observed[:, -1] - observed[:, -2]).permute(1, 2, 0)  # [J, 3, B]
+    offset = start[..., None] - positions[..., 0]  # [J, 3, B, K]
+    n = min(frames, positions.shape[-1])  # the weight is zero from frame ``frames`` on
+    weight = 1.0 - torch.arange(n, dtype=positions.dtype) / frames
+    positions[..., :n] += offset[..., None] * weight
+    return positions
 
 
 @functools.lru_cache(maxsize=16)
-def _depths(parents: tuple[int, ...]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """The non-root joints grouped by depth in the tree, shallowest first, each with its parents."""
-    depth = [0] * len(parents)
+def _paths(parents: tuple[int, ...]):
+    """``[J, J - 1]``: 1 where bone ``i`` (to joint ``i + 1``) lies on the path from the root to joint ``j``."""
+    import torch
+
+    paths = torch.zeros(len(parents), len(parents) - 1)
     for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + 1
-    groups = [np.flatnonzero(np.asarray(depth) == d) for d in range(1, max(depth, default=0) + 1)]
-    return tuple((g, np.asarray(parents)[g]) for g in groups)
+        i = j
+        while i > 0:
+            paths[j, i - 1] = 1.0
+            i = parents[i]
+    return paths
 
 
-def keep_bone_lengths(positions: np.ndarray, lengths: np.ndarray, parents) -> np.ndarray:
-    """Give every pose the person's bones: ``positions`` [..., J, 3] and ``lengths`` [..., J - 1] (broadcast
-    against the leading axes, e.g. [B, 1, 1, J - 1] for [B, K, F, J, 3]) -> positions whose bones have those
-    lengths and point where the input's do, laid from the root outwards one depth of the tree at a time (the
-    root stays where it is). Computed joint-major, [J, 3, poses], so every step runs over contiguous rows;
-    no BLAS call, which would fight torch's threads for the cores."""
+def keep_bone_lengths(positions: torch.Tensor, lengths: torch.Tensor, parents) -> torch.Tensor:
+    """Give every pose the person's bones: ``positions`` joint-major ``[J, 3, ...]`` and ``lengths`` ``[J - 1, ...]``
+    (broadcast against the trailing axes, e.g. ``[J - 1, B, 1, 1]`` for ``[J, 3, B, K, F]``) -> new positions
+    whose bones have those lengths and point where the input's do, each joint the root plus the bones on its
+    path (one product with the tree's path matrix; the root stays where it is). Joint-major, so the bones'
+    arithmetic runs over contiguous rows on torch's threads."""
     parents = tuple(int(p) for p in parents)
-    lead, j = positions.shape[:-2], positions.shape[-2]
-    x = np.ascontiguousarray(np.moveaxis(positions.reshape(-1, j, 3), 0, -1))  # [J, 3, N]
-    bones = x[1:] - x[list(parents[1:])]  # [J - 1, 3, N]
-    norm = np.sqrt((bones * bones).sum(1, keepdims=True))
-    want = np.broadcast_to(lengths, (*lead, j - 1)).reshape(-1, j - 1).T[:, None, :]  # [J - 1, 1, N]
-    bones *= want / np.maximum(norm, 1e-9)
-    for joints, par in _depths(parents):
-        x[joints] = x[par] + bones[joints - 1]
-    return np.moveaxis(x, -1, 0).reshape(positions.shape).astype(positions.dtype, copy=False)
+    bones = positions[1:] - positions[list(parents[1:])]  # [J - 1, 3, ...]
+    norm = (bones[:, 0] * bones[:, 0] + bones[:, 1] * bones[:, 1] + bones[:, 2] * bones[:, 2]).sqrt_()  # [J - 1, ...]
+    bones *= (lengths.to(bones.dtype) / norm.clamp_min_(1e-9)).unsqueeze(1)  # (torch's vector_norm over this
+    # axis of three is ~10x slower)
+    laid = _paths(parents).to(bones.dtype) @ bones.reshape(len(parents) - 1, -1)
+    return laid.view(positions.shape).add_(positions[:1])
 
 
 def resample_at(times: np.ndarray, frames: np.ndarray, query: np.ndarray) -> np.ndarray:

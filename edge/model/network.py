@@ -119,6 +119,13 @@ class SEBlock(nn.Module):
         return x * self.excite(x.mean(dim=-1)).unsqueeze(-1)
 
 
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
+    """Softmax attention ``[B, heads, T, d]`` written out for the block's few tokens (21): at that length
+    torch's fused CPU kernel costs 2-3x these two batched products (``bench/predict.py``, issue 11)."""
+    weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2), dim=-1)
+    return F.dropout(weights, dropout) @ v if dropout else weights @ v
+
+
 class SETransformerBlock(nn.Module):
     def __init__(self, cfg: ModelConfig, tokens: int):
         super().__init__()
@@ -138,7 +145,7 @@ class SETransformerBlock(nn.Module):
         b, t, w = x.shape
         x = x + self.se(x)
         q, k, v = self.qkv(self.norm_attn(x)).view(b, t, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        attn = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        attn = attention(q, k, v, self.dropout if self.training else 0.0)
         x = x + self.drop(self.attn_out(attn.transpose(1, 2).reshape(b, t, w)))
         return x + self.drop(self.ff(self.norm_ff(x)))
 

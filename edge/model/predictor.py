@@ -76,14 +76,16 @@ class MotionPredictor:
             init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
         coeffs = self.sampler.sample(self.net, condition, hypotheses, generator, init=init, start_step=start,
                                      known=known)
-        return self._continue_observed(self._positions(coeffs, feats, anchor, R).numpy(),
-                                       np.asarray(observed, np.float32))
+        future = self._continue_observed(self._positions(coeffs, feats, anchor, R),
+                                         torch.as_tensor(np.asarray(observed, np.float32)))
+        return future.permute(2, 3, 4, 0, 1).contiguous().numpy()  # [J, 3, B, K, F] -> [B, K, F, J, 3]
 
     def _positions(self, coeffs: torch.Tensor, feats: torch.Tensor, anchor: torch.Tensor, R: torch.Tensor | None):
-        """Samples ``[B, K, L, D]`` -> future positions ``[B, K, F, J, 3]`` in the input's frame: the decoded
-        future's features made positions (``from_features``) and turned back from the canonical heading. All of
-        it is linear but for a per-window offset, so it runs on the ``L`` DCT rows of each sample and on one
-        offset per window, and only the final time decode touches every frame of every hypothesis."""
+        """Samples ``[B, K, L, D]`` -> future positions, joint-major ``[J, 3, B, K, F]``, in the input's frame: the
+        decoded future's features made positions (``from_features``) and turned back from the canonical heading.
+        All of it is linear but for a per-window offset, so it runs on the ``L`` DCT rows of each sample and on
+        one offset per window, and only the final time decode touches every frame of every hypothesis. Joint-major
+        so that what follows (the start's continuation, the bones) runs over contiguous rows of frames."""
         rows, offset = self.codec.future_parts(coeffs, feats)
         coordinates = self.ckpt.coordinates
         rows = from_features(rows, torch.zeros_like(anchor)[:, None, :], coordinates)  # linear: no anchor
@@ -91,16 +93,19 @@ class MotionPredictor:
         if R is not None:
             rows, offset = rows @ R[:, None, None], offset @ R[:, None, None]
         b, k, n, j, _ = rows.shape
-        future = torch.matmul(self.codec.future_basis.T, rows.reshape(b, k, n, j * 3))
-        return (future.view(b, k, -1, j, 3) + offset)
+        rows = rows.permute(3, 4, 0, 1, 2).reshape(j * 3 * b * k, n)  # one small copy, then one 2-D product
+        future = torch.mm(rows, self.codec.future_basis).view(j, 3, b, k, -1)  # [J, 3, B, K, F]
+        return future.add_(offset.permute(3, 4, 0, 1, 2))
 
-    def _continue_observed(self, hypotheses: np.ndarray, observed: np.ndarray) -> np.ndarray:
-        """No jump at the start, and the person's own bones (``anchor_frames``, ``keep_bones``)."""
-        hypotheses = anchor_start(hypotheses, observed, self.sampling.anchor_frames)
+    def _continue_observed(self, future: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+        """No jump at the start, and the person's own bones (``anchor_frames``, ``keep_bones``), in place on the
+        joint-major ``future`` ``[J, 3, B, K, F]``; ``observed`` ``[B, H, J, 3]``."""
+        future = anchor_start(future, observed, self.sampling.anchor_frames)
         if self.sampling.keep_bones:
-            lengths = np.median(self.ckpt.skeleton.bone_lengths(observed), axis=1)  # [B, J - 1]
-            hypotheses = keep_bone_lengths(hypotheses, lengths[:, None, None], self.ckpt.skeleton.parents)
-        return hypotheses
+            lengths = np.median(self.ckpt.skeleton.bone_lengths(observed.numpy()), axis=1)  # [B, J - 1]
+            lengths = torch.from_numpy(lengths.T[:, :, None, None])  # [J - 1, B, 1, 1]
+            future = keep_bone_lengths(future, lengths, self.ckpt.skeleton.parents)
+        return future
 
     def _warm_init(self, obs: torch.Tensor, prev: torch.Tensor, shift) -> torch.Tensor:
         """Previous hypotheses moved forward by ``shift`` frames (one per window), joined to the new observation."""
