@@ -86,7 +86,9 @@ class PredictStage:
         if calibration is None:
             log.warning("%s has no calibration (trainer calibrate): radius90 holds 90%% of the hypotheses, with no "
                         "promise about the truth", path.name)
-        torch.set_num_threads(p.threads)
+        # the model's threads are the model process's; this one's torch work (the scorer's) stays on one, whose
+        # pool cannot spin for the cores the model needs
+        torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
         spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62))
         own = ModelHost(p.threads) if p.process and host is None else None

@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 U64 = 1 << 64
 RETRY_S = 10.0  # after a disk failure, how often a new segment is tried
+WAKE_AT = 64  # records queued before a writer wakes the recorder thread; fewer wait for its next look ...
+POLL_S = 0.05  # ... at most this long (a wake-up per record cost the ingest thread a GIL hand-over per frame)
 
 
 @dataclass
@@ -111,7 +113,8 @@ class Recorder:
                 return
             self._queue.append(record)
             self._queued_bytes += len(record.data)
-            self._cv.notify()
+            if len(self._queue) >= WAKE_AT:  # else the recorder finds it within POLL_S: no wake-up per record
+                self._cv.notify()
 
     def status(self) -> dict:
         with self._cv:
@@ -254,7 +257,7 @@ class Recorder:
     def _next(self, timeout: float):
         with self._cv:
             if not self._queue:
-                self._cv.wait(timeout)
+                self._cv.wait(min(timeout, POLL_S))
             if not self._queue:
                 return ...
             record = self._queue.popleft()
