@@ -115,7 +115,7 @@ def run_once(args, tracks: int) -> dict:
 zenoh: {{listen: ["tcp/127.0.0.1:{port}"], cell: bench}}
 source: {{kind: zenoh}}
 predictor: {{checkpoint: {args.checkpoint}, hypotheses: {args.hypotheses}, rate_hz: {args.rate}{extra}}}
-recording: {{folder: {tmp / 'rec'}}}
+recording: {{folder: {tmp / 'rec'}, enabled: {'false' if args.no_recording else 'true'}}}
 log: {{status_line: false}}
 """)
     edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
@@ -255,6 +255,7 @@ def main(argv=None) -> int:
     p.add_argument("--input-rate", type=float, default=120.0)
     p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
     p.add_argument("--extra", default="", help="extra YAML for the predictor section, e.g. 'threads: 1'")
+    p.add_argument("--no-recording", action="store_true", help="edge-predict records nothing (what recording costs)")
     p.add_argument("--json")
     args = p.parse_args(argv)
     args.checkpoint = str(Path(args.checkpoint).resolve())

@@ -31,6 +31,8 @@ from .tracks import TrackTable
 
 log = logging.getLogger("edge")
 
+ALIGN_S = 0.012  # a round waits for its track's next frame when that is due within this (a 120 Hz frame: 8 ms)
+
 
 def _internal(status: Status, where: str, exc: BaseException) -> None:
     status.fault("internal", f"{where}: {type(exc).__name__}: {escape(str(exc), 200)}")
@@ -93,7 +95,10 @@ def _round(stage, scheduler: PredictionScheduler, tracks: TrackTable, publisher:
            status: Status, scorer: SelfScorer, joint_names: list[str], frame_id: str, step: float, view) -> bool:
     """One round of the predict loop: the due tracks' windows -> the model -> published, recorded, scored.
     False when no track was due."""
-    due = scheduler.due(time.monotonic(), tracks.ready())
+    ready = tracks.ready()
+    due = scheduler.due(time.monotonic(), ready)
+    if due and scheduler.keeping_up:  # start on a fresh frame, not one up to a frame period old
+        tracks.wait_for_frame({k: ready[k] for k in due}, ALIGN_S)
     jobs = scheduler.jobs(tracks.windows(due)) if due else []
     if not jobs:
         return False

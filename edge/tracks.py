@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ class Track:
     last_stamp: float | None = None
     last_received: float = 0.0
     resets: int = 0
+    spacing: float = 0.0  # recent capture spacing of its frames (s, smoothed): when its next frame is due
 
 
 class TrackTable:
@@ -46,6 +48,7 @@ class TrackTable:
         self.joints, self.observed, self.rate, self.cfg, self.retain_s = joints, observed, rate, cfg, retain_s
         self.tracks: dict[str, Track] = {}
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # a frame went into a history (see wait_for_frame)
         self._listeners: list[TrackListener] = []
 
     def listen(self, listener: TrackListener) -> None:
@@ -66,6 +69,7 @@ class TrackTable:
         events: list[tuple[str, str]] = []
         with self._lock:
             out, faults = self._accept(frame, now, events)
+            self._arrived.notify_all()  # nobody waiting (the usual case): a look at an empty list
         self._tell(events)
         return out, faults
 
@@ -109,6 +113,8 @@ class TrackTable:
                 track.resets += 1
                 events.append(("reset", frame.track_id))
                 log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
+            else:
+                track.spacing = dt if track.spacing == 0.0 else 0.9 * track.spacing + 0.1 * dt
         track.last_stamp = frame.stamp
         track.last_received = arrived
         out = track.filter.step(frame.stamp, frame.positions, frame.valid, frame.variance)
@@ -134,6 +140,23 @@ class TrackTable:
         log.info("track %s evicted: silent for %.2f s without a full window, its place goes to %s", gone,
                  now - min(silent)[0], newcomer)
         return True
+
+    def wait_for_frame(self, stamps: dict[str, float], longest: float) -> float:
+        """Wait for the next frame of the tracks in ``stamps`` (id -> the newest stamp the caller saw) when one
+        is due within ``longest`` seconds (from the track's last arrival and its frames' spacing); return as
+        soon as one of them has a newer frame, or at that frame's expected arrival plus a quarter of its
+        spacing. A prediction started then uses a frame a moment old instead of one up to a frame period old
+        (with 120 Hz input: up to 8 ms of capture-to-prediction latency). Seconds waited (0: nothing due soon)."""
+        t0 = time.monotonic()
+        with self._arrived:
+            due = [t.last_received + 1.25 * t.spacing for k in stamps if (t := self.tracks.get(k)) is not None
+                   and t.spacing > 0 and t.history.newest == stamps[k]]
+            until = min(due, default=None)
+            if until is None or until - time.time() > longest:
+                return 0.0
+            self._arrived.wait_for(lambda: any((t := self.tracks.get(k)) is None or t.history.newest != s
+                                               for k, s in stamps.items()), timeout=max(0.0, until - time.time()))
+        return time.monotonic() - t0
 
     def expire(self, now: float) -> list[str]:
         with self._lock:

@@ -1,4 +1,6 @@
 import dataclasses
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -285,3 +287,25 @@ def test_a_newcomer_gets_in_when_the_lane_is_full_of_keys_never_looked_at():
     assert first[f"{BASE}/skeleton/newcomer"] == b"new"
     for k in range(10):  # ... never its first one (which decides whether the key is a track)
         assert first[f"{BASE}/skeleton/flood{k}"] == bytes([k])
+
+
+def test_a_round_waits_for_its_tracks_next_frame_only_when_it_is_due_soon():
+    cfg = FilterSection(max_age_s=10.0)
+    table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    start = time.time()
+    for k in range(8):  # 50 Hz, the last one arriving now: the next is due in 20 ms
+        table.accept(_frame(start - 0.14 + 0.02 * k), time.time())
+    newest = table.ready()["p1"]
+    pusher = threading.Timer(0.004, lambda: table.accept(_frame(newest + 0.02), time.time()))
+    pusher.start()
+    waited = table.wait_for_frame({"p1": newest}, 0.03)
+    pusher.join()
+    assert 0.002 < waited < 0.02 and table.ready()["p1"] > newest  # back when the frame came, not at 25 ms
+    assert table.wait_for_frame({"p1": newest}, 0.03) == 0.0  # a newer frame is already there
+    newest = table.ready()["p1"]
+    waited = table.wait_for_frame({"p1": newest}, 0.03)  # no frame comes: back at its expected arrival (+25%)
+    assert 0.01 < waited < 0.05
+    assert table.wait_for_frame({"p1": newest}, 0.03) < 0.002  # overdue: no waiting for it any longer
+    table.accept(_frame(newest + 0.02), time.time())
+    assert table.wait_for_frame({"p1": newest + 0.02}, 0.005) == 0.0  # due in 20 ms: more than asked to wait
+    assert table.wait_for_frame({"gone": 1.0}, 0.03) == 0.0  # an unknown track: nothing to wait for

@@ -54,8 +54,9 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
 
 
 def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
-    # 4 people x 10/s x 100 hypotheses: several times what two cores compute with the shipped model
-    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=4, hypotheses=100, rate_hz=10, seconds=8.0)
+    # 4 people x 10/s x 300 hypotheses: several times what two cores compute with the shipped model (at 100
+    # hypotheses a fast moment of this machine kept up)
+    health, snap, faults, times, lat, sent = run_cell(tmp_path, people=4, hypotheses=300, rate_hz=10, seconds=8.0)
     assert snap["frames_accepted"] == sent and not faults  # no valid frame lost while the model is saturated
     assert health["keeping_up"] is False, health
     rates = health["track_rate_hz"]
