@@ -32,6 +32,7 @@ from .tracks import TrackTable
 log = logging.getLogger("edge")
 
 ALIGN_S = 0.012  # a round waits for its track's next frame when that is due within this (a 120 Hz frame: 8 ms)
+# and no other track is due before this wait and one call are over
 
 
 def _internal(status: Status, where: str, exc: BaseException) -> None:
@@ -95,9 +96,10 @@ def _round(stage, scheduler: PredictionScheduler, tracks: TrackTable, publisher:
            status: Status, scorer: SelfScorer, joint_names: list[str], frame_id: str, step: float, view) -> bool:
     """One round of the predict loop: the due tracks' windows -> the model -> published, recorded, scored.
     False when no track was due."""
-    ready = tracks.ready()
-    due = scheduler.due(time.monotonic(), ready)
-    if due and scheduler.keeping_up:  # start on a fresh frame, not one up to a frame period old
+    ready, now = tracks.ready(), time.monotonic()
+    due = scheduler.due(now, ready)
+    # start on a fresh frame, not one up to a frame period old, when that delays no other track's round
+    if due and scheduler.keeping_up and scheduler.slack(now, due) > ALIGN_S + scheduler.last_call_s:
         tracks.wait_for_frame({k: ready[k] for k in due}, ALIGN_S)
     jobs = scheduler.jobs(tracks.windows(due)) if due else []
     if not jobs:

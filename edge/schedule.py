@@ -43,6 +43,7 @@ class PredictionScheduler:
         self._state: dict[str, _TrackState] = {}
         self._lock = threading.Lock()
         self.keeping_up = True  # every track with input predicted at 90% of the rate or more (its last 11)
+        self.last_call_s = 0.0  # how long the last model call took (PredictionResult.compute_s)
 
     def on_track_event(self, event: str, track_id: str) -> None:
         with self._lock:
@@ -70,6 +71,13 @@ class PredictionScheduler:
                     due[k] = s.last
             return sorted(due, key=due.__getitem__)[: 1 if self.keeping_up else self.max_batch]
 
+    def slack(self, now: float, due: list[str]) -> float:
+        """Seconds until any track other than ``due`` is next due (0 for one never predicted; inf if none):
+        what a round may spend waiting for a fresh frame without delaying someone else's prediction."""
+        with self._lock:
+            others = [s.next_due for k, s in self._state.items() if k not in due and not s.stalled]
+        return max(0.0, min(others) - now) if others else float("inf")
+
     def jobs(self, windows: dict[str, tuple[float, np.ndarray]]) -> list[PredictionJob]:
         with self._lock:
             out = []
@@ -82,6 +90,8 @@ class PredictionScheduler:
     def finished(self, results: list[PredictionResult], done: float) -> None:
         """Book the predictions made (``done``: local monotonic time when they were)."""
         with self._lock:
+            if results:
+                self.last_call_s = results[0].compute_s
             for r in results:
                 s = self._state.get(r.track_id)
                 if s is None:  # expired while it was being predicted

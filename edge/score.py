@@ -99,7 +99,8 @@ class SelfScorer:
         return sum(r is not None for r in rows)
 
     def _score(self, p: _Pending, future: np.ndarray) -> np.ndarray:
-        hyps = p.hypotheses.float()  # [K, F, J, 3]; the pose vector's arithmetic in torch, on its threads
+        hyps = p.hypotheses.float()  # [K, F, J, 3]; the pose vector's arithmetic in torch (one thread in
+        # edge-predict when the model has its own process)
         true_pose = pose_features(future)  # [F, D]
         hyp_pose = pose_features(hyps)  # [K, F, D]
         dist = torch.linalg.vector_norm(hyp_pose - torch.from_numpy(np.asarray(true_pose, np.float32)), dim=-1)

@@ -21,6 +21,7 @@ predict loop counts an ``internal`` fault and goes on).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import logging
@@ -46,7 +47,7 @@ log = logging.getLogger(__name__)
 START_TIMEOUT_S = 120.0  # importing torch on a loaded machine
 CALL_TIMEOUT_S = 120.0  # one call of the largest batch, or a load (an ONNX export), with margin
 TRIM_PERIOD_S = 60.0  # freed heap handed back to the OS at most this often (between two requests)
-BUFFER_BYTES = 64 << 20  # the hypotheses' way back (16 people's 50 x 100 frames); pages cost only once touched
+BUFFER_BYTES = 64 << 20  # the hypotheses' way back (~64 people's 50 x 100 frames): space is reserved as used
 SHARED_DIR = "/dev/shm"
 
 
@@ -91,7 +92,10 @@ class ModelHost:
     """A child process that holds models and answers calls to them, one request at a time."""
 
     def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES):
+        """``threads``: torch's in the child; ``buffer_bytes``: the shared memory for the hypotheses' way back
+        (0: none, everything through the pipe; a call whose hypotheses do not fit uses the pipe too)."""
         self.threads, self.buffer_bytes = threads, buffer_bytes
+        self.shared_replies = 0  # calls whose hypotheses came back through shared memory
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
         self._process = self._conn = self._buffer = None
@@ -120,6 +124,7 @@ class ModelHost:
                                          previous, shift))
             if isinstance(hyps, _InBuffer):  # copied out before the next call writes over it
                 hyps = np.frombuffer(self._buffer, hyps.dtype, int(np.prod(hyps.shape))).reshape(hyps.shape).copy()
+                self.shared_replies += 1
             return (hyps, *rest)
 
     def unload(self, key: int) -> None:
@@ -140,23 +145,30 @@ class ModelHost:
     def _start(self) -> None:
         parent, child = self._ctx.Pipe()
         path = _shared_file(self.buffer_bytes) if self.buffer_bytes > 0 else None
+        if path is not None:
+            try:
+                with open(path, "r+b") as fh:
+                    self._buffer = mmap.mmap(fh.fileno(), self.buffer_bytes)
+            except OSError as exc:
+                log.info("cannot map %s (%s): hypotheses come back through the pipe", path, exc)
+                os.unlink(path)
+                path = None
         process = self._ctx.Process(target=_serve, args=(child, self.threads, path, self.buffer_bytes),
                                     name="edge-model", daemon=True)
         t0 = time.monotonic()
         try:
-            if path is not None:
-                with open(path, "r+b") as fh:
-                    self._buffer = mmap.mmap(fh.fileno(), self.buffer_bytes)
             process.start()
             child.close()
             self._process, self._conn = process, parent
-            self._receive(START_TIMEOUT_S, "start")
+            if not self._receive(START_TIMEOUT_S, "start")[1]:  # the child could not map it
+                self._close_buffer()
         except BaseException:
             self._end()
             raise
         finally:
             if path is not None:  # both processes have it mapped (or the start failed): no name left behind
-                os.unlink(path)
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(path)
         log.info("model process %d started in %.1f s (hypotheses back through %s)", process.pid,
                  time.monotonic() - t0, "shared memory" if self._buffer is not None else "the pipe")
 
@@ -212,9 +224,7 @@ class ModelHost:
 
     def _end(self) -> None:
         process, conn, self._process, self._conn = self._process, self._conn, None, None
-        buffer, self._buffer = self._buffer, None
-        if buffer is not None:
-            buffer.close()
+        self._close_buffer()
         if process is None:
             return
         try:
@@ -226,6 +236,12 @@ class ModelHost:
             process.kill()
             process.join(5)
         conn.close()
+
+
+    def _close_buffer(self) -> None:
+        buffer, self._buffer = self._buffer, None
+        if buffer is not None:
+            buffer.close()
 
 
 class HostedModel:
@@ -257,13 +273,40 @@ def _shared_file(size: int) -> str | None:
         log.info("no shared memory for the model process (%s): hypotheses come back through the pipe", exc)
         return None
     try:
-        os.ftruncate(fd, size)
-    except OSError:
+        os.ftruncate(fd, size)  # sparse: the child reserves space as it needs it (_SharedOut.fits)
+    except OSError as exc:
+        log.info("no shared memory for the model process (%s): hypotheses come back through the pipe", exc)
         os.unlink(path)
         return None
     finally:
         os.close(fd)
     return path
+
+
+class _SharedOut:
+    """The child's side of the shared buffer. Space is reserved (``posix_fallocate``) before a write needs it:
+    on a full ``/dev/shm`` (a container's is 64 MB by default) a write into unreserved pages of the mapping
+    would kill the process with SIGBUS; a reservation that fails sends those hypotheses through the pipe."""
+
+    def __init__(self, path: str, size: int):
+        self.size, self.reserved = size, 0
+        self.fd = os.open(path, os.O_RDWR)
+        try:
+            self.map = mmap.mmap(self.fd, size)
+        except BaseException:
+            os.close(self.fd)
+            raise
+
+    def fits(self, nbytes: int) -> bool:
+        if nbytes > self.size:
+            return False
+        if nbytes > self.reserved:
+            try:
+                os.posix_fallocate(self.fd, 0, nbytes)
+            except OSError:
+                return False
+            self.reserved = nbytes
+        return True
 
 
 def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None:  # the child process
@@ -275,9 +318,11 @@ def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None: 
     models: dict[int, InProcessModel] = {}
     buffer = None
     if path is not None:
-        with open(path, "r+b") as fh:
-            buffer = mmap.mmap(fh.fileno(), size)
-    conn.send(("ok", None))
+        try:
+            buffer = _SharedOut(path, size)
+        except OSError:  # the parent is told, and reads everything from the pipe
+            buffer = None
+    conn.send(("ok", buffer is not None))
     trimmed = time.monotonic()
     while True:
         try:
@@ -297,8 +342,8 @@ def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None: 
                 models.pop(request[1], None)
             else:
                 hyps, *rest = models[request[1]](*request[2:])
-                if buffer is not None and hyps.nbytes <= size:  # else (more people than it holds) the pipe
-                    np.copyto(np.frombuffer(buffer, hyps.dtype, hyps.size).reshape(hyps.shape), hyps)
+                if buffer is not None and buffer.fits(hyps.nbytes):  # else (too many, no space) the pipe
+                    np.copyto(np.frombuffer(buffer.map, hyps.dtype, hyps.size).reshape(hyps.shape), hyps)
                     hyps = _InBuffer(hyps.shape, hyps.dtype.str)
                 answer = (hyps, *rest)
             conn.send(("ok", answer))

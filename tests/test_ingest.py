@@ -293,19 +293,19 @@ def test_a_round_waits_for_its_tracks_next_frame_only_when_it_is_due_soon():
     cfg = FilterSection(max_age_s=10.0)
     table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
     start = time.time()
-    for k in range(8):  # 50 Hz, the last one arriving now: the next is due in 20 ms
-        table.accept(_frame(start - 0.14 + 0.02 * k), time.time())
-    newest = table.ready()["p1"]
-    pusher = threading.Timer(0.004, lambda: table.accept(_frame(newest + 0.02), time.time()))
+    for k in range(3):  # 5 Hz (slow, so that a loaded machine's scheduling stays well inside the margins)
+        table.accept(_frame(start - 0.4 + 0.2 * k), time.time())
+    newest = table.ready()["p1"]  # the next frame is expected 0.25 s (1.25 spacings) after this one arrived
+    pusher = threading.Timer(0.05, lambda: table.accept(_frame(newest + 0.2), time.time()))
     pusher.start()
-    waited = table.wait_for_frame({"p1": newest}, 0.03)
+    waited = table.wait_for_frame({"p1": newest}, 0.3)
     pusher.join()
-    assert 0.002 < waited < 0.02 and table.ready()["p1"] > newest  # back when the frame came, not at 25 ms
-    assert table.wait_for_frame({"p1": newest}, 0.03) == 0.0  # a newer frame is already there
+    assert 0.02 < waited < 0.2 and table.ready()["p1"] > newest  # back when the frame came, not at 0.25 s
+    assert table.wait_for_frame({"p1": newest}, 0.3) == 0.0  # a newer frame is already there
     newest = table.ready()["p1"]
-    waited = table.wait_for_frame({"p1": newest}, 0.03)  # no frame comes: back at its expected arrival (+25%)
-    assert 0.01 < waited < 0.05
-    assert table.wait_for_frame({"p1": newest}, 0.03) < 0.002  # overdue: no waiting for it any longer
-    table.accept(_frame(newest + 0.02), time.time())
-    assert table.wait_for_frame({"p1": newest + 0.02}, 0.005) == 0.0  # due in 20 ms: more than asked to wait
-    assert table.wait_for_frame({"gone": 1.0}, 0.03) == 0.0  # an unknown track: nothing to wait for
+    waited = table.wait_for_frame({"p1": newest}, 0.3)  # no frame comes: back at its expected arrival
+    assert 0.15 < waited < 0.5
+    assert table.wait_for_frame({"p1": newest}, 0.3) < 0.05  # overdue now: no waiting for it any longer
+    table.accept(_frame(newest + 0.2), time.time())
+    assert table.wait_for_frame({"p1": newest + 0.2}, 0.05) == 0.0  # expected in 0.25 s: more than asked
+    assert table.wait_for_frame({"gone": 1.0}, 0.3) == 0.0  # an unknown track: nothing to wait for

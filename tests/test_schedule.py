@@ -26,7 +26,8 @@ def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int 
             continue
         jobs = s.jobs({k: (newest, None) for k in due})
         now += cost_per_track * len(jobs)
-        s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None) for j in jobs], now)
+        s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None,
+                                    compute_s=cost_per_track * len(jobs)) for j in jobs], now)
         batches.append(len(jobs))
         for j in jobs:
             times[j.track_id].append(now)
@@ -71,8 +72,20 @@ def test_a_stalled_track_is_not_predicted_again_from_the_same_frames():
     s = PredictionScheduler(10.0, 8, model_rate=50.0)
     s.on_track_event("appeared", "a")
     assert s.due(1.0, {"a": 0.9}) == ["a"]
-    s.finished([SimpleNamespace(track_id="a", stamp=0.9, model_frame=None)], 1.01)
+    s.finished([SimpleNamespace(track_id="a", stamp=0.9, model_frame=None, compute_s=0.01)], 1.01)
     assert s.due(5.0, {"a": 0.9}) == []  # due long ago, but no new frame
     assert s.due(5.0, {"a": 4.99}) == ["a"]
     s.on_track_event("expired", "a")
     assert s.due(6.0, {"a": 5.99}) == []  # forgotten
+
+
+def test_slack_is_the_time_until_someone_else_is_due():
+    s = PredictionScheduler(10.0, 8, model_rate=50.0)
+    for k in ("a", "b"):
+        s.on_track_event("appeared", k)
+    assert s.slack(1.0, ["a"]) == 0.0  # b was never predicted: due now
+    assert s.slack(1.0, ["a", "b"]) == float("inf")  # nobody else
+    s.finished([SimpleNamespace(track_id="b", stamp=0.99, model_frame=None, compute_s=0.02)], 1.0)
+    assert s.last_call_s == 0.02
+    assert s.slack(1.03, ["a"]) == pytest.approx(0.07)  # b is next due at 1.1
+    assert s.slack(1.2, ["a"]) == 0.0  # overdue

@@ -27,22 +27,43 @@ def _window(ckpt, tracks=2, seed=0):
 
 
 @pytest.mark.parametrize("buffer_bytes", [None, 4096, 0])  # shared memory; too small for these: the pipe; none
-def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_pipe(tiny_checkpoint, buffer_bytes):
+def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_pipe(tiny_checkpoint, buffer_bytes,
+                                                                                  tmp_path, monkeypatch):
+    import edge.worker
+
+    monkeypatch.setattr(edge.worker, "SHARED_DIR", str(tmp_path))  # where this host's buffer file is made
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=3)
-    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     h = ModelHost(1) if buffer_bytes is None else ModelHost(1, buffer_bytes)
     try:
-        assert (h._buffer is not None) == (buffer_bytes != 0 and os.path.isdir("/dev/shm"))
+        assert not list(tmp_path.iterdir())  # both processes have it mapped: its name is gone already
+        assert (h._buffer is not None) == (buffer_bytes != 0)
         hosted, local = h.load(spec), InProcessModel(spec)
         first = hosted(_window(ckpt, 2, 0), 6)[0]
         second = hosted(_window(ckpt, 3, 1), 6)[0]  # written where the first one lay
         np.testing.assert_allclose(first, local(_window(ckpt, 2, 0), 6)[0], atol=1e-5)  # not overwritten
         np.testing.assert_allclose(second, local(_window(ckpt, 3, 1), 6)[0], atol=1e-5)
+        assert h.shared_replies == (2 if buffer_bytes is None else 0)
     finally:
         h.close()
-    after = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
-    assert not {n for n in after - before if n.startswith("edge-model-")}  # no name left behind
+
+
+def test_shared_space_is_reserved_before_it_is_written_and_a_full_one_means_the_pipe(tmp_path, monkeypatch):
+    import edge.worker
+
+    path = tmp_path / "buffer"
+    path.write_bytes(b"")
+    os.truncate(path, 1 << 20)  # sparse, as the host makes it
+    out = edge.worker._SharedOut(str(path), 1 << 20)
+    assert out.fits(4096) and out.reserved == 4096 and os.stat(path).st_blocks * 512 >= 4096
+    assert not out.fits((1 << 20) + 1)  # bigger than the buffer
+
+    def full(fd, offset, length):  # a full /dev/shm: the one fault this test cannot cause for real
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(edge.worker.os, "posix_fallocate", full)
+    assert out.fits(4096)  # already reserved: no new reservation needed
+    assert not out.fits(8192) and out.reserved == 4096  # would need more: the pipe, no SIGBUS
 
 
 def test_a_hosted_model_predicts_what_the_same_model_predicts_here(host, tiny_checkpoint):

@@ -265,6 +265,8 @@ def keep_bone_lengths(positions: torch.Tensor, lengths: torch.Tensor, parents) -
     path (one product with the tree's path matrix; the root stays where it is). Joint-major, so the bones'
     arithmetic runs over contiguous rows on torch's threads."""
     parents = tuple(int(p) for p in parents)
+    if len(parents) < 2:  # a root alone has no bones
+        return positions
     bones = positions[1:] - positions[list(parents[1:])]  # [J - 1, 3, ...]
     norm = (bones[:, 0] * bones[:, 0] + bones[:, 1] * bones[:, 1] + bones[:, 2] * bones[:, 2]).sqrt_()  # [J - 1, ...]
     bones *= (lengths.to(bones.dtype) / norm.clamp_min_(1e-9)).unsqueeze(1)  # (torch's vector_norm over this

@@ -98,8 +98,8 @@ class MotionPredictor:
         return future.add_(offset.permute(3, 4, 0, 1, 2))
 
     def _continue_observed(self, future: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
-        """No jump at the start, and the person's own bones (``anchor_frames``, ``keep_bones``), in place on the
-        joint-major ``future`` ``[J, 3, B, K, F]``; ``observed`` ``[B, H, J, 3]``."""
+        """No jump at the start (in place), and the person's own bones (a new tensor), on the joint-major
+        ``future`` ``[J, 3, B, K, F]`` (``anchor_frames``, ``keep_bones``); ``observed`` ``[B, H, J, 3]``."""
         future = anchor_start(future, observed, self.sampling.anchor_frames)
         if self.sampling.keep_bones:
             lengths = np.median(self.ckpt.skeleton.bone_lengths(observed.numpy()), axis=1)  # [B, J - 1]
