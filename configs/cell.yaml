@@ -44,7 +44,7 @@ ingest:                            # bounds on what arrives, checked before anyt
 
 predictor:
   checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled two-block student (see README)
-  # checkpoint: ../edge/assets/transfusion-cmu-1block.safetensors  # one block: ~0.6x the call for several
+  # checkpoint: ../edge/assets/transfusion-cmu-1block.safetensors  # one block: 0.5-0.7x the call, for more
   #                                # people, FDE/MMFDE 2.3-2.4% worse on the CMU test subjects (README)
   # ddim_steps, sampler, temperature, guidance_scale: default to what the checkpoint records
   hypotheses: 50                   # K futures per prediction

@@ -237,7 +237,6 @@ class ModelHost:
             process.join(5)
         conn.close()
 
-
     def _close_buffer(self) -> None:
         buffer, self._buffer = self._buffer, None
         if buffer is not None:
@@ -267,20 +266,19 @@ class _InBuffer:
 
 def _shared_file(size: int) -> str | None:
     """A new file of ``size`` bytes in shared memory for the hypotheses' way back, or None (then the pipe)."""
+    path = None
     try:
         fd, path = tempfile.mkstemp(prefix="edge-model-", dir=SHARED_DIR)
+        try:
+            os.ftruncate(fd, size)  # sparse: the child reserves space as it needs it (_SharedOut.fits)
+        finally:
+            os.close(fd)
+        return path
     except OSError as exc:
         log.info("no shared memory for the model process (%s): hypotheses come back through the pipe", exc)
+        if path is not None:
+            os.unlink(path)
         return None
-    try:
-        os.ftruncate(fd, size)  # sparse: the child reserves space as it needs it (_SharedOut.fits)
-    except OSError as exc:
-        log.info("no shared memory for the model process (%s): hypotheses come back through the pipe", exc)
-        os.unlink(path)
-        return None
-    finally:
-        os.close(fd)
-    return path
 
 
 class _SharedOut:

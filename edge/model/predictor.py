@@ -60,7 +60,7 @@ class MotionPredictor:
         ``previous`` (the last prediction for the same tracks, [B, K, F, J, 3]) and ``shift`` (frames
         elapsed since it, one per window or one for all) enable the streaming warm start when ``warm_start_step > 0``.
         """
-        obs = torch.as_tensor(np.asarray(observed, np.float32))
+        obs = given = torch.as_tensor(np.asarray(observed, np.float32))
         if obs.dim() != 4 or obs.shape[1] != self.cfg.observed or obs.shape[-1] != 3:
             raise ValueError(f"observed must be [B, {self.cfg.observed}, J, 3], got {tuple(obs.shape)}")
         R = None
@@ -76,8 +76,7 @@ class MotionPredictor:
             init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
         coeffs = self.sampler.sample(self.net, condition, hypotheses, generator, init=init, start_step=start,
                                      known=known)
-        future = self._continue_observed(self._positions(coeffs, feats, anchor, R),
-                                         torch.as_tensor(np.asarray(observed, np.float32)))
+        future = self._continue_observed(self._positions(coeffs, feats, anchor, R), given)  # the input's frame
         return future.permute(2, 3, 4, 0, 1).contiguous().numpy()  # [J, 3, B, K, F] -> [B, K, F, J, 3]
 
     def _positions(self, coeffs: torch.Tensor, feats: torch.Tensor, anchor: torch.Tensor, R: torch.Tensor | None):
