@@ -50,6 +50,8 @@ predictor:
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track
   threads: 2
+  # adapt_threads: true            # the model process calls with one thread while another load holds a core
+  #                                # and that is faster (bench/contention.py); false: always `threads`
   # process: true                  # the model in a process of its own (its own GIL); false: in this one
   # backend: torch                 # or onnxruntime (pip install '.[onnx]'): the network in one GIL-free call
   # max_batch_tracks: 8            # tracks per model call when the model is behind (one per call otherwise)

@@ -156,6 +156,9 @@ class PredictorSection(SamplingOverrides):
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
+    # the model process calls with one thread while another load holds a core and its calls are faster so
+    # (edge/threads.py ThreadTuner); false: always `threads`
+    adapt_threads: bool = True
     # the model in a process of its own (edge/worker.py): its own GIL, so the ingest thread's Python never
     # slows a model call; false: in edge-predict's process
     process: bool = True

@@ -91,7 +91,7 @@ class PredictStage:
         torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
         spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62))
-        own = ModelHost(p.threads) if p.process and host is None else None
+        own = ModelHost(p.threads, adapt_threads=p.adapt_threads) if p.process and host is None else None
         try:
             model = (host or own).load(spec) if p.process else InProcessModel(spec)
         except BaseException as exc:

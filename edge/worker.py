@@ -40,7 +40,7 @@ import torch
 from .model.calibration import spread
 from .model.checkpoint import Checkpoint
 from .model.predictor import MotionPredictor, SamplingConfig
-from .threads import release_memory
+from .threads import ThreadTuner, release_memory
 
 log = logging.getLogger(__name__)
 
@@ -91,11 +91,13 @@ class InProcessModel:
 class ModelHost:
     """A child process that holds models and answers calls to them, one request at a time."""
 
-    def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES):
-        """``threads``: torch's in the child; ``buffer_bytes``: the shared memory for the hypotheses' way back
-        (0: none, everything through the pipe; a call whose hypotheses do not fit uses the pipe too)."""
-        self.threads, self.buffer_bytes = threads, buffer_bytes
+    def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True):
+        """``threads``: torch's in the child (``adapt_threads``: one while that is faster, ThreadTuner);
+        ``buffer_bytes``: the shared memory for the hypotheses' way back (0: none, everything through the
+        pipe; a call whose hypotheses do not fit uses the pipe too)."""
+        self.threads, self.buffer_bytes, self.adapt_threads = threads, buffer_bytes, adapt_threads
         self.shared_replies = 0  # calls whose hypotheses came back through shared memory
+        self.threads_in_use = threads  # torch's in the child now (edge.threads.ThreadTuner)
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
         self._process = self._conn = self._buffer = None
@@ -153,7 +155,7 @@ class ModelHost:
                 log.info("cannot map %s (%s): hypotheses come back through the pipe", path, exc)
                 os.unlink(path)
                 path = None
-        process = self._ctx.Process(target=_serve, args=(child, self.threads, path, self.buffer_bytes),
+        process = self._ctx.Process(target=_serve, args=(child, self.threads, path, self.buffer_bytes, self.adapt_threads),
                                     name="edge-model", daemon=True)
         t0 = time.monotonic()
         try:
@@ -203,6 +205,11 @@ class ModelHost:
         self._conn.send(request)
         reply = self._receive(CALL_TIMEOUT_S, request[0])
         if reply[0] == "ok":
+            if reply[2] != self.threads_in_use:
+                log.info("the model process calls with %d of its %d torch threads from now (%s)", reply[2],
+                         self.threads, "as configured" if reply[2] == self.threads else
+                         "its calls were faster so: another load shares the cores")
+                self.threads_in_use = reply[2]
             return reply[1]
         kind, detail = reply[1], reply[2]
         if reload:  # a model that loaded before and not now: the process is not sound
@@ -307,12 +314,13 @@ class _SharedOut:
         return True
 
 
-def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None:  # the child process
+def _serve(conn, threads: int, path: str | None = None, size: int = 0, adapt: bool = True) -> None:  # the child
     # the parent decides when this process ends (it swaps on SIGHUP; a service manager's SIGTERM to the whole
     # group must not end it under the parent's last round: the parent ends it, or its pipe's EOF does)
     for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     torch.set_num_threads(threads)
+    tuner = ThreadTuner(threads, adapt)  # one thread while another load holds a core
     models: dict[int, InProcessModel] = {}
     buffer = None
     if path is not None:
@@ -339,11 +347,17 @@ def _serve(conn, threads: int, path: str | None = None, size: int = 0) -> None: 
             elif request[0] == "unload":
                 models.pop(request[1], None)
             else:
+                shape = (len(request[2]), request[3])  # tracks, hypotheses
+                threads_now = tuner.choose(shape)
+                if threads_now != torch.get_num_threads():
+                    torch.set_num_threads(threads_now)
+                t0 = time.perf_counter()
                 hyps, *rest = models[request[1]](*request[2:])
+                tuner.record(shape, threads_now, time.perf_counter() - t0)
                 if buffer is not None and buffer.fits(hyps.nbytes):  # else (too many, no space) the pipe
                     np.copyto(np.frombuffer(buffer.map, hyps.dtype, hyps.size).reshape(hyps.shape), hyps)
                     hyps = _InBuffer(hyps.shape, hyps.dtype.str)
                 answer = (hyps, *rest)
-            conn.send(("ok", answer))
+            conn.send(("ok", answer, tuner.current))
         except Exception as exc:  # one bad request is answered, not fatal
             conn.send(("error", type(exc).__name__, str(exc)))

@@ -1,0 +1,99 @@
+"""The model process's calls with another load on the cores: torch's thread count fixed vs adapted
+(``predictor.adapt_threads``, edge.threads.ThreadTuner).
+
+    .venv/bin/python bench/contention.py [--seconds 8] [--tracks 1 4] [--hypotheses 50]
+
+For each batch (tracks x hypotheses of the shipped model), in one run and alternating: a model process
+(``ModelHost``, ``predictor.threads`` = the cores this process may use) called back to back, quiet and
+with a busy loop in another process (the cell PC's other software), once with the thread count fixed and
+once adapted. Prints per row the call's p50/p99, the share of calls made at one thread, and the p50 as a
+ratio of the quiet fixed row's: a ratio, because this machine's speed moves between runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _busy(stop) -> None:
+    while not stop.is_set():
+        pass
+
+
+def measure(host, model, window, hypotheses, seconds):
+    times, single = [], 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t0 = time.perf_counter()
+        model(window, hypotheses)
+        times.append(time.perf_counter() - t0)
+        single += host.threads_in_use == 1
+    ms = np.array(times) * 1e3
+    return np.percentile(ms, 50), np.percentile(ms, 99), single / len(times), len(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=8.0, help="measured seconds per row")
+    ap.add_argument("--tracks", type=int, nargs="+", default=[1, 4])
+    ap.add_argument("--hypotheses", type=int, default=50)
+    ap.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
+    args = ap.parse_args()
+
+    from edge.model.checkpoint import load_checkpoint
+    from edge.model.predictor import SamplingConfig
+    from edge.worker import ModelHost, ModelSpec
+
+    cores = len(os.sched_getaffinity(0))
+    ckpt = load_checkpoint(args.checkpoint)
+    spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=0)
+    hosts = {adapt: ModelHost(cores, adapt_threads=adapt) for adapt in (False, True)}
+    models = {adapt: host.load(spec) for adapt, host in hosts.items()}
+    ctx = multiprocessing.get_context("spawn")
+    print(f"{cores} cores; {Path(args.checkpoint).name}, {args.hypotheses} hypotheses, {args.seconds:g} s per row")
+    print("| tracks | load beside | threads | call p50 / p99 ms | calls at 1 thread | p50 vs quiet fixed |")
+    print("|---|---|---|---|---|---|")
+    try:
+        for tracks in args.tracks:
+            window = np.random.default_rng(0).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
+            window = window.astype(np.float32)
+            for adapt in (False, True):  # warm both at this batch
+                measure(hosts[adapt], models[adapt], window, args.hypotheses, 1.0)
+            base = None
+            for busy in (False, True):
+                stop = ctx.Event()
+                hog = ctx.Process(target=_busy, args=(stop,), daemon=True) if busy else None
+                if hog:
+                    hog.start()
+                    time.sleep(1.0)
+                try:
+                    for adapt in (False, True):
+                        p50, p99, single, n = measure(hosts[adapt], models[adapt], window, args.hypotheses,
+                                                      args.seconds)
+                        base = p50 if base is None else base
+                        print(f"| {tracks} | {'a busy loop' if busy else 'none'} | "
+                              f"{'adapted' if adapt else f'fixed {cores}'} | {p50:.1f} / {p99:.1f} | "
+                              f"{single:.0%} of {n} | {p50 / base:.2f}x |", flush=True)
+                finally:
+                    if hog:
+                        stop.set()
+                        hog.join(5)
+                if busy:  # the adapted host back at its configured count before the next batch
+                    measure(hosts[True], models[True], window, args.hypotheses, 6.0)
+    finally:
+        for host in hosts.values():
+            host.close()
+
+
+if __name__ == "__main__":
+    main()
