@@ -1,6 +1,7 @@
 """Torch's thread count in the model process (edge.threads.ThreadTuner): the configured count on a quiet
 machine with no call tried at another, one thread while another load holds a core and that is faster, the
-configured count again once the load is gone; and a real model process under a real busy loop."""
+configured count again once the load is gone; and a real model process going to one thread under a real busy
+loop."""
 
 import multiprocessing
 import time
@@ -76,7 +77,7 @@ def _busy(stop):
         pass
 
 
-def test_the_model_process_goes_to_one_thread_under_a_busy_loop_and_back():
+def test_the_model_process_goes_to_one_thread_under_a_busy_loop():
     from edge.model.checkpoint import load_checkpoint
     from tests.conftest import SHIPPED_CHECKPOINT
     from edge.model.predictor import SamplingConfig
@@ -109,9 +110,7 @@ def test_the_model_process_goes_to_one_thread_under_a_busy_loop_and_back():
             stop.set()
             hog.join(5)
         assert 1 in busy, busy
-        quiet, end = [], time.monotonic() + 3 * ThreadTuner.PROBE_S + 2.0  # two threads tried every PROBE_S
-        while time.monotonic() < end and (not quiet or quiet[-1] != 2):
-            quiet += run(0.5)
-        assert quiet[-1] == 2, quiet
+        # the way back once the load ends is the fake clock's test above: here another load may outlast this
+        # one (a shared CI machine), and one thread is then rightly kept
     finally:
         host.close()
