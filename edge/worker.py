@@ -98,6 +98,7 @@ class ModelHost:
         self.threads, self.buffer_bytes, self.adapt_threads = threads, buffer_bytes, adapt_threads
         self.shared_replies = 0  # calls whose hypotheses came back through shared memory
         self.threads_in_use = threads  # torch's in the child now (edge.threads.ThreadTuner)
+        self.thread_changes, self._threads_seen = 0, {threads}
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
         self._process = self._conn = self._buffer = None
@@ -205,11 +206,14 @@ class ModelHost:
         self._conn.send(request)
         reply = self._receive(CALL_TIMEOUT_S, request[0])
         if reply[0] == "ok":
-            if reply[2] != self.threads_in_use:
-                log.info("the model process calls with %d of its %d torch threads from now (%s)", reply[2],
-                         self.threads, "as configured" if reply[2] == self.threads else
-                         "its calls were faster so: another load shares the cores")
+            if reply[2] != self.threads_in_use:  # each count's first time at INFO, later changes at DEBUG
+                log.log(logging.DEBUG if reply[2] in self._threads_seen else logging.INFO,
+                        "the model process calls with %d of its %d torch threads from now (%s)", reply[2],
+                        self.threads, "as configured" if reply[2] == self.threads else
+                        "its calls were faster so: another load shares the cores")
+                self._threads_seen.add(reply[2])
                 self.threads_in_use = reply[2]
+                self.thread_changes += 1
             return reply[1]
         kind, detail = reply[1], reply[2]
         if reload:  # a model that loaded before and not now: the process is not sound
