@@ -31,7 +31,8 @@ log = logging.getLogger("edge")
 class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
         self.cfg = cfg
-        self.host = ModelHost(cfg.predictor.threads, adapt_threads=cfg.predictor.adapt_threads) if cfg.predictor.process else None  # the models' process
+        p = cfg.predictor
+        self.host = ModelHost(p.threads, adapt_threads=p.adapt_threads) if p.process else None  # the models' process
         try:
             self._build(cfg, PredictStage.from_config(cfg, self.host), session)  # checkpoint, sampling
         except BaseException:

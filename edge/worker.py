@@ -156,8 +156,8 @@ class ModelHost:
                 log.info("cannot map %s (%s): hypotheses come back through the pipe", path, exc)
                 os.unlink(path)
                 path = None
-        process = self._ctx.Process(target=_serve, args=(child, self.threads, path, self.buffer_bytes, self.adapt_threads),
-                                    name="edge-model", daemon=True)
+        process = self._ctx.Process(target=_serve, name="edge-model", daemon=True,
+                                    args=(child, self.threads, path, self.buffer_bytes, self.adapt_threads))
         t0 = time.monotonic()
         try:
             process.start()
