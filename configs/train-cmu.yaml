@@ -1,9 +1,12 @@
-# The shipped CMU model: trains on 2 CPU cores in about an hour (19,000 iterations of batch 64 at ~5.8 it/s).
+# The shipped CMU model: trains on 2 CPU cores in about 46 minutes (19,000 iterations of batch 64 at ~6.9 it/s).
 # The data is the shared CMU motion capture in the benchmark layout (clips.npz + meta.json); point
 # data.path at your own copy. Relative paths are relative to this file.
 data:
   path: ../../shared/data/cmu/clips.npz
-  validation_fraction: 0.05
+  # leave-subjects-out (issue 9): these training subjects are held out whole; the temperature, the
+  # recipe's choices, the distillation's stopping and the calibration are all fitted on them, never on the
+  # test subjects, and no student trains on them
+  validation_subjects: [S08, S16, S60]
 model:
   observed: 25               # 0.5 s at 50 Hz
   horizon: 100               # 2 s
@@ -16,7 +19,7 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: residual           # diffuse the motion relative to the padded observation
+  target: window             # diffuse the window itself, as the paper does (beat the residual on the validation subjects)
   normalise: features
   condition_normalise: dct
   condition_rows: true       # each observation DCT row is added to its motion token as well

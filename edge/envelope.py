@@ -49,16 +49,19 @@ class Envelope:
         with self._lock:
             return np.exp(self._log)
 
-    def __call__(self, hypotheses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``[B, K, F, J, 3]`` -> (mean ``[B, F, J, 3]``, radius ``[B, F, J]``)."""
-        return self.of_spread(*spread(hypotheses))
+    def __call__(self, hypotheses: np.ndarray, observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``[B, K, F, J, 3]`` (and the ``[B, H, J, 3]`` observed windows) -> (mean ``[B, F, J, 3]``, radius
+        ``[B, F, J]``)."""
+        return self.of_spread(*spread(hypotheses), observed)
 
-    def of_spread(self, mean: np.ndarray, spread_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def of_spread(self, mean: np.ndarray, spread_: np.ndarray,
+                  observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The same from the hypotheses' mean and spread (:func:`~edge.model.calibration.spread`), computed where
-        the hypotheses were (the model's process)."""
+        the hypotheses were (the model's process), and the observed windows (the calibration's motion term;
+        without them, none)."""
         if self.calibration is None:
             return mean, spread_
-        return mean, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32))
+        return mean, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32), observed)
 
     def inside(self, mean: np.ndarray, radius: np.ndarray, truth: np.ndarray) -> np.ndarray:
         """``[F, J]``: which true joint positions lie in the ball."""

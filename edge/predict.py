@@ -138,7 +138,8 @@ class PredictStage:
         shift = np.array([j.shift for j in jobs]) if warm else 0
         hyps, mean, spread_ = self.model(observed, self.hypotheses, previous, shift)
         cell = self.rotation.to_cell(hyps)
-        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_)  # distances do not turn
+        # distances (and the observed speed) do not turn
+        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed)
         dt = time.perf_counter() - t0
         return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1])
                 for i, j in enumerate(jobs)]

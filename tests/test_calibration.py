@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from edge.envelope import Envelope
-from edge.model.calibration import Calibration, conformal_quantile, scores, spread
+from edge.model.calibration import Calibration, conformal_quantile, motion_term, scores, spread
 from edge.model.checkpoint import load_checkpoint
 from edge.model.motion import Skeleton, anchor_start, keep_bone_lengths
 from tests.conftest import SAMPLE
@@ -65,6 +65,51 @@ def test_a_calibration_round_trips_and_a_broken_one_is_refused():
         Calibration.from_dict(bad, frames=6)
     with pytest.raises(ValueError, match="missing or malformed"):
         Calibration.from_dict({"coverage": 0.9}, frames=6)
+
+
+def moving(rng, windows, speeds, frames=6, joints=4, k=20, observed=6):
+    """People moving at ``speeds`` (metres per frame, drawn per window) whose future departs from the
+    hypotheses' mean by more the faster they move, while the hypotheses' spread does not say so (a model
+    over-confident on fast motion). Returns (observed, hypotheses, truth)."""
+    v = rng.uniform(*speeds, windows)[:, None, None, None]
+    direction = rng.normal(0, 1, (windows, 1, joints, 3))
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    seen = v * direction * np.arange(observed)[None, :, None, None]  # [W, H, J, 3], the same speed throughout
+    centre = rng.normal(0, 1, (windows, 1, frames, joints, 3))
+    hyps = centre + 1e-4 * rng.normal(0, 1, (windows, k, frames, joints, 3))  # sure of itself
+    sd = 0.5 * v * np.arange(1, frames + 1)[None, :, None, None]  # [W, F, 1, 1]
+    truth = centre[:, 0] + sd * rng.normal(0, 1, (windows, frames, joints, 3))
+    return seen.astype(np.float32), hyps.astype(np.float32), truth.astype(np.float32)
+
+
+def test_the_motion_term_carries_the_guarantee_from_slow_people_to_fast_ones():
+    rng = np.random.default_rng(3)
+    seen, hyps, truth = moving(rng, 2000, (0.01, 0.02))  # calibrated on slow people
+    mean, s = spread(hyps)
+    motion = motion_term(seen, 6, 0.5)
+    assert motion.shape == (2000, 6) and np.allclose(motion[:, 2] / motion[:, 0], 3.0)  # grows with the frames ahead
+    zero = np.zeros(truth.shape[:-1], np.float32)
+    floor = 1e-4
+    plain = Calibration.fit(scores(mean, s, truth, floor), scores(mean, zero, truth, floor), 0.9, floor, {})
+    moved = Calibration.fit(scores(mean, s, truth, floor, motion), scores(mean, zero, truth, floor, motion), 0.9,
+                            floor, {}, speed_weight=0.5)
+    seen, hyps, truth = moving(rng, 2000, (0.04, 0.08))  # judged on people four times as fast
+    mean, s = spread(hyps)
+    dist = np.linalg.norm(truth - mean, axis=-1)
+    plain_cover = (dist <= plain.radius(s, observed=seen)).mean((0, 2))
+    moved_cover = (dist <= moved.radius(s, observed=seen)).mean((0, 2))
+    assert plain_cover.max() < 0.6, plain_cover  # the spread alone does not know the person got faster
+    assert np.all(moved_cover >= 0.85) and np.all(moved_cover <= 0.95), moved_cover
+    assert moved.radius(s).shape == s.shape  # without the observed window: no motion term (as before it existed)
+    env = Envelope(moved, frames=6)  # the edge's envelope passes the observed windows on
+    assert np.allclose(env(hyps[:50], seen[:50])[1], moved.radius(s[:50], observed=seen[:50]))
+    assert np.all(env(hyps[:50], seen[:50])[1] > env(hyps[:50])[1])
+    back = Calibration.from_dict(json.loads(json.dumps(moved.to_dict())), frames=6)
+    assert back == moved and back.speed_weight == 0.5
+    legacy = {k: v for k, v in moved.to_dict().items() if k not in ("speed_weight", "speed_frames")}
+    assert Calibration.from_dict(legacy, frames=6).speed_weight == 0.0  # calibrated before the term: none
+    with pytest.raises(ValueError, match="speed_weight"):
+        Calibration.from_dict(moved.to_dict() | {"speed_weight": float("nan")}, frames=6)
 
 
 @pytest.mark.parametrize("start", [0.5, 2.0])

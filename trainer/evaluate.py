@@ -83,13 +83,13 @@ def horizon_curves(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarra
 
 def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed: int) -> dict:
     """One window's coverage and envelope radius at every predicted frame, for the model and zero velocity."""
-    truth, last = window[observed:], window[observed - 1][None]
+    truth, last, seen = window[observed:], window[observed - 1][None], window[:observed]
     mean, spread_ = spread(hyps)
     out = {}
     for mode in ("joint", "body"):
-        r = calibration.radius(spread_, mode)  # [F, J]
+        r = calibration.radius(spread_, mode, observed=seen)  # [F, J]
         inside = np.linalg.norm(truth - mean, axis=-1) <= r
-        zr = calibration.zero_velocity_radius(mode)
+        zr = calibration.zero_velocity_radius(mode, seen)  # [F]
         zinside = np.linalg.norm(truth - last, axis=-1) <= zr[:, None]
         agg = (lambda x: x.all(-1)) if mode == "body" else (lambda x: x.mean(-1))
         out[f"coverage_{mode}_model"] = agg(inside).astype(np.float64)

@@ -1,18 +1,22 @@
 """The envelope a planner can trust: split-conformal radii around the hypotheses' mean. Pure numpy.
 
 Per future frame ``f`` and joint ``j`` the envelope is the mean of the hypotheses and the radius
-``r[f, j] = scale[f] * (spread[f, j] + floor)``: ``spread`` is the radius holding 90% of the hypotheses
-about their mean (how unsure the model says it is), ``scale[f]`` is fitted on calibration windows that
-no training saw, by split conformal prediction (Angelopoulos & Bates, "A Gentle Introduction to
-Conformal Prediction"). A window's score is the truth's distance from the mean in units of
-``spread + floor``; ``scale[f]`` is the finite-sample quantile (level ``ceil((n + 1) c) / n``) of the
-``n`` calibration scores, so a new window's truth lies inside with probability at least ``c``:
+``r[f, j] = scale[f] * (spread[f, j] + motion[f] + floor)``: ``spread`` is the radius holding 90% of the
+hypotheses about their mean (how unsure the model says it is), ``motion[f] = speed_weight * v * (f + 1)``
+how far the person would go in ``f + 1`` frames at ``v``, the mean joint speed over the last
+``speed_frames`` observed frames (a person who moves fast is harder to predict than the model's spread
+alone says, and more so on people and motions it never saw), and ``scale[f]`` is fitted on calibration
+windows that no training saw, by split conformal prediction (Angelopoulos & Bates, "A Gentle
+Introduction to Conformal Prediction"). A window's score is the truth's distance from the mean in units
+of ``spread + motion + floor``; ``scale[f]`` is the finite-sample quantile (level ``ceil((n + 1) c) / n``)
+of the ``n`` calibration scores, so a new window's truth lies inside with probability at least ``c``:
 
 - ``joint``: each true joint position inside its own ball (scores pooled over the joints),
 - ``body``: every joint of the frame inside at once (a window's score is its worst joint's).
 
 Zero velocity gets the same treatment on the same windows (a ball around the last observed pose:
-spread 0), the baseline whose radius the model's must beat to be worth planning around.
+spread 0, the same motion term), the baseline whose radius the model's must beat to be worth planning
+around. ``speed_weight`` 0 is the envelope of checkpoints calibrated before the motion term.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from .motion import envelope
 
 MODES = ("joint", "body")
 FLOOR_M = 0.02  # metres added to the spread: the first frames' hypotheses agree almost exactly
+SPEED_WEIGHT = 0.5  # the motion term's weight, chosen on the validation subjects (README, issue 9)
+SPEED_FRAMES = 5  # the observed frames the speed is measured over
 
 
 def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
@@ -33,9 +39,20 @@ def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, n
     return envelope(hypotheses, quantile)
 
 
-def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: float) -> np.ndarray:
-    """Distance of the truth from the mean in units of ``spread + floor``: ``[..., F, J]``."""
-    return np.linalg.norm(truth - mean, axis=-1) / (spread_ + floor)
+def motion_term(observed: np.ndarray, frames: int, weight: float, span: int = SPEED_FRAMES) -> np.ndarray:
+    """``[..., H, J, 3]`` observed -> ``[..., F]``: ``weight`` x the mean joint speed over the last ``span``
+    frames x the frames ahead (metres: how far that speed goes by each future frame)."""
+    span = max(1, min(span, observed.shape[-3] - 1))
+    step = np.linalg.norm(observed[..., -1, :, :] - observed[..., -1 - span, :, :], axis=-1).mean(-1) / span
+    return (weight * step)[..., None].astype(np.float32) * np.arange(1, frames + 1, dtype=np.float32)
+
+
+def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: float,
+           motion: np.ndarray | None = None) -> np.ndarray:
+    """Distance of the truth from the mean in units of ``spread + motion + floor``: ``[..., F, J]``
+    (``motion`` ``[..., F]``, :func:`motion_term`; none: 0)."""
+    units = spread_ + floor if motion is None else spread_ + motion[..., None] + floor
+    return np.linalg.norm(truth - mean, axis=-1) / units
 
 
 def conformal_quantile(values: np.ndarray, coverage: float, n: int) -> np.ndarray:
@@ -56,10 +73,12 @@ class Calibration:
     zero_velocity_joint: tuple[float, ...]  # the same for a ball around the last observed pose (radius / floor)
     zero_velocity_body: tuple[float, ...]
     fitted_on: dict = field(default_factory=dict)  # data, clips, windows, hypotheses, seed, sampling
+    speed_weight: float = 0.0  # the motion term (0: none, as before it existed)
+    speed_frames: int = SPEED_FRAMES
 
     @classmethod
     def fit(cls, model_scores: np.ndarray, zero_scores: np.ndarray, coverage: float, floor: float,
-            fitted_on: dict) -> Calibration:
+            fitted_on: dict, speed_weight: float = 0.0, speed_frames: int = SPEED_FRAMES) -> Calibration:
         """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows."""
         w, f, j = model_scores.shape
 
@@ -68,7 +87,7 @@ class Calibration:
             return tuple(float(x) for x in conformal_quantile(values, coverage, w))
 
         return cls(coverage, floor, scale(model_scores, False), scale(model_scores, True), scale(zero_scores, False),
-                   scale(zero_scores, True), fitted_on)
+                   scale(zero_scores, True), fitted_on, speed_weight, speed_frames)
 
     def scale(self, mode: str = "joint", zero_velocity: bool = False) -> np.ndarray:
         if mode not in MODES:
@@ -76,31 +95,46 @@ class Calibration:
         name = ("zero_velocity_" if zero_velocity else "") + mode
         return np.asarray(getattr(self, name), np.float32)
 
-    def radius(self, spread_: np.ndarray, mode: str = "joint", multiplier: np.ndarray | float = 1.0) -> np.ndarray:
-        """``[..., F, J]`` spread -> the calibrated radius (times an online ``multiplier`` per frame)."""
-        return (spread_ + self.floor) * (self.scale(mode) * multiplier)[:, None]
+    def motion(self, observed: np.ndarray | None) -> np.ndarray | float:
+        """``[..., H, J, 3]`` observed -> the motion term ``[..., F]`` (0 without a weight or a window)."""
+        if not self.speed_weight or observed is None:
+            return 0.0
+        return motion_term(observed, len(self.joint), self.speed_weight, self.speed_frames)
 
-    def zero_velocity_radius(self, mode: str = "joint") -> np.ndarray:
-        """``[F]``: the radius of the calibrated ball around the last observed pose."""
-        return self.floor * self.scale(mode, zero_velocity=True)
+    def radius(self, spread_: np.ndarray, mode: str = "joint", multiplier: np.ndarray | float = 1.0,
+               observed: np.ndarray | None = None) -> np.ndarray:
+        """``[..., F, J]`` spread (and the ``[..., H, J, 3]`` observed window it was predicted from) -> the
+        calibrated radius (times an online ``multiplier`` per frame)."""
+        motion = self.motion(observed)
+        units = spread_ + self.floor if np.isscalar(motion) else spread_ + motion[..., None] + self.floor
+        return units * (self.scale(mode) * multiplier)[:, None]
+
+    def zero_velocity_radius(self, mode: str = "joint", observed: np.ndarray | None = None) -> np.ndarray:
+        """``[..., F]``: the radius of the calibrated ball around the last observed pose."""
+        return (self.motion(observed) + self.floor) * self.scale(mode, zero_velocity=True)
 
     def to_dict(self) -> dict:
         return {"coverage": self.coverage, "floor": self.floor, "joint": list(self.joint), "body": list(self.body),
                 "zero_velocity_joint": list(self.zero_velocity_joint),
-                "zero_velocity_body": list(self.zero_velocity_body), "fitted_on": self.fitted_on}
+                "zero_velocity_body": list(self.zero_velocity_body), "fitted_on": self.fitted_on,
+                "speed_weight": self.speed_weight, "speed_frames": self.speed_frames}
 
     @classmethod
     def from_dict(cls, d: dict, frames: int) -> Calibration:
         """Checked: ``frames`` scales per guarantee, finite and positive."""
         try:
             cal = cls(float(d["coverage"]), float(d["floor"]), *(tuple(float(x) for x in d[k]) for k in (
-                "joint", "body", "zero_velocity_joint", "zero_velocity_body")), dict(d.get("fitted_on", {})))
+                "joint", "body", "zero_velocity_joint", "zero_velocity_body")), dict(d.get("fitted_on", {})),
+                float(d.get("speed_weight", 0.0)), int(d.get("speed_frames", SPEED_FRAMES)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"calibration: missing or malformed {exc}") from None
         for name in ("joint", "body", "zero_velocity_joint", "zero_velocity_body"):
             v = np.asarray(getattr(cal, name))
             if v.shape != (frames,) or not np.isfinite(v).all() or (v <= 0).any():
                 raise ValueError(f"calibration: {name} must be {frames} positive numbers, got shape {v.shape}")
+        if not (math.isfinite(cal.speed_weight) and cal.speed_weight >= 0 and cal.speed_frames >= 1):
+            raise ValueError(f"calibration: speed_weight must be finite and >= 0 and speed_frames >= 1, got "
+                             f"{cal.speed_weight}, {cal.speed_frames}")
         if not 0 < cal.coverage < 1 or not cal.floor > 0:
             raise ValueError(f"calibration: coverage must be in (0, 1) and floor positive, got {cal.coverage}, "
                              f"{cal.floor}")
