@@ -27,7 +27,7 @@ model:                             # the shipped teacher's shape (configs/train-
   prediction: x0
   coordinates: global
   heading: canonical
-  target: residual
+  target: window
   normalise: features
   condition_normalise: dct
   condition_rows: true
