@@ -192,6 +192,7 @@ def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tin
     ckpt = load_checkpoint(out)
     cal = ckpt.info["calibration"]
     assert cal["fitted_on"]["subjects"] == ["S01"] and cal["fitted_on"]["windows"] > 10
+    assert cal["speed_weight"] == 0.5  # the motion term is on by default
     assert len(cal["joint"]) == ckpt.model.horizon and cal["coverage"] == 0.9
     assert "calibration" not in load_checkpoint(tiny_checkpoint).info  # --out leaves the original alone
     result = tmp_path / "eval.json"

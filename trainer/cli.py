@@ -88,7 +88,8 @@ def cmd_calibrate(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples, seed=args.seed,
-              coverage=args.coverage, stride=args.stride, max_windows=args.max_windows, speed_weight=args.speed_weight)
+              coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
+              **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}))
     return 0
 
 
@@ -188,8 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--coverage", type=float, default=0.9)
     c.add_argument("--stride", type=int, default=5, help="a calibration window every N frames")
     c.add_argument("--max-windows", type=int)
-    c.add_argument("--speed-weight", type=float, default=0.5,
-                   help="the radius's motion term: this x the observed speed x the time ahead (0: spread only)")
+    c.add_argument("--speed-weight", type=float,
+                   help="the radius's motion term: this x the observed speed x the time ahead (0: the spread "
+                        "alone; default edge.model.calibration.SPEED_WEIGHT, 0.5)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--threads", type=int)
     c.set_defaults(func=cmd_calibrate)
