@@ -25,17 +25,17 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from edge.model.calibration import FLOOR_M, conformal_quantile, motion_term, spread  # noqa: E402
+from edge.model.calibration import FLOOR_M, Calibration, motion_term, scores, spread  # noqa: E402
 from edge.model.checkpoint import load_checkpoint  # noqa: E402
 from edge.model.predictor import MotionPredictor, SamplingConfig  # noqa: E402
 from trainer.evaluate import select_windows  # noqa: E402
 
 
-def coverage(scores: np.ndarray, fit: np.ndarray, held: np.ndarray) -> np.ndarray:
-    """Per future frame: the share of ``held`` windows' joints inside the scale fitted on ``fit`` windows."""
-    w, f, j = scores[fit].shape
-    scale = conformal_quantile(scores[fit].transpose(0, 2, 1).reshape(w * j, f), 0.9, w)
-    return (scores[held] <= scale[None, :, None]).mean(axis=(0, 2))
+def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """Per future frame: the share of ``held`` windows' joints inside the per-joint scale that
+    :meth:`Calibration.fit` fits on the ``fit`` windows."""
+    scale = Calibration.fit(score[fit], score[fit], 0.9, FLOOR_M, {}).scale("joint")
+    return (score[held] <= scale[None, :, None]).mean(axis=(0, 2))
 
 
 def main() -> None:
@@ -61,8 +61,7 @@ def main() -> None:
         spreads.append(s)
     mean, spread_ = np.concatenate(means), np.concatenate(spreads)
     truth = windows[:, h:]
-    dist = np.linalg.norm(truth - mean, axis=-1)
-    dist_zero = np.linalg.norm(truth - windows[:, h - 1:h], axis=-1)
+    last, still = windows[:, h - 1:h], np.zeros(truth.shape[:-1], np.float32)
     subjects = np.array([s for s, _, _ in index])
     a = np.isin(subjects, args.group)
     if a.all() or not a.any():
@@ -74,10 +73,10 @@ def main() -> None:
           f"{'+'.join(args.group)} | worst error |\n|---|---|---|---|---|")
     rows = []
     for weight in args.weights:
-        motion = motion_term(windows[:, :h], frames, weight)[..., None]  # [W, F, 1]
-        for name, d, s in (("model", dist, spread_), ("zero velocity", dist_zero, 0.0)):
-            scores = d / (s + motion + FLOOR_M)
-            one, two = coverage(scores, a, ~a)[list(at.values())], coverage(scores, ~a, a)[list(at.values())]
+        motion = motion_term(windows[:, :h], frames, weight)  # [W, F]
+        for name, centre, s in (("model", mean, spread_), ("zero velocity", last, still)):
+            score = scores(centre, s, truth, FLOOR_M, motion)  # as trainer calibrate scores them
+            one, two = coverage(score, a, ~a)[list(at.values())], coverage(score, ~a, a)[list(at.values())]
             worst = float(max(np.abs(one - 0.9).max(), np.abs(two - 0.9).max()))
             rows.append({"weight": weight, "envelope": name, "forward": dict(zip(at, one.tolist())),
                          "backward": dict(zip(at, two.tolist())), "worst_error": worst})
