@@ -1,13 +1,15 @@
-"""The model process's calls with another load on the cores: torch's thread count fixed vs adapted
-(``predictor.adapt_threads``, edge.threads.ThreadTuner).
+"""The model's calls with another load on the cores: one process with torch's thread count fixed vs adapted
+(``predictor.adapt_threads``, edge.threads.ThreadTuner), and one process of one thread per core sharing each
+call (``predictor.workers``, edge.worker.ModelPool, the default).
 
     .venv/bin/python bench/contention.py [--seconds 8] [--tracks 1 4] [--hypotheses 50]
 
-For each batch (tracks x hypotheses of the shipped model), in one run and alternating: a model process
-(``ModelHost``, ``predictor.threads`` = the cores this process may use) called back to back, quiet and
-with a busy loop in another process (the cell PC's other software), once with the thread count fixed and
-once adapted. Prints per row the call's p50/p99, the share of calls made at one thread, and the p50 as a
-ratio of the quiet fixed row's: a ratio, because this machine's speed moves between runs.
+For each batch (tracks x hypotheses of the shipped model), in one run and alternating: the model called back
+to back in its processes, quiet and with a busy loop in another process (the cell PC's other software): one
+process with ``predictor.threads`` = the cores this process may use, fixed; the same, adapted; and the pool of
+one single-thread process per core (``edge.worker.ModelPool``). Prints per row the call's p50/p99, the share
+of calls made at one thread (the pool's processes always are), and the p50 as a ratio of the quiet fixed
+row's: a ratio, because this machine's speed moves between runs.
 """
 
 from __future__ import annotations
@@ -30,14 +32,14 @@ def _busy(stop) -> None:
         pass
 
 
-def measure(host, model, window, hypotheses, seconds):
+def measure(pool, model, window, hypotheses, seconds):
     times, single = [], 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         t0 = time.perf_counter()
         model(window, hypotheses)
         times.append(time.perf_counter() - t0)
-        single += host.threads_in_use == 1
+        single += pool.threads_in_use == 1
     ms = np.array(times) * 1e3
     return np.percentile(ms, 50), np.percentile(ms, 99), single / len(times), len(times)
 
@@ -52,23 +54,25 @@ def main() -> None:
 
     from edge.model.checkpoint import load_checkpoint
     from edge.model.predictor import SamplingConfig
-    from edge.worker import ModelHost, ModelSpec
+    from edge.worker import ModelPool, ModelSpec
 
     cores = len(os.sched_getaffinity(0))
     ckpt = load_checkpoint(args.checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=0)
-    hosts = {adapt: ModelHost(cores, adapt_threads=adapt) for adapt in (False, True)}
-    models = {adapt: host.load(spec) for adapt, host in hosts.items()}
+    hosts = {f"fixed {cores}": ModelPool(1, cores, adapt_threads=False),
+             "adapted": ModelPool(1, cores, adapt_threads=True),
+             f"{cores} processes x 1": ModelPool(cores, 1)}
+    models = {name: host.load(spec) for name, host in hosts.items()}
     ctx = multiprocessing.get_context("spawn")
     print(f"{cores} cores; {Path(args.checkpoint).name}, {args.hypotheses} hypotheses, {args.seconds:g} s per row")
-    print("| tracks | load beside | threads | call p50 / p99 ms | calls at 1 thread | p50 vs quiet fixed |")
+    print("| tracks | load beside | model | call p50 / p99 ms | calls at 1 thread | p50 vs quiet fixed |")
     print("|---|---|---|---|---|---|")
     try:
         for tracks in args.tracks:
             window = np.random.default_rng(0).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
             window = window.astype(np.float32)
-            for adapt in (False, True):  # warm both at this batch
-                measure(hosts[adapt], models[adapt], window, args.hypotheses, 1.0)
+            for name in hosts:  # warm each at this batch
+                measure(hosts[name], models[name], window, args.hypotheses, 1.0)
             base = None
             for busy in (False, True):
                 stop = ctx.Event()
@@ -77,19 +81,18 @@ def main() -> None:
                     hog.start()
                     time.sleep(1.0)
                 try:
-                    for adapt in (False, True):
-                        p50, p99, single, n = measure(hosts[adapt], models[adapt], window, args.hypotheses,
+                    for name in hosts:
+                        p50, p99, single, n = measure(hosts[name], models[name], window, args.hypotheses,
                                                       args.seconds)
                         base = p50 if base is None else base
-                        print(f"| {tracks} | {'a busy loop' if busy else 'none'} | "
-                              f"{'adapted' if adapt else f'fixed {cores}'} | {p50:.1f} / {p99:.1f} | "
+                        print(f"| {tracks} | {'a busy loop' if busy else 'none'} | {name} | {p50:.1f} / {p99:.1f} | "
                               f"{single:.0%} of {n} | {p50 / base:.2f}x |", flush=True)
                 finally:
                     if hog:
                         stop.set()
                         hog.join(5)
                 if busy:  # the adapted host back at its configured count before the next batch
-                    measure(hosts[True], models[True], window, args.hypotheses, 6.0)
+                    measure(hosts["adapted"], models["adapted"], window, args.hypotheses, 6.0)
     finally:
         for host in hosts.values():
             host.close()

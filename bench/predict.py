@@ -51,24 +51,37 @@ def worker(spec: dict) -> dict:
     else:
         ckpt = load_checkpoint(spec["checkpoint"])
     sampling = SamplingConfig.for_checkpoint(ckpt, **spec["sampling"])
-    t0 = time.perf_counter()
-    predictor = MotionPredictor(ckpt, sampling)
-    if spec.get("compile"):
-        predictor.net = torch.compile(predictor.net, dynamic=False)
     rng = np.random.default_rng(0)
     observed = rng.normal(0, 0.3, (spec.get("tracks", 1), ckpt.model.observed, ckpt.skeleton.joints, 3))
     observed = observed.astype(np.float32)
-    predictor.predict(observed, spec["hypotheses"], torch.Generator().manual_seed(0))
+    t0 = time.perf_counter()
+    pool = None
+    if spec.get("pool"):  # model processes x threads each, as edge-predict calls them (edge.worker.ModelPool)
+        from edge.worker import ModelPool, ModelSpec
+
+        pool = ModelPool(*spec["pool"], adapt_threads=False)
+        model = pool.load(ModelSpec(ckpt, sampling, 0))
+        predict = lambda gen: model(observed, spec["hypotheses"])  # noqa: E731
+    else:
+        predictor = MotionPredictor(ckpt, sampling)
+        if spec.get("chunk"):  # samples per network call (edge.model.predictor.Chunked)
+            predictor.net.samples = spec["chunk"]
+        if spec.get("compile"):
+            predictor.net = torch.compile(predictor.net, dynamic=False)
+        predict = lambda gen: predictor.predict(observed, spec["hypotheses"], gen)  # noqa: E731
+    predict(torch.Generator().manual_seed(0))
     startup = time.perf_counter() - t0
     gen = torch.Generator().manual_seed(0)
     for _ in range(spec["warmup"]):
-        predictor.predict(observed, spec["hypotheses"], gen)
+        predict(gen)
     times = []
     deadline = time.perf_counter() + spec["max_seconds"]
     while len(times) < spec["repeats"] and (len(times) < 3 or time.perf_counter() < deadline):
         t0 = time.perf_counter()
-        predictor.predict(observed, spec["hypotheses"], gen)
+        predict(gen)
         times.append(time.perf_counter() - t0)
+    if pool is not None:
+        pool.close()
     t = np.array(times) * 1e3
     return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "runs": len(t),
             "startup_s": startup,
@@ -155,6 +168,15 @@ def main(argv=None) -> int:
         "edge default, torch.compile": (spec(S, {}, compile=True, warmup=5), None),
         "edge default, ONNX Runtime": (spec(S, {"backend": "onnxruntime"}), {"backend": "onnxruntime"}),
         "edge default, 4 tracks per call": (spec(S, {}, tracks=4, repeats=30), None),
+        "edge default, 4 tracks per call, one network call": (spec(S, {}, tracks=4, repeats=30, chunk=10**9), None),
+        "edge default, 8 tracks per call": (spec(S, {}, tracks=8, repeats=20), None),
+        "edge default, 8 tracks per call, one network call": (spec(S, {}, tracks=8, repeats=20, chunk=10**9), None),
+        "edge default, one model process x 2 threads": (spec(S, {}, pool=[1, 2]), None),
+        "edge default, 2 model processes x 1 thread": (spec(S, {}, pool=[2, 1]), None),
+        "edge default, 4 tracks, one model process x 2 threads": (spec(S, {}, tracks=4, repeats=30, pool=[1, 2]),
+                                                                  None),
+        "edge default, 4 tracks, 2 model processes x 1 thread": (spec(S, {}, tracks=4, repeats=30, pool=[2, 1]),
+                                                                 None),
         "one-block student (distilled, 1 step)": (spec(O, {}), {}),
         "one-block student, 4 tracks per call": (spec(O, {}, tracks=4, repeats=30), None),
     }

@@ -23,7 +23,7 @@ from .tracks import TrackTable
 from .swap import ModelSlot
 from .threads import start_thread
 from .view import LiveView
-from .worker import ModelHost
+from .worker import ModelPool
 
 log = logging.getLogger("edge")
 
@@ -32,7 +32,7 @@ class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
         self.cfg = cfg
         p = cfg.predictor
-        self.host = ModelHost(p.threads, adapt_threads=p.adapt_threads) if p.process else None  # the models' process
+        self.host = ModelPool.for_config(p) if p.process else None  # the models' processes
         try:
             self._build(cfg, PredictStage.from_config(cfg, self.host), session)  # checkpoint, sampling
         except BaseException:
@@ -121,7 +121,7 @@ class EdgeApp:
             t.join(10)
         self.models.close()
         if self.host is not None:
-            self.host.close()  # the models' process
+            self.host.close()  # the models' processes
         for closing in (self.view, self.ros2, self.publisher, self.recorder):
             if closing is not None:
                 closing.close()

@@ -162,6 +162,10 @@ class PredictorSection(SamplingOverrides):
     # the model in a process of its own (edge/worker.py): its own GIL, so the ingest thread's Python never
     # slows a model call; false: in edge-predict's process
     process: bool = True
+    # model processes that share each call, `threads` // workers torch threads each (edge/worker.py ModelPool):
+    # the hypotheses (or tracks) of a call are cut between them. null: min(threads, 2). At this network's size two
+    # processes of one thread each answered faster than one of two threads (bench/pipeline.py)
+    workers: int | None = None
     # tracks per model call when the model is behind (while it keeps up, one per call): a call of 4 tracks
     # costs about what 4 calls of one cost in the network (bench/predict.py), and saves their Python overhead
     max_batch_tracks: int = 8
@@ -172,11 +176,27 @@ class PredictorSection(SamplingOverrides):
     recalibration_rate: float = 0.03  # step of the online adaptation (log-radius per scored prediction)
     envelope_scale: float = 1.0  # the calibrated radius at start is multiplied by this (benchmarks: a wrong start)
 
+    @property
+    def model_workers(self) -> int:
+        """How many model processes share each call (1 in this process when ``process`` is false)."""
+        if not self.process:
+            return 1
+        return self.workers if self.workers is not None else min(self.threads, 2)
+
+    @property
+    def worker_threads(self) -> int:
+        """Torch threads of each model process (all of ``threads`` in this process when ``process`` is false)."""
+        return max(1, self.threads // self.model_workers)
+
     def __post_init__(self):
         super().__post_init__()
         require(1 <= self.hypotheses <= 1000, "hypotheses", f"must be in 1..1000, got {self.hypotheses}")
         require(0 < self.rate_hz <= 100, "rate_hz", f"must be in (0, 100], got {self.rate_hz}")
         require(self.threads >= 1, "threads", "must be at least 1")
+        require(self.workers is None or (isinstance(self.workers, int) and 1 <= self.workers <= self.threads),
+                "workers", f"must be null or in 1..threads ({self.threads}), got {self.workers!r}")
+        require(self.process or self.workers in (None, 1), "workers",
+                f"{self.workers} model processes need process: true")
         require(self.max_batch_tracks >= 1, "max_batch_tracks", "must be at least 1")
         require(self.envelope in ("joint", "body"), "envelope", f"must be joint or body, got {self.envelope!r}")
         require(0 < self.recalibration_rate <= 1, "recalibration_rate", f"must be in (0, 1], got "

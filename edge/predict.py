@@ -18,7 +18,7 @@ from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from .model.predictor import SamplingConfig
 from .typedconfig import ConfigError
-from .worker import HostedModel, InProcessModel, ModelHost, ModelSpec
+from .worker import InProcessModel, ModelPool, ModelSpec
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ class PredictStage:
 
     def __init__(self, checkpoint: Checkpoint, sampling: SamplingConfig, model, hypotheses: int,
                  rotation: CellRotation, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None,
-                 own_host: ModelHost | None = None):
+                 own_host: ModelPool | None = None):
         self.checkpoint, self.sampling, self.model = checkpoint, sampling, model
         self.hypotheses, self.rotation = hypotheses, rotation
         self.model_id = model_id  # how predictions name the model (checkpoint_id)
@@ -64,7 +64,7 @@ class PredictStage:
         self._own_host = own_host  # a model process made for this stage alone (from_config), ended by close
 
     @classmethod
-    def from_config(cls, cfg: CellConfig, host: ModelHost | None = None) -> PredictStage:
+    def from_config(cls, cfg: CellConfig, host: ModelPool | None = None) -> PredictStage:
         """The cell's model: its checkpoint (an unusable one is a configuration error), its sampling with the
         cell's overrides, torch's thread count, and where it runs: loaded into ``host`` (the app's model
         process), or, with ``predictor.process`` and no host, into a host of its own that ``close`` ends."""
@@ -91,7 +91,7 @@ class PredictStage:
         torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
         spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62))
-        own = ModelHost(p.threads, adapt_threads=p.adapt_threads) if p.process and host is None else None
+        own = ModelPool.for_config(p) if p.process and host is None else None
         try:
             model = (host or own).load(spec) if p.process else InProcessModel(spec)
         except BaseException as exc:
@@ -115,7 +115,9 @@ class PredictStage:
         return stage
 
     def describe(self) -> str:
-        s, where = self.sampling, "own process" if isinstance(self.model, HostedModel) else "in process"
+        s, where = self.sampling, "in process" if isinstance(self.model, InProcessModel) else "own process"
+        if hasattr(self.model, "models"):  # a PooledModel
+            where = f"{len(self.model.models)} processes"
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
                 f"{s.ddim_steps} steps, {s.backend}, {where}; envelope {self.envelope.guarantee})")
 

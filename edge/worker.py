@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 import itertools
 import logging
 import mmap
@@ -252,6 +253,134 @@ class ModelHost:
         buffer, self._buffer = self._buffer, None
         if buffer is not None:
             buffer.close()
+
+
+class ModelPool:
+    """``workers`` model processes (:class:`ModelHost`, ``threads`` torch threads each) that share every call.
+
+    Why several: at this network's size (21 tokens, width 128) torch's threads gain little over one on some
+    CPUs (an AVX2 EPYC: 50 hypotheses in 20.6 ms on one thread, 16.9 ms on two), while two processes of one
+    thread each, half the hypotheses each, answer in 12-17 ms and make ~1.5x the predictions per second
+    (``bench/predict.py``, ``bench/pipeline.py``). A call is cut into one shard per process: by tracks when they
+    divide evenly (each process returns its tracks' envelope), otherwise by hypotheses (every track's hypotheses
+    drawn half here, half there; the envelope of the joined set is taken here). The hypotheses of one window are
+    independent samples, so the cut changes which random numbers are drawn, not what is predicted. Each process
+    seeds its models differently. One process is exactly a :class:`ModelHost`."""
+
+    SEED_STRIDE = 0x9E3779B97F4A7C15  # each process's seed: the model's + i x this (mod 2**63)
+
+    def __init__(self, workers: int, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True):
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        self.hosts: list[ModelHost] = []
+        try:
+            for _ in range(workers):
+                self.hosts.append(ModelHost(threads, buffer_bytes, adapt_threads))
+        except BaseException:
+            self.close()
+            raise
+        # the calling thread runs the first shard; these wait on the others' pipes (no GIL held while they wait)
+        self._shards = ThreadPoolExecutor(workers - 1, thread_name_prefix="edge-shard") if workers > 1 else None
+
+    @classmethod
+    def for_config(cls, predictor) -> ModelPool:
+        """The processes a ``predictor:`` section asks for (``workers`` x ``threads // workers``)."""
+        return cls(predictor.model_workers, predictor.worker_threads, adapt_threads=predictor.adapt_threads)
+
+    @property
+    def workers(self) -> int:
+        return len(self.hosts)
+
+    @property
+    def pid(self) -> int | None:
+        return self.hosts[0].pid if self.hosts else None
+
+    @property
+    def pids(self) -> list[int | None]:
+        return [h.pid for h in self.hosts]
+
+    @property
+    def restarts(self) -> int:
+        return sum(h.restarts for h in self.hosts)
+
+    @property
+    def shared_replies(self) -> int:
+        return sum(h.shared_replies for h in self.hosts)
+
+    @property
+    def threads_in_use(self) -> int:
+        return sum(h.threads_in_use for h in self.hosts)
+
+    def load(self, spec: ModelSpec) -> HostedModel | PooledModel:
+        """Build ``spec``'s model in every process (as :meth:`ModelHost.load`); one that fails unloads the rest."""
+        if len(self.hosts) == 1:
+            return self.hosts[0].load(spec)
+        models: list[HostedModel] = []
+        try:
+            for i, host in enumerate(self.hosts):
+                seed = (spec.seed + i * self.SEED_STRIDE) % 2**63
+                models.append(host.load(dataclasses.replace(spec, seed=seed)))
+        except BaseException:
+            for model in models:
+                with contextlib.suppress(Exception):
+                    model.close()
+            raise
+        return PooledModel(models, self._shards)
+
+    def close(self) -> None:
+        for host in self.hosts:
+            host.close()
+        if getattr(self, "_shards", None) is not None:
+            self._shards.shutdown(wait=False)
+
+
+class PooledModel:
+    """One model loaded in every process of a :class:`ModelPool`, as the callable a :class:`HostedModel` is."""
+
+    def __init__(self, models: list[HostedModel], shards: ThreadPoolExecutor):
+        self.models, self._shards = models, shards
+
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
+        b, n = len(observed), len(self.models)
+        by_tracks = b % n == 0 or hypotheses < n
+        cuts = _cuts(b if by_tracks else hypotheses, n)
+        shifts = np.asarray(shift)
+        jobs = []
+        for lo, hi in cuts:
+            if by_tracks:
+                jobs.append((observed[lo:hi], hypotheses, None if previous is None else previous[lo:hi],
+                             shift if shifts.ndim == 0 else shifts[lo:hi]))
+            else:
+                jobs.append((observed, hi - lo, None if previous is None else previous[:, lo:hi], shift))
+        pending = [self._shards.submit(model, *job) for model, job in zip(self.models[1:len(jobs)], jobs[1:])]
+        parts, errors = [], []
+        try:
+            parts.append(self.models[0](*jobs[0]))
+        except Exception as exc:
+            errors.append(exc)
+        for future in pending:  # every shard is waited for: none is left writing into its process's buffer
+            try:
+                parts.append(future.result())
+            except Exception as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+        if by_tracks:
+            return tuple(np.concatenate(arrays) for arrays in zip(*parts))
+        hyps = np.concatenate([part[0] for part in parts], axis=1)
+        return (hyps, *spread(hyps))
+
+    def close(self) -> None:
+        for model in self.models:
+            with contextlib.suppress(Exception):
+                model.close()
+
+
+def _cuts(total: int, parts: int) -> list[tuple[int, int]]:
+    """``total`` items in at most ``parts`` contiguous ranges whose sizes differ by at most one (none empty)."""
+    parts = max(1, min(parts, total))
+    bounds = [round(i * total / parts) for i in range(parts + 1)]
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 class HostedModel:

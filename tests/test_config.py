@@ -1,3 +1,4 @@
+import dataclasses
 import json
 from pathlib import Path
 
@@ -21,6 +22,11 @@ def test_shipped_default_loads_and_resolves_paths():
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.zenoh.multicast_scouting is False
     assert cfg.resolve(cfg.predictor.checkpoint).is_file()
     assert cfg.resolve(cfg.source.replay.path).is_file()
+    p = cfg.predictor  # two model processes of one thread each by default; one process holds every thread
+    assert (p.model_workers, p.worker_threads) == (2, 1)
+    assert (dataclasses.replace(p, workers=1).model_workers, dataclasses.replace(p, workers=1).worker_threads) == (1, 2)
+    assert (dataclasses.replace(p, process=False).model_workers, dataclasses.replace(p, process=False).worker_threads) \
+        == (1, 2)
 
 
 @pytest.mark.parametrize("text, key, words", [
@@ -33,6 +39,8 @@ def test_shipped_default_loads_and_resolves_paths():
     ("log: [1, 2]\n", "log", "must be a mapping"),
     ("source:\n  replay:\n    speed: -1\n", "source.replay.speed", "must be positive"),
     ("predictor:\n  backend: tensorrt\n", "predictor.backend", "one of 'torch', 'onnxruntime'"),
+    ("predictor:\n  workers: 3\n", "predictor.workers", "in 1..threads (2)"),
+    ("predictor:\n  workers: 2\n  process: false\n", "predictor.workers", "need process: true"),
 ])
 def test_errors_name_the_file_and_the_key(tmp_path, text, key, words):
     path = write(tmp_path, text)

@@ -211,13 +211,42 @@ def test_onnxruntime_backend_predicts_what_torch_predicts(tiny_checkpoint):
     ckpt = load_checkpoint(tiny_checkpoint)
     eager = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt))
     onnx = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"))
-    assert type(onnx.net).__name__ == "OnnxRuntimeNetwork"
+    assert type(onnx.net.net).__name__ == "OnnxRuntimeNetwork"  # inside the chunking wrapper
     for tracks in (1, 3):
         observed = np.random.default_rng(tracks).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
         a = eager.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
         b = onnx.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
         assert a.shape == b.shape == (tracks, 6, ckpt.model.horizon, ckpt.skeleton.joints, 3)
         assert np.abs(a - b).max() < 1e-4
+
+
+def test_the_network_called_in_chunks_predicts_what_one_call_predicts(tiny_checkpoint):
+    """More samples than a chunk (3 windows x 40 hypotheses, chunks of 50 and of 7): the same hypotheses,
+    with the same random stream, as the network called on all of them at once; a condition of one row is
+    shared by every chunk."""
+    from edge.model.predictor import Chunked
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    predictor = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt))
+    assert isinstance(predictor.net, Chunked) and predictor.net.samples == Chunked.SAMPLES
+    observed = np.random.default_rng(4).normal(0, 0.3, (3, ckpt.model.observed, ckpt.skeleton.joints, 3))
+    observed = observed.astype(np.float32)
+    calls = []
+    net = predictor.net.net
+    net.register_forward_pre_hook(lambda module, args: calls.append(len(args[0])))
+    outputs, seen = {}, {}
+    for samples in (10**6, 50, 7):
+        predictor.net.samples, calls[:] = samples, []
+        outputs[samples] = predictor.predict(observed, 40, torch.Generator().manual_seed(0))
+        assert max(calls) == min(samples, 120) and sum(calls) % 120 == 0  # 120 samples per sampling step
+        seen[samples] = sum(calls)
+    assert seen[50] == seen[7] == seen[10**6]
+    np.testing.assert_allclose(outputs[50], outputs[10**6], atol=1e-5)  # float rounding of other GEMM blockings
+    np.testing.assert_allclose(outputs[7], outputs[10**6], atol=1e-5)
+    with torch.no_grad():
+        x, cond = torch.randn(9, ckpt.model.dct_rows, ckpt.model.features), torch.randn(1, ckpt.model.width)
+        np.testing.assert_allclose(Chunked(net, 4)(x, torch.tensor([5]), cond), net(x, torch.tensor([5]), cond),
+                                   atol=1e-6)
 
 
 @pytest.mark.parametrize("coordinates", ["global", "root_relative"])

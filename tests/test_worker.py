@@ -110,3 +110,64 @@ def test_a_killed_model_process_is_started_again_with_its_models(tiny_checkpoint
     finally:
         host.close()
     assert host.pid is None
+
+
+def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_would_answer(tiny_checkpoint):
+    """Two processes: an even count of tracks is cut by tracks (each process answers for its own), an odd one
+    by hypotheses (each track's hypotheses drawn half in each process, the envelope taken of the joined set);
+    a warm start's previous hypotheses are cut the same way; the processes draw different numbers."""
+    from edge.model.calibration import spread
+    from edge.worker import ModelPool
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=50), seed=5)
+    pool = ModelPool(2, 1)
+    try:
+        assert pool.workers == 2 and len(set(pool.pids)) == 2
+        model = pool.load(spec)
+        shape = (ckpt.model.horizon, ckpt.skeleton.joints)
+        for tracks in (1, 2, 3, 4):
+            window = _window(ckpt, tracks, tracks)
+            hyps, mean, radius = model(window, 6)
+            assert hyps.shape == (tracks, 6, *shape, 3) and mean.shape == (tracks, *shape, 3)
+            assert radius.shape == (tracks, *shape) and np.isfinite(hyps).all()
+            expected = spread(hyps)  # the envelope is the joined hypotheses', however the call was cut
+            np.testing.assert_allclose(mean, expected[0], atol=1e-5)
+            np.testing.assert_allclose(radius, expected[1], atol=1e-5)
+            if tracks == 1:  # both halves came from different random streams
+                assert not np.allclose(hyps[0, :3], hyps[0, 3:])
+            again = model(window, 6, previous=hyps, shift=np.arange(tracks))  # the warm start, cut alike
+            assert again[0].shape == hyps.shape
+        one = ModelHost(1)
+        try:  # a process of the pool predicts what a host of its own does with that process's seed
+            alone = one.load(dataclasses.replace(spec, seed=(5 + ModelPool.SEED_STRIDE) % 2**63))
+            second = pool.load(spec).models[1]
+            window = _window(ckpt, 2, 9)
+            np.testing.assert_allclose(second(window, 4)[0], alone(window, 4)[0], atol=1e-5)
+        finally:
+            one.close()
+        model.close()
+        with pytest.raises(RuntimeError, match="KeyError"):
+            model(_window(ckpt), 2)  # unloaded from every process
+    finally:
+        pool.close()
+
+
+def test_a_pool_of_one_is_a_host_and_a_bad_setting_loads_into_no_process(tiny_checkpoint):
+    from edge.worker import HostedModel, ModelPool
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    pool = ModelPool(1, 1)
+    try:
+        assert isinstance(pool.load(ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), 0)), HostedModel)
+    finally:
+        pool.close()
+    pool = ModelPool(2, 1)
+    try:
+        with pytest.raises(ValueError, match="warm_start_step"):
+            pool.load(ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=5000), 0))
+        assert all(not host._specs for host in pool.hosts)  # nothing left loaded anywhere
+    finally:
+        pool.close()
+    with pytest.raises(ValueError, match="workers"):
+        ModelPool(0, 1)

@@ -29,7 +29,7 @@ class MotionPredictor:
         if self.sampling.warm_start_step >= self.cfg.diffusion_steps:
             raise ValueError(f"warm_start_step must be below the model's {self.cfg.diffusion_steps} diffusion steps, "
                              f"got {self.sampling.warm_start_step}")
-        self.net = _prepare(ckpt.build(), self.sampling.precision, self.sampling.backend)
+        self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend))
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
@@ -131,6 +131,30 @@ def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch") -> to
     if precision == "bf16":
         return _Autocast(net)
     return net
+
+
+class Chunked(torch.nn.Module):
+    """The network called on at most ``samples`` samples (hypotheses x windows) at a time, the chunks' outputs
+    joined: the samples are independent, so the result is the same, and a CPU's caches hold the activations of
+    a chunk (width 128 x 21 tokens: ~1 MB per 100 samples and layer) where those of a whole batch spill. On an
+    AVX2 EPYC, 200 samples took 84 ms in one call and 66 ms in two (400: 216 and 129 ms), one thread; 100 and
+    fewer are one call (``bench/predict.py``'s batched rows, issue 11)."""
+
+    SAMPLES = 100
+
+    def __init__(self, net, samples: int = SAMPLES):
+        super().__init__()
+        self.net, self.samples = net, samples
+
+    def embed_observation(self, *args, **kwargs):
+        return self.net.embed_observation(*args, **kwargs)
+
+    def forward(self, x, t, cond):
+        n = self.samples
+        if len(x) <= n:
+            return self.net(x, t, cond)
+        return torch.cat([self.net(x[i:i + n], t, cond if len(cond) == 1 else cond[i:i + n])
+                          for i in range(0, len(x), n)])
 
 
 class _Autocast(torch.nn.Module):
