@@ -8,7 +8,7 @@ For each batch (tracks x hypotheses of the shipped model), in one run and altern
 to back in its processes, quiet and with a busy loop in another process (the cell PC's other software): one
 process with ``predictor.threads`` = the cores this process may use, fixed; the same, adapted; and the pool of
 one single-thread process per core (``edge.worker.ModelPool``). Prints per row the call's p50/p99, the share
-of calls made at one thread (the pool's processes always are), and the p50 as a ratio of the quiet fixed
+of calls made at one thread (a process's ThreadTuner) or by one process (the pool's, the same rule), and the p50 as a ratio of the quiet fixed
 row's: a ratio, because this machine's speed moves between runs.
 """
 
@@ -32,6 +32,11 @@ def _busy(stop) -> None:
         pass
 
 
+def reduced(pool, model) -> bool:
+    """The call was made at one thread (a process's ThreadTuner) or by one process (a pool's)."""
+    return getattr(model, "processes_in_use", 0) == 1 or (pool.workers == 1 and pool.threads_in_use == 1)
+
+
 def measure(pool, model, window, hypotheses, seconds):
     times, single = [], 0
     end = time.monotonic() + seconds
@@ -39,7 +44,7 @@ def measure(pool, model, window, hypotheses, seconds):
         t0 = time.perf_counter()
         model(window, hypotheses)
         times.append(time.perf_counter() - t0)
-        single += pool.threads_in_use == 1
+        single += reduced(pool, model)
     ms = np.array(times) * 1e3
     return np.percentile(ms, 50), np.percentile(ms, 99), single / len(times), len(times)
 
@@ -65,7 +70,7 @@ def main() -> None:
     models = {name: host.load(spec) for name, host in hosts.items()}
     ctx = multiprocessing.get_context("spawn")
     print(f"{cores} cores; {Path(args.checkpoint).name}, {args.hypotheses} hypotheses, {args.seconds:g} s per row")
-    print("| tracks | load beside | model | call p50 / p99 ms | calls at 1 thread | p50 vs quiet fixed |")
+    print("| tracks | load beside | model | call p50 / p99 ms | calls at 1 thread or by 1 process | p50 vs quiet fixed |")
     print("|---|---|---|---|---|---|")
     try:
         for tracks in args.tracks:
@@ -91,8 +96,9 @@ def main() -> None:
                     if hog:
                         stop.set()
                         hog.join(5)
-                if busy:  # the adapted host back at its configured count before the next batch
-                    measure(hosts["adapted"], models["adapted"], window, args.hypotheses, 6.0)
+                if busy:  # the adapted ones back at their configured counts before the next batch
+                    for name in list(hosts)[1:]:
+                        measure(hosts[name], models[name], window, args.hypotheses, 6.0)
     finally:
         for host in hosts.values():
             host.close()

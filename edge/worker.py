@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
 import itertools
 import logging
 import mmap
@@ -33,6 +32,7 @@ import signal
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -281,6 +281,7 @@ class ModelPool:
             raise
         # the calling thread runs the first shard; these wait on the others' pipes (no GIL held while they wait)
         self._shards = ThreadPoolExecutor(workers - 1, thread_name_prefix="edge-shard") if workers > 1 else None
+        self.adapt = adapt_threads  # a model's calls made by its first process alone while that is faster
 
     @classmethod
     def for_config(cls, predictor) -> ModelPool:
@@ -325,7 +326,7 @@ class ModelPool:
                 with contextlib.suppress(Exception):
                     model.close()
             raise
-        return PooledModel(models, self._shards)
+        return PooledModel(models, self._shards, self.adapt)
 
     def close(self) -> None:
         for host in self.hosts:
@@ -335,13 +336,40 @@ class ModelPool:
 
 
 class PooledModel:
-    """One model loaded in every process of a :class:`ModelPool`, as the callable a :class:`HostedModel` is."""
+    """One model loaded in every process of a :class:`ModelPool`, as the callable a :class:`HostedModel` is.
 
-    def __init__(self, models: list[HostedModel], shards: ThreadPoolExecutor):
+    A call waits for its slowest shard, so when another load holds one core for long (a busy neighbour, not
+    edge-predict's own bursts) the cut costs more than it saves: as the model process does with its threads
+    (:class:`~edge.threads.ThreadTuner`, the same rule, here counting processes), while a shape's cut calls are
+    ``SLOWER`` than their best, the first process alone is tried, serves while it is faster, and the cut is
+    tried again every ``PROBE_S``. ``bench/contention.py``."""
+
+    def __init__(self, models: list[HostedModel], shards: ThreadPoolExecutor, adapt: bool = True):
         self.models, self._shards = models, shards
+        self.tuner = ThreadTuner(len(models), adapt)
+        self._seen = {len(models)}
+
+    @property
+    def processes_in_use(self) -> int:
+        return self.tuner.current
 
     def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
-        b, n = len(observed), len(self.models)
+        shape = (len(observed), hypotheses)
+        n = self.tuner.choose(shape)
+        t0 = time.perf_counter()
+        out = self._cut(self.models[:n], observed, hypotheses, previous, shift)
+        self.tuner.record(shape, n, time.perf_counter() - t0)
+        if self.tuner.current not in self._seen:  # each count's first time at INFO
+            self._seen.add(self.tuner.current)
+            log.info("the model's calls are made by %d of its %d processes from now (%s)", self.tuner.current,
+                     len(self.models), "as configured" if self.tuner.current == len(self.models) else
+                     "they were faster so: another load shares the cores")
+        return out
+
+    def _cut(self, models: list[HostedModel], observed: np.ndarray, hypotheses: int, previous, shift):
+        b, n = len(observed), len(models)
+        if n == 1:
+            return models[0](observed, hypotheses, previous, shift)
         by_tracks = b % n == 0 or hypotheses < n
         cuts = _cuts(b if by_tracks else hypotheses, n)
         shifts = np.asarray(shift)
@@ -352,10 +380,10 @@ class PooledModel:
                              shift if shifts.ndim == 0 else shifts[lo:hi]))
             else:
                 jobs.append((observed, hi - lo, None if previous is None else previous[:, lo:hi], shift))
-        pending = [self._shards.submit(model, *job) for model, job in zip(self.models[1:len(jobs)], jobs[1:])]
+        pending = [self._shards.submit(model, *job) for model, job in zip(models[1:len(jobs)], jobs[1:])]
         parts, errors = [], []
         try:
-            parts.append(self.models[0](*jobs[0]))
+            parts.append(models[0](*jobs[0]))
         except Exception as exc:
             errors.append(exc)
         for future in pending:  # every shard is waited for: none is left writing into its process's buffer

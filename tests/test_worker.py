@@ -146,6 +146,10 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
             np.testing.assert_allclose(second(window, 4)[0], alone(window, 4)[0], atol=1e-5)
         finally:
             one.close()
+        before = [host.shared_replies for host in pool.hosts]
+        model.tuner.adapt, model.tuner.current = False, 1  # as its tuner decides when another load holds a core: the first process alone
+        assert model(_window(ckpt, 3, 2), 6)[0].shape[:2] == (3, 6) and model.processes_in_use == 1
+        assert [host.shared_replies - b for host, b in zip(pool.hosts, before)] == [1, 0]
         model.close()
         with pytest.raises(RuntimeError, match="KeyError"):
             model(_window(ckpt), 2)  # unloaded from every process
