@@ -53,6 +53,8 @@ predictor:
   # adapt_threads: true            # the model process calls with one thread while another load holds a core
   #                                # and that is faster (bench/contention.py); false: always `threads`
   # process: true                  # the model in a process of its own (its own GIL); false: in this one
+  # workers: null                  # model processes sharing each call, threads // workers torch threads each;
+  #                                # null: min(threads, 2). 1: one process with all `threads` (less memory)
   # backend: torch                 # or onnxruntime (pip install '.[onnx]'): the network in one GIL-free call
   # max_batch_tracks: 8            # tracks per model call when the model is behind (one per call otherwise)
   envelope: joint                  # radius90 holds each true joint position with the checkpoint's calibrated
