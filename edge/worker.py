@@ -273,16 +273,12 @@ class ModelPool:
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.hosts: list[ModelHost] = []
-        errors = []
-        with ThreadPoolExecutor(workers) as starting:  # started side by side: each imports torch for seconds
-            for future in [starting.submit(ModelHost, threads, buffer_bytes, adapt_threads) for _ in range(workers)]:
-                try:
-                    self.hosts.append(future.result())
-                except BaseException as exc:
-                    errors.append(exc)
-        if errors:
-            self.close()  # the ones that did start
-            raise errors[0]
+        try:
+            for _ in range(workers):
+                self.hosts.append(ModelHost(threads, buffer_bytes, adapt_threads))
+        except BaseException:
+            self.close()
+            raise
         # the calling thread runs the first shard; these wait on the others' pipes (no GIL held while they wait)
         self._shards = ThreadPoolExecutor(workers - 1, thread_name_prefix="edge-shard") if workers > 1 else None
         self.adapt = adapt_threads  # a model's calls made by its first process alone while that is faster
