@@ -163,8 +163,9 @@ class PredictorSection(SamplingOverrides):
     # slows a model call; false: in edge-predict's process
     process: bool = True
     # model processes that share each call, `threads` // workers torch threads each (edge/worker.py ModelPool):
-    # the hypotheses (or tracks) of a call are cut between them. null: min(threads, 2). At this network's size two
-    # processes of one thread each answered faster than one of two threads (bench/pipeline.py)
+    # the hypotheses (or tracks) of a call are cut between them. null: min(threads, 2). In the pipeline two processes
+    # of one thread answered one person sooner than one of two threads (bench/pipeline.py); beside software that
+    # holds a core for long, 1 is better (bench/contention.py)
     workers: int | None = None
     # tracks per model call when the model is behind (while it keeps up, one per call): a call of 4 tracks
     # costs about what 4 calls of one cost in the network (bench/predict.py), and saves their Python overhead
