@@ -303,12 +303,24 @@ class CellRotation:
 
     def __init__(self, cell_up: str, model_up: str):
         self.matrix = up_rotation(cell_up, model_up)
+        if self.matrix is not None:  # a signed permutation of the axes: a gather and a sign, exact in x's dtype
+            R = self.matrix  # (x @ R)[..., j] = x[..., i] R[i, j] for the one i where R[i, j] != 0
+            self._to_cell = (np.abs(R).argmax(axis=0), R.sum(axis=0))
+            self._to_model = (np.abs(R).argmax(axis=1), R.sum(axis=1))
 
     def to_model(self, x: np.ndarray) -> np.ndarray:
-        return x if self.matrix is None else x @ self.matrix.T
+        """``x @ matrix.T`` (the identity when the up axes agree), in ``x``'s dtype."""
+        return x if self.matrix is None else _signed_take(x, *self._to_model)
 
     def to_cell(self, x: np.ndarray) -> np.ndarray:
-        return x if self.matrix is None else x @ self.matrix
+        """``x @ matrix``: a prediction's ~1 MB of hypotheses in a gather, not a float64 product per point."""
+        return x if self.matrix is None else _signed_take(x, *self._to_cell)
+
+
+def _signed_take(x: np.ndarray, take: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    out = x[..., take]
+    out *= sign.astype(out.dtype)
+    return out
 
 
 @dataclass

@@ -84,6 +84,25 @@ def test_up_axis_rotation_is_proper():
             assert (R @ np.eye(3)["xyz".index(a)]).tolist() == np.eye(3)["xyz".index(b)].tolist()
 
 
+def test_the_cell_rotation_is_the_matrix_product_in_the_inputs_dtype():
+    from edge.ingest import CellRotation
+
+    x = np.random.default_rng(0).normal(size=(2, 5, 4, 3)).astype(np.float32)
+    before = x.copy()
+    for a in "xyz":
+        for b in "xyz":
+            r = CellRotation(a, b)
+            if a == b:
+                assert r.to_cell(x) is x and r.to_model(x) is x
+                continue
+            cell, model = r.to_cell(x), r.to_model(x)
+            assert cell.dtype == model.dtype == np.float32 and cell.shape == x.shape
+            np.testing.assert_array_equal(cell, (x @ r.matrix).astype(np.float32))
+            np.testing.assert_array_equal(model, (x @ r.matrix.T).astype(np.float32))
+            np.testing.assert_array_equal(r.to_cell(model), x)  # there and back: exactly
+    np.testing.assert_array_equal(x, before)  # the input is never written
+
+
 def test_inbox_counts_a_flood():
     box = Inbox(capacity=3)
     assert all(box.put(raw(b"x")) is None for _ in range(3))
