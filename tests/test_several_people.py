@@ -36,6 +36,7 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
 
     try:
         s.stream({f"p{k}": clip + np.float32([1.5 * k, 0, 0]) for k in range(people)}, seconds=seconds, between=ask)
+        ended = time.time()
         time.sleep(0.5)
         health = json.loads(replies[0])
         snapshot = app.status.snapshot()
@@ -44,12 +45,14 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
         app.stop()
         s.close()
         client.close()
+    snapshot["compute_p99_ms_all"] = app.status.snapshot()["compute_p99_ms"]  # every call, the last rounds' too
     times: dict[str, list[float]] = {}
     lat = []
     for key, payload, _, t in preds.samples:
         m = messages.decode(payload, messages.PREDICTION)
         times.setdefault(key.rsplit("/", 1)[-1], []).append(t)
-        lat.append(t - messages.seconds(m.header.stamp))
+        if t <= ended:  # after the input stops, a last round's newest frame is as old as the wait for that round
+            lat.append(t - messages.seconds(m.header.stamp))
     return health, snapshot, faults, times, np.array(lat), len(s.sent)
 
 
@@ -69,8 +72,9 @@ def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     start = max(t[0] for t in times.values())
     counts = [sum(1 for x in t if x > start + 0.5) for t in times.values()]
     assert min(counts) >= 3 and max(counts) - min(counts) <= max(1, 0.1 * max(counts)), counts
-    # each prediction waits for one call, whatever the backlog would be by now
-    assert np.percentile(lat, 99) < health["compute_p99_ms"] / 1e3 + 0.3
+    # each prediction waits for one call, whatever the backlog would be by now (the calls of the whole run: the
+    # health was asked a second before the end, and a slow last round would be measured against calls before it)
+    assert np.percentile(lat, 99) < snap["compute_p99_ms_all"] / 1e3 + 0.3, (lat, snap["compute_p99_ms_all"])
 
 
 def test_while_the_model_keeps_up_each_call_holds_one_track(tmp_path):
