@@ -261,3 +261,40 @@ def test_recordings_become_a_training_dataset(run, tmp_path):
                  "--min-seconds", "2.0"]) == 0
     with pytest.raises(DatasetError, match="test split is empty"):
         load_dataset(one).subjects(None)
+
+
+def test_a_z_up_cell_gets_its_predictions_in_its_own_frame(tmp_path):
+    """A cell whose up axis is z (as ROS cells are) streams the y-up clip turned to z-up: the model sees it
+    upright (turned to its frame on the way in) and the predictions come back turned to the cell's frame,
+    the head above the hip along z, and the first predicted frame where the person is."""
+    from edge.ingest import CellRotation
+    from trainer.data.dataset import load_dataset
+
+    data = load_dataset(SAMPLE)
+    names = list(data.skeleton.joint_names)
+    turn = CellRotation("z", data.skeleton.up_axis)
+    clip = turn.to_cell(data.clips["S35"]["35_02"].astype(np.float32))  # the clip as a z-up cell sees it
+    assert clip[:, names.index("Head"), 2].mean() > 1.2  # z is up now
+    app, client = start_cell("zup", {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": K, "seed": 0},
+                             {"enabled": False}, {"up_axis": "z"})
+    preds = Collector(client, "hrc/zup/prediction/*")
+    s = Streamer(client, "hrc/zup", names)
+    try:
+        s.stream({"p": clip}, seconds=3.0)
+        assert preds.wait(3, timeout=10)
+    finally:
+        app.stop()
+        s.close()
+        client.close()
+    sent = {messages.seconds(f.header.stamp): f for f in (messages.decode(p, messages.SKELETON_FRAME)
+                                                          for _, p, _ in s.sent)}
+    head, hip, joints = names.index("Head"), names.index("Hip"), len(names)
+    for _, payload, _, _ in preds.samples[-3:]:
+        m = messages.decode(payload, messages.PREDICTION)
+        mean = m.mean.reshape(m.horizon, joints, 3)
+        hyps = m.positions.reshape(m.hypotheses, m.horizon, joints, 3)
+        assert (mean[:, head, 2] > mean[:, hip, 2] + 0.3).all()  # upright along the cell's z
+        assert (np.abs(mean[:, head, :2] - mean[:, hip, :2]) < 0.4).all()  # not lying along y
+        now = sent[messages.seconds(m.header.stamp)].positions.reshape(joints, 3)  # the frame it started from
+        jump = np.linalg.norm(hyps[:, 0] - now, axis=-1).mean()
+        assert jump < 0.25, jump  # the first predicted frame where the person is, in the cell's frame

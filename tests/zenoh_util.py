@@ -116,11 +116,11 @@ class Streamer:
             p.undeclare()
 
 
-def start_cell(cell: str, predictor: dict, recording: dict):
+def start_cell(cell: str, predictor: dict, recording: dict, skeleton: dict | None = None):
     """A running ``EdgeApp`` with a Zenoh source on a free loopback port, and a client session connected to
-    it: (app, client). ``predictor`` and ``recording`` are those sections of the cell YAML (the predictor
-    must name its checkpoint). Tracks do not expire for 30 s: a loaded CI machine can leave the ingest
-    seconds behind during a flood."""
+    it: (app, client). ``predictor``, ``recording`` (and ``skeleton``) are those sections of the cell YAML (the
+    predictor must name its checkpoint). Tracks do not expire for 30 s: a loaded CI machine can leave the
+    ingest seconds behind during a flood."""
     from edge.app import EdgeApp
     from edge.config import CellConfig
     from edge.typedconfig import from_dict
@@ -133,7 +133,7 @@ def start_cell(cell: str, predictor: dict, recording: dict):
         "predictor": predictor,
         "recording": recording,
         "log": {"status_line": False},
-    }, "test")
+    } | ({"skeleton": skeleton} if skeleton else {}), "test")
     app = EdgeApp(cfg).start()
     client = open_client(port)
     wait_connected(client, f"hrc/{cell}/alive/predictor")
