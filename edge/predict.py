@@ -18,7 +18,7 @@ from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from .model.predictor import SamplingConfig
 from .typedconfig import ConfigError
-from .worker import InProcessModel, ModelPool, ModelSpec
+from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ class PredictStage:
 
     def describe(self) -> str:
         s, where = self.sampling, "in process" if isinstance(self.model, InProcessModel) else "own process"
-        if hasattr(self.model, "models"):  # a PooledModel
+        if isinstance(self.model, PooledModel):
             where = f"{len(self.model.models)} processes"
         return (f"model {self.model_id} ({self.checkpoint.coordinates}, {self.hypotheses} hypotheses, {s.sampler} "
                 f"{s.ddim_steps} steps, {s.backend}, {where}; envelope {self.envelope.guarantee})")

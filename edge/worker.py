@@ -259,8 +259,8 @@ class ModelPool:
     """``workers`` model processes (:class:`ModelHost`, ``threads`` torch threads each) that share every call.
 
     Why several: at this network's size (21 tokens, width 128) torch's threads gain little over one on some
-    CPUs (an AVX2 EPYC: 50 hypotheses in 20.6 ms on one thread, 16.9 ms on two), and two threads that meet at
-    every op wait for each other whenever edge-predict's own threads (ingest, Zenoh, scoring) take a time
+    CPUs (an AVX2 EPYC: ``bench/predict.py``'s "edge default, 1 thread" row against the two-thread one), and
+    two threads that meet at every op wait for each other whenever edge-predict's own threads (ingest, Zenoh, scoring) take a time
     slice; two processes of one thread do not. In the pipeline that made one person's p99 latency lower in
     every comparison (``bench/pipeline.py``); called back to back with nothing beside it, or beside a loop that
     holds a core, one process is the faster (``bench/predict.py``, ``bench/contention.py``). A call is cut into one shard per process: by tracks when they
@@ -295,20 +295,8 @@ class ModelPool:
         return len(self.hosts)
 
     @property
-    def pid(self) -> int | None:
-        return self.hosts[0].pid if self.hosts else None
-
-    @property
     def pids(self) -> list[int | None]:
         return [h.pid for h in self.hosts]
-
-    @property
-    def restarts(self) -> int:
-        return sum(h.restarts for h in self.hosts)
-
-    @property
-    def shared_replies(self) -> int:
-        return sum(h.shared_replies for h in self.hosts)
 
     @property
     def threads_in_use(self) -> int:

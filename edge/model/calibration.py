@@ -47,12 +47,18 @@ def motion_term(observed: np.ndarray, frames: int, weight: float, span: int = SP
     return (weight * step)[..., None].astype(np.float32) * np.arange(1, frames + 1, dtype=np.float32)
 
 
+def units(spread_: np.ndarray, floor: float, motion: np.ndarray | float | None = None) -> np.ndarray:
+    """``spread + motion + floor``, metres, ``[..., F, J]`` (``motion``: ``[..., F]`` from :func:`motion_term`,
+    or a number; none: 0): what a score counts in and a radius is a multiple of."""
+    if motion is None or np.isscalar(motion):
+        return spread_ + (floor + (motion or 0.0))
+    return spread_ + motion[..., None] + floor
+
+
 def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: float,
            motion: np.ndarray | None = None) -> np.ndarray:
-    """Distance of the truth from the mean in units of ``spread + motion + floor``: ``[..., F, J]``
-    (``motion`` ``[..., F]``, :func:`motion_term`; none: 0)."""
-    units = spread_ + floor if motion is None else spread_ + motion[..., None] + floor
-    return np.linalg.norm(truth - mean, axis=-1) / units
+    """Distance of the truth from the mean in :func:`units`: ``[..., F, J]``."""
+    return np.linalg.norm(truth - mean, axis=-1) / units(spread_, floor, motion)
 
 
 def conformal_quantile(values: np.ndarray, coverage: float, n: int) -> np.ndarray:
@@ -105,9 +111,7 @@ class Calibration:
                observed: np.ndarray | None = None) -> np.ndarray:
         """``[..., F, J]`` spread (and the ``[..., H, J, 3]`` observed window it was predicted from) -> the
         calibrated radius (times an online ``multiplier`` per frame)."""
-        motion = self.motion(observed)
-        units = spread_ + self.floor if np.isscalar(motion) else spread_ + motion[..., None] + self.floor
-        return units * (self.scale(mode) * multiplier)[:, None]
+        return units(spread_, self.floor, self.motion(observed)) * (self.scale(mode) * multiplier)[:, None]
 
     def zero_velocity_radius(self, mode: str = "joint", observed: np.ndarray | None = None) -> np.ndarray:
         """``[..., F]``: the radius of the calibrated ball around the last observed pose."""
