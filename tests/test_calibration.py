@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from edge.envelope import Envelope
-from edge.model.calibration import Calibration, conformal_quantile, motion_term, scores, spread
+from edge.model.calibration import (SPEED_WEIGHT, Calibration, conformal_quantile, motion_term, person_weights, scores,
+                                     spread)
 from edge.model.checkpoint import load_checkpoint
 from edge.model.motion import Skeleton, anchor_start, keep_bone_lengths
 from tests.conftest import SAMPLE
@@ -192,7 +193,7 @@ def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tin
     ckpt = load_checkpoint(out)
     cal = ckpt.info["calibration"]
     assert cal["fitted_on"]["subjects"] == ["S01"] and cal["fitted_on"]["windows"] > 10
-    assert cal["speed_weight"] == 0.5  # the motion term is on by default
+    assert cal["speed_weight"] == SPEED_WEIGHT == 1.0  # the motion term is on by default
     assert len(cal["joint"]) == ckpt.model.horizon and cal["coverage"] == 0.9
     assert "calibration" not in load_checkpoint(tiny_checkpoint).info  # --out leaves the original alone
     result = tmp_path / "eval.json"
@@ -209,3 +210,65 @@ def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tin
             assert 0.0 <= r[part][f"coverage-body@{s}"] <= 1.0 and r[part][f"radius-body@{s}"] > 0
     assert r["config"]["calibrated"] is True
     assert main(["calibrate", "--checkpoint", str(out), "--data", str(SAMPLE), "--subjects", "validation"]) == 2
+
+
+def test_weighing_every_person_alike_is_the_quantile_of_the_people_mixed_evenly():
+    rng = np.random.default_rng(3)
+    many, few = rng.uniform(0, 1, 4000), rng.uniform(2, 3, 400)  # one person of many windows, one of few
+    values = np.concatenate([many, few])[:, None]
+    people = np.array(["A"] * len(many) + ["B"] * len(few))
+    w, n = person_weights(people)
+    assert w[:len(many)].sum() == pytest.approx(w[len(many):].sum())  # each person weighs alike
+    assert len(few) < n < len(values)  # the effective number of windows is between the two
+    q = conformal_quantile(values, 0.9, n, w)[0]
+    # half the mass is A's uniform [0, 1], half B's uniform [2, 3]: the 90% point is 80% into B's range
+    assert 2.75 < q < 2.85
+    assert conformal_quantile(values, 0.9, len(values))[0] < 1.0  # every window alike: the big person's range
+    same = conformal_quantile(values, 0.9, len(values), np.ones(len(values)))  # equal weights: the plain quantile
+    np.testing.assert_array_equal(same, conformal_quantile(values, 0.9, len(values)))
+
+
+@pytest.fixture(scope="module")
+def two_folds(tmp_path_factory):
+    """Two tiny real models of one recipe, each holding out a different person of the shipped sample."""
+    from edge.typedconfig import from_dict
+    from trainer.config import TrainConfig
+    from trainer.train import train
+
+    out = {}
+    for held in ("S07", "S01"):
+        cfg = from_dict(TrainConfig, {
+            "data": {"path": str(SAMPLE), "validation_subjects": [held]},
+            "model": {"width": 32, "heads": 4, "depth": 2, "ff_width": 64, "dropout": 0.0, "prediction": "x0",
+                      "coordinates": "global", "normalise": "dct"},
+            "optim": {"batch_size": 8, "iterations": 30},
+            "sampling": {"ddim_steps": 3},
+            "run": {"out": str(tmp_path_factory.mktemp(f"fold-{held}")), "log_every": 10, "checkpoint_every": 1000},
+        })
+        out[held] = train(cfg)
+    return out
+
+
+def test_trainer_calibrate_cross_fits_on_every_folds_held_out_people(two_folds, tmp_path):
+    a, b = two_folds["S07"], two_folds["S01"]
+    alone, both, even = (tmp_path / f"{n}.safetensors" for n in ("alone", "both", "even"))
+    common = ["--data", str(SAMPLE), "--samples", "8", "--stride", "10"]
+    assert main(["calibrate", "--checkpoint", str(a), *common, "--out", str(alone)]) == 0
+    assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(b), *common, "--out", str(both)]) == 0
+    assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(b), *common, "--balance", "person",
+                 "--out", str(even)]) == 0
+    one = load_checkpoint(alone).info["calibration"]
+    two = load_checkpoint(both).info["calibration"]
+    assert set(one["fitted_on"]["people"]) == {"S07"} and "cross_fit" not in one["fitted_on"]
+    people = two["fitted_on"]["people"]
+    assert set(people) == {"S07", "S01"} and people["S01"] > people["S07"] > 0  # S01 scored by the fold holding it out
+    assert two["fitted_on"]["windows"] == sum(people.values())
+    sources = two["fitted_on"]["cross_fit"]
+    assert [s["checkpoint"] for s in sources] == [str(a), str(b)] and sources[1]["people"] == ["S01"]
+    assert two["joint"] != one["joint"]  # the other fold's people changed the scale
+    third = load_checkpoint(even).info["calibration"]
+    assert third["fitted_on"]["balance"] == "person" and third["joint"] != two["joint"]
+    # each person is scored by one model only: a fold holding out the same person is refused, nothing written
+    assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(a), *common,
+                 "--out", str(tmp_path / "twice.safetensors")]) == 2
+    assert not (tmp_path / "twice.safetensors").exists()

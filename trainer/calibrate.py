@@ -5,12 +5,22 @@ The calibration windows must be exchangeable with the windows the envelope will 
 not have been seen in training: by default the clips the checkpoint's training held out
 (``validation``), every ``stride`` frames. The model is sampled as the edge samples it (the checkpoint's
 sampling, ``samples`` hypotheses), so the scale fitted is the scale of what gets published.
+
+Cross-fitting (``cross_fit``): a model's own held-out people are few (the shipped ones: three, one of
+them 97% of the windows), and a calibration fitted on few people holds on new people only as well as
+those few stand for them. Each ``cross_fit`` checkpoint is the same recipe trained with other people held
+out; its hypotheses on *its* held-out people are scored the same way and pooled with the checkpoint's
+own, so the scale is fitted on every held-out person of every fold, each scored by a model that never saw
+them. (The guarantee is then the cross-conformal one, Vovk 2015 / Barber et al. 2021's CV+: exact for
+the folds' models, approximate for the checkpoint, which the folds stand in for.) ``balance="person"``
+weighs every person alike rather than every window.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,45 +33,113 @@ from edge.model.predictor import MotionPredictor, SamplingConfig
 from .evaluate import select_windows
 
 log = logging.getLogger(__name__)
+BALANCE = ("window", "person")
+
+
+@dataclass
+class HeldOut:
+    """One model's envelope of its hypotheses on the windows its training held out (``[W, ...]`` each)."""
+
+    checkpoint: str
+    sha256: str
+    people: np.ndarray  # [W] the subject of each window
+    clips: list[str]
+    names: list[str]
+    mean: np.ndarray  # [W, F, J, 3]
+    spread: np.ndarray  # [W, F, J]
+    observed: np.ndarray  # [W, H, J, 3]
+    truth: np.ndarray  # [W, F, J, 3]
+    sampling: dict
+    rate: float
+
+    def scores(self, floor: float, speed_weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """``[W, F, J]`` scores of the model and of zero velocity (a ball around the last observed pose)."""
+        motion = motion_term(self.observed, self.truth.shape[1], speed_weight) if speed_weight else None
+        still = np.zeros(self.truth.shape[:-1], np.float32)
+        return (scores(self.mean, self.spread, self.truth, floor, motion),
+                scores(self.observed[:, -1:], still, self.truth, floor, motion))
+
+    def source(self, subjects) -> dict:
+        return {"checkpoint": self.checkpoint, "sha256": self.sha256, "subjects": subjects, "people": self.names,
+                "clips": self.clips, "windows": len(self.people)}
+
+
+def held_out(checkpoint: str | Path, data, meta=None, subjects: list[str] | None = None, samples: int = 50,
+             seed: int = 0, stride: int = 5, batch_windows: int = 8, max_windows: int | None = None,
+             **sampling_overrides) -> HeldOut:
+    """Sample ``checkpoint`` as the edge does on ``subjects`` (default: the clips its training held out)."""
+    ckpt = load_checkpoint(checkpoint)
+    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
+    predictor = MotionPredictor(ckpt, sampling)
+    windows, index, names = select_windows(ckpt, checkpoint, data, meta, subjects or ["validation"], stride)
+    if max_windows:
+        windows, index = windows[:max_windows], index[:max_windows]
+    h = ckpt.model.observed
+    gen = torch.Generator().manual_seed(seed)
+    means, spreads = [], []
+    for start in range(0, len(windows), batch_windows):
+        m, s = spread(predictor.predict(windows[start:start + batch_windows, :h], samples, generator=gen))
+        means.append(m)
+        spreads.append(s)
+    return HeldOut(str(checkpoint), hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+                   np.array([s for s, _, _ in index]), sorted({f"{s}/{c}" for s, c, _ in index}), list(names),
+                   np.concatenate(means), np.concatenate(spreads), windows[:, :h], windows[:, h:],
+                   asdict(sampling), ckpt.rate)
+
+
+def compatible(main, other, name: str) -> None:
+    """A cross-fit model must predict the same thing: the same window, rate and joints."""
+    a, b = main.model, other.model
+    if (a.observed, a.horizon, main.rate, tuple(main.skeleton.joint_names)) != (
+            b.observed, b.horizon, other.rate, tuple(other.skeleton.joint_names)):
+        raise ValueError(f"cross-fit checkpoint {name}: predicts {b.observed} + {b.horizon} frames at {other.rate} Hz "
+                         f"of {other.skeleton.joints} joints, the checkpoint {a.observed} + {a.horizon} at {main.rate} "
+                         f"Hz of {main.skeleton.joints}")
 
 
 def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None = None, meta: str | Path | None = None,
               subjects: list[str] | None = None, samples: int = 50, seed: int = 0, coverage: float = 0.9,
               floor: float = FLOOR_M, stride: int = 5, batch_windows: int = 8, max_windows: int | None = None,
-              speed_weight: float = SPEED_WEIGHT, **sampling_overrides) -> Calibration:
-    """Fit on ``subjects`` (default ``["validation"]``) and write the calibrated checkpoint to ``out``
-    (default: in place). Returns the calibration."""
+              speed_weight: float = SPEED_WEIGHT, cross_fit: list[str] | tuple = (), balance: str = "window",
+              **sampling_overrides) -> Calibration:
+    """Fit on ``subjects`` (default ``["validation"]``) and each ``cross_fit`` checkpoint's own held-out
+    clips, and write the calibrated checkpoint to ``out`` (default: in place). Returns the calibration."""
     if not 0 < coverage < 1:
         raise ValueError(f"coverage must be in (0, 1), got {coverage}")
     if not speed_weight >= 0:
         raise ValueError(f"speed_weight must be >= 0, got {speed_weight}")
+    if balance not in BALANCE:
+        raise ValueError(f"balance must be one of {BALANCE}, got {balance!r}")
     subjects = subjects or ["validation"]
     ckpt = load_checkpoint(checkpoint)
-    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
-    predictor = MotionPredictor(ckpt, sampling)
-    windows, index, names = select_windows(ckpt, checkpoint, data, meta, subjects, stride)
-    if max_windows:
-        windows, index = windows[:max_windows], index[:max_windows]
-    h = ckpt.model.observed
-    gen = torch.Generator().manual_seed(seed)
-    model_scores, zero_scores = [], []
-    for start in range(0, len(windows), batch_windows):
-        batch = windows[start:start + batch_windows]
-        mean, spread_ = spread(predictor.predict(batch[:, :h], samples, generator=gen))
-        truth = batch[:, h:]
-        motion = motion_term(batch[:, :h], truth.shape[1], speed_weight) if speed_weight else None
-        model_scores.append(scores(mean, spread_, truth, floor, motion))
-        zero_scores.append(scores(batch[:, h - 1:h], np.zeros(truth.shape[:-1], np.float32), truth, floor, motion))
-    clips = sorted({f"{s}/{c}" for s, c, _ in index})
-    fitted_on = {"data": str(data), "subjects": subjects, "clips": clips, "windows": len(windows), "stride": stride,
-                 "hypotheses": samples, "seed": seed, "sampling": asdict(sampling)}
+    for other in cross_fit:
+        compatible(ckpt, load_checkpoint(other), str(other))
+    sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows, max_windows,
+                     **sampling_overrides) for i, c in enumerate([checkpoint, *cross_fit])]
+    seen: dict[str, str] = {}
+    for s in sets:
+        for person in s.names:
+            if person in seen:
+                raise ValueError(f"{person} is held out by both {seen[person]} and {s.checkpoint}: each person must "
+                                 "be scored by one model")
+            seen[person] = s.checkpoint
+    model_scores, zero_scores = zip(*(s.scores(floor, speed_weight) for s in sets))
+    people = np.concatenate([s.people for s in sets])
+    main = sets[0]
+    fitted_on = {"data": str(data), "subjects": subjects, "clips": main.clips, "windows": int(len(people)),
+                 "stride": stride, "hypotheses": samples, "seed": seed, "sampling": main.sampling, "balance": balance,
+                 "people": {p: int((people == p).sum()) for p in sorted(seen)}}
+    if cross_fit:
+        fitted_on["cross_fit"] = [s.source(subjects if i == 0 else ["validation"]) for i, s in enumerate(sets)]
     cal = Calibration.fit(np.concatenate(model_scores), np.concatenate(zero_scores), coverage, floor, fitted_on,
-                          speed_weight, SPEED_FRAMES)
+                          speed_weight, SPEED_FRAMES, people if balance == "person" else None)
     ckpt.info = dict(ckpt.info) | {"calibration": cal.to_dict()}
     target = Path(out or checkpoint)
     save_checkpoint(target, ckpt)
     f = ckpt.model.horizon
     at = {s: int(round(s * ckpt.rate)) - 1 for s in (0.5, 1.0, 1.5, 2.0) if int(round(s * ckpt.rate)) - 1 < f}
-    log.info("calibrated %s on %d windows of %d clips (%s): scale %s; written to %s", checkpoint, len(windows),
-             len(clips), ", ".join(names), ", ".join(f"{cal.joint[i]:.2f}@{s:g}s" for s, i in at.items()), target)
+    log.info("calibrated %s on %d windows of %d people (%s%s), each %s alike: scale %s; written to %s", checkpoint,
+             len(people), len(seen), ", ".join(sorted(seen)),
+             f"; {len(cross_fit)} cross-fit models" if cross_fit else "",
+             balance, ", ".join(f"{cal.joint[i]:.2f}@{s:g}s" for s, i in at.items()), target)
     return cal

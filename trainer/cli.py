@@ -87,9 +87,14 @@ def cmd_calibrate(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples, seed=args.seed,
-              coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
-              **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}))
+    try:
+        calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples,
+                  seed=args.seed, coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
+                  cross_fit=args.cross_fit or (), balance=args.balance,
+                  **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}))
+    except ValueError as exc:  # a bad setting or a cross-fit model that does not fit (DatasetError is one too)
+        log.error("%s", exc)
+        return 2
     return 0
 
 
@@ -191,7 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-windows", type=int)
     c.add_argument("--speed-weight", type=float,
                    help="the radius's motion term: this x the observed speed x the time ahead (0: the spread "
-                        "alone; default edge.model.calibration.SPEED_WEIGHT, 0.5)")
+                        "alone; default edge.model.calibration.SPEED_WEIGHT, 1.0)")
+    c.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT",
+                   help="the same recipe trained with other people held out: each is scored on its own held-out "
+                        "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
+    c.add_argument("--balance", choices=["window", "person"], default="window",
+                   help="every calibration window weighs alike (default), or every person")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--threads", type=int)
     c.set_defaults(func=cmd_calibrate)

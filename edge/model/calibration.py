@@ -30,7 +30,7 @@ from .motion import envelope
 
 MODES = ("joint", "body")
 FLOOR_M = 0.02  # metres added to the spread: the first frames' hypotheses agree almost exactly
-SPEED_WEIGHT = 0.5  # the motion term's weight, chosen on the validation subjects (README, issue 9)
+SPEED_WEIGHT = 1.0  # the motion term's weight, chosen on held-out people (bench/calibration_transfer.py)
 SPEED_FRAMES = 5  # the observed frames the speed is measured over
 
 
@@ -61,13 +61,31 @@ def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: floa
     return np.linalg.norm(truth - mean, axis=-1) / units(spread_, floor, motion)
 
 
-def conformal_quantile(values: np.ndarray, coverage: float, n: int) -> np.ndarray:
+def conformal_quantile(values: np.ndarray, coverage: float, n: int, weights: np.ndarray | None = None) -> np.ndarray:
     """The split-conformal quantile along axis 0 of ``values`` (``n`` exchangeable windows' scores, possibly
-    pooled over more values per window): level ``min(1, ceil((n + 1) coverage) / n)``, taken upwards."""
+    pooled over more values per window): level ``min(1, ceil((n + 1) coverage) / n)``, taken upwards.
+
+    ``weights`` (one per value, e.g. one over the windows of each value's person so that every person counts
+    alike): the weighted quantile at that level, ``n`` then being the effective number of windows (Kish's
+    ``(sum w)^2 / sum w^2`` over windows), the caller's to compute."""
     level = min(1.0, math.ceil((n + 1) * coverage) / n)
     m = len(values)
-    k = min(m, max(1, math.ceil(level * m - 1e-9)))  # the k-th smallest (for m = n: the ceil((n + 1) c)-th)
-    return np.partition(values, k - 1, axis=0)[k - 1]
+    if weights is None:
+        k = min(m, max(1, math.ceil(level * m - 1e-9)))  # the k-th smallest (for m = n: the ceil((n + 1) c)-th)
+        return np.partition(values, k - 1, axis=0)[k - 1]
+    order = np.argsort(values, axis=0, kind="stable")
+    cum = np.cumsum(np.asarray(weights, np.float64)[order], axis=0)
+    first = (cum < level * cum[-1] - 1e-9 * cum[-1]).sum(axis=0)  # the first value whose cumulative weight reaches it
+    first = np.minimum(first, m - 1)
+    return np.take_along_axis(values, np.take_along_axis(order, first[None], axis=0), axis=0)[0]
+
+
+def person_weights(people: np.ndarray) -> tuple[np.ndarray, float]:
+    """``[W]`` the person of each window -> (a weight per window, one over that person's windows, so that
+    every person weighs alike; the effective number of windows, Kish's ``(sum w)^2 / sum w^2``)."""
+    _, inverse, counts = np.unique(people, return_inverse=True, return_counts=True)
+    w = 1.0 / counts[inverse]
+    return w, float(w.sum() ** 2 / (w ** 2).sum())
 
 
 @dataclass(frozen=True)
@@ -84,13 +102,18 @@ class Calibration:
 
     @classmethod
     def fit(cls, model_scores: np.ndarray, zero_scores: np.ndarray, coverage: float, floor: float,
-            fitted_on: dict, speed_weight: float = 0.0, speed_frames: int = SPEED_FRAMES) -> Calibration:
-        """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows."""
+            fitted_on: dict, speed_weight: float = 0.0, speed_frames: int = SPEED_FRAMES,
+            people: np.ndarray | None = None) -> Calibration:
+        """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows; with
+        ``people`` (``[W]``, each window's person) every person weighs alike (:func:`person_weights`), else
+        every window does."""
         w, f, j = model_scores.shape
+        weights, n = (None, w) if people is None else person_weights(np.asarray(people))
 
         def scale(s: np.ndarray, body: bool) -> tuple[float, ...]:  # body: a window's worst joint; else pooled
             values = s.max(-1) if body else s.transpose(0, 2, 1).reshape(w * j, f)
-            return tuple(float(x) for x in conformal_quantile(values, coverage, w))
+            per_value = None if weights is None else (weights if body else np.repeat(weights, j))
+            return tuple(float(x) for x in conformal_quantile(values, coverage, n, per_value))
 
         return cls(coverage, floor, scale(model_scores, False), scale(model_scores, True), scale(zero_scores, False),
                    scale(zero_scores, True), fitted_on, speed_weight, speed_frames)
