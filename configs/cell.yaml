@@ -6,6 +6,7 @@ zenoh:
   listen: ["tcp/127.0.0.1:7447"]   # any local Zenoh subscriber can connect here
   connect: []                      # a deployment points this at its router instead
   multicast_scouting: false
+  shared_memory: false             # Zenoh's shared-memory transport: its segments outlive the session in /dev/shm
   # config_file: zenoh-secure/predictor.json5   # a Zenoh file (TLS, auth, ACL); the keys set here go over it
   prefix: hrc
   cell: cell1                      # keys: hrc/cell1/skeleton/<track> in, hrc/cell1/prediction/<track> out

@@ -22,11 +22,14 @@ class ZenohSection:
     it) and the key space. ``None``: the file's value, or without a file the default in ``DEFAULTS``."""
 
     DEFAULTS: ClassVar[dict] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [],
-                                "multicast_scouting": False}
+                                "multicast_scouting": False, "shared_memory": False}
     mode: Literal["peer", "client", "router"] | None = None
     listen: list[str] | None = None
     connect: list[str] | None = None
     multicast_scouting: bool | None = None
+    # Zenoh's shared-memory transport (on in Zenoh 1.x by default): off unless set, since it leaves its
+    # segments in /dev/shm after every session and a cell's subscribers are mostly on other hosts
+    shared_memory: bool | None = None
     config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL); the keys above go over it
     prefix: str = "hrc"
     cell: str = "cell1"

@@ -2,9 +2,13 @@
 the benches and the tests all come here).
 
 Layering: an optional Zenoh JSON5 file first (TLS, authentication, ACL, anything Zenoh knows), then the
-keys the cell YAML sets (``mode``, ``listen``, ``connect``, ``multicast_scouting``) over it. Without a
-file the cell's defaults apply (peer, ``tcp/127.0.0.1:7447``, no multicast scouting); with a file, a key
-the YAML leaves out keeps the file's value.
+keys the cell YAML sets (``mode``, ``listen``, ``connect``, ``multicast_scouting``, ``shared_memory``) over
+it. Without a file the cell's defaults apply (peer, ``tcp/127.0.0.1:7447``, no multicast scouting, no
+shared memory); with a file, a key the YAML leaves out keeps the file's value.
+
+Shared memory is off in every session this project opens without a file: Zenoh 1.x turns it on by
+default, and each session then leaves segments of up to 16 MB in ``/dev/shm`` that outlive it, even
+closed cleanly (measured with Zenoh 1.10: four files per pair of sessions; `tests/test_session.py`).
 
 A failure to open (a listen port in use, an unresolvable endpoint, a broken config file) is a
 configuration problem: :func:`open_session` raises :class:`ConfigError` naming the file and the key.
@@ -24,7 +28,8 @@ from .typedconfig import ConfigError
 #: Zenoh's own log (its Rust core) goes to stderr at this level unless RUST_LOG says otherwise.
 ZENOH_LOG_DEFAULT = "warn"
 _CELL_KEYS = {"mode": "mode", "listen": "listen/endpoints", "connect": "connect/endpoints",
-              "multicast_scouting": "scouting/multicast/enabled"}
+              "multicast_scouting": "scouting/multicast/enabled",
+              "shared_memory": "transport/shared_memory/enabled"}
 
 
 def init_zenoh_log() -> None:
@@ -34,7 +39,8 @@ def init_zenoh_log() -> None:
 
 def layered_config(file: str | os.PathLike | None = None, **keys) -> zenoh.Config:
     """A Zenoh configuration: ``file`` (JSON5) if given, then each of ``mode``, ``listen``, ``connect``,
-    ``multicast_scouting`` that is not None inserted over it. Raises ``zenoh.ZError`` or ``ValueError``."""
+    ``multicast_scouting``, ``shared_memory`` that is not None inserted over it. Raises ``zenoh.ZError`` or
+    ``ValueError``."""
     conf = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
     for name, value in keys.items():
         if name not in _CELL_KEYS:
@@ -50,7 +56,7 @@ def loopback_peer(connect: list[str] | None, listen: list[str] | None = None,
     the replay publisher, the benches' subscribers and the tests' clients."""
     return layered_config(file, mode=None if file else "peer", connect=connect,
                           listen=listen if listen is not None or file else [],
-                          multicast_scouting=None if file else False)
+                          multicast_scouting=None if file else False, shared_memory=None if file else False)
 
 
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
@@ -76,7 +82,8 @@ def zenoh_config(cfg: CellConfig, client_of_self: bool = False) -> zenoh.Config:
     if not client_of_self:
         return conf
     own = [e.replace("0.0.0.0", "127.0.0.1") for e in listen_endpoints(conf)]
-    return layered_config(mode="client", connect=own, listen=[], multicast_scouting=False)
+    return layered_config(mode="client", connect=own, listen=[], multicast_scouting=False,
+                          shared_memory=z.cell_keys()["shared_memory"])
 
 
 def open_session(cfg: CellConfig, client_of_self: bool = False) -> zenoh.Session:

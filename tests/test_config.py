@@ -172,6 +172,9 @@ def test_zenoh_file_and_cell_keys_are_layered(tmp_path):
     no_file = zenoh_config(load_config(_zenoh_cell(tmp_path, "  cell: a\n")))  # the cell's defaults
     assert listen_endpoints(no_file) == ["tcp/127.0.0.1:7447"] and json.loads(no_file.get_json("mode")) == "peer"
     assert json.loads(no_file.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(no_file.get_json("transport/shared_memory/enabled")) is False  # Zenoh's default is on
+    opted_in = zenoh_config(load_config(_zenoh_cell(tmp_path, "  shared_memory: true\n")))
+    assert json.loads(opted_in.get_json("transport/shared_memory/enabled")) is True
 
 
 def test_a_broken_zenoh_file_names_the_key_and_the_file(tmp_path):
