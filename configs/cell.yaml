@@ -57,7 +57,7 @@ predictor:
   # workers: null                  # model processes sharing each call, threads // workers torch threads each;
   #                                # null: min(threads, 2). 1: one process with all `threads` (less memory)
   # backend: torch                 # or onnxruntime (pip install '.[onnx]'): the network in one GIL-free call
-  # max_batch_tracks: 8            # tracks per model call when the model is behind (one per call otherwise)
+  # max_batch_tracks: 8            # tracks per model call when the model is behind (one per model process otherwise)
   envelope: joint                  # radius90 holds each true joint position with the checkpoint's calibrated
                                    # probability (0.9); body: all joints of a frame at once (a larger radius)
   recalibrate: true                # adapt the radius online to the coverage measured in this cell

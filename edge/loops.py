@@ -97,7 +97,7 @@ def _round(stage, scheduler: PredictionScheduler, tracks: TrackTable, publisher:
     """One round of the predict loop: the due tracks' windows -> the model -> published, recorded, scored.
     False when no track was due."""
     ready, now = tracks.ready(), time.monotonic()
-    due = scheduler.due(now, ready)
+    due = scheduler.due(now, ready, stage.parallel)
     # start on a fresh frame, not one up to a frame period old, when that delays no other track's round
     if due and scheduler.keeping_up and scheduler.slack(now, due) > ALIGN_S + scheduler.last_call_s:
         tracks.wait_for_frame({k: ready[k] for k in due}, ALIGN_S)

@@ -114,6 +114,12 @@ class PredictStage:
             raise
         return stage
 
+    @property
+    def parallel(self) -> int:
+        """How many tracks one call serves side by side: the model processes of a pool (each takes whole
+        tracks when their number divides evenly), else 1."""
+        return len(self.model.models) if isinstance(self.model, PooledModel) else 1
+
     def describe(self) -> str:
         s, where = self.sampling, "in process" if isinstance(self.model, InProcessModel) else "own process"
         if isinstance(self.model, PooledModel):

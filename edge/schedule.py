@@ -7,11 +7,18 @@ that prediction's hypotheses (for warm starts). It hears of the track table's ch
 
 Rate: a fixed schedule per track; a slow prediction is made up by starting the next at once, and
 beyond one period behind, the schedule restarts from now (never a queue of stale work). Of the tracks
-due now, the least recently predicted goes first. While the model keeps up, a call holds one track:
-tracks that appeared together drift apart by one call each, and each prediction waits for one call,
-not for everyone's. When it cannot keep up (``keeping_up`` false), every track is overdue and they are
-served in turn, up to ``max_batch`` per call: all get the same reduced rate, none starves, and each
-prediction still uses the newest window, so latency stays bounded (one call) instead of growing.
+due now, the least recently predicted goes first. While the model keeps up, a call holds one track per
+model process (``per_call``: one, or the pool's processes, :mod:`edge.worker`): with one process, tracks that
+appeared together drift apart by one call each, and each prediction waits for one call, not for
+everyone's. With a pool of ``n`` processes and more tracks than processes, the due track is joined by the
+tracks due soonest within half a period (``PAIR_S``), up to ``n``: the pool then gives each process whole
+tracks (no track's hypotheses are split, no envelope is joined in the caller) and the call is one per ``n``
+tracks, where a call of one track cut into ``n`` shards waits for the slowest shard of every track. A track
+taken early keeps its own schedule (its next prediction is due a period after its due time), so the pairs
+stay together and every track keeps its rate. When it cannot keep up (``keeping_up`` false), every track is
+overdue and they are served in turn, up to ``max_batch`` per call: all get the same reduced rate, none
+starves, and each prediction still uses the newest window, so latency stays bounded (one call) instead of
+growing.
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ class _TrackState:
 
 
 class PredictionScheduler:
+    PAIR_S = 0.5  # a track due within this fraction of a period joins the due one's call (``per_call`` > 1)
+
     def __init__(self, rate_hz: float, max_batch: int, model_rate: float):
         self.period = 1.0 / rate_hz
         self.max_batch = max_batch
@@ -56,10 +65,11 @@ class PredictionScheduler:
                 s.previous, s.previous_stamp = None, None
                 s.recent.clear()  # a gap in its input is not the model falling behind
 
-    def due(self, now: float, ready: dict[str, float]) -> list[str]:
-        """Of the ready tracks (id -> newest stamp), those to predict now, least recently predicted first."""
+    def due(self, now: float, ready: dict[str, float], per_call: int = 1) -> list[str]:
+        """Of the ready tracks (id -> newest stamp), those to predict now, least recently predicted first
+        (``per_call``: how many tracks a call holds while the model keeps up, see the module's docstring)."""
         with self._lock:
-            due = {}
+            due, soon = {}, []
             for k, newest in ready.items():
                 s = self._state.get(k)  # None: expired since the table was read
                 if s is None:
@@ -69,7 +79,14 @@ class PredictionScheduler:
                 s.stalled = not fresh and now - s.last > max(2 * self.period, 0.5)
                 if s.next_due <= now and fresh:
                     due[k] = s.last
-            return sorted(due, key=due.__getitem__)[: 1 if self.keeping_up else self.max_batch]
+                elif fresh and s.next_due <= now + self.PAIR_S * self.period:
+                    soon.append((s.next_due, k))
+            order = sorted(due, key=due.__getitem__)
+            if not self.keeping_up:
+                return order[:self.max_batch]
+            if not order or per_call <= 1 or len(ready) <= per_call:
+                return order[:1]
+            return (order + [k for _, k in sorted(soon)])[:per_call]
 
     def slack(self, now: float, due: list[str]) -> float:
         """Seconds until any track other than ``due`` is next due (0 for one never predicted; inf if none):

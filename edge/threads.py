@@ -69,13 +69,17 @@ class ThreadTuner:
     ``RETRY_MAX_S``), and the faster count (their median against the serving count's smoothed time, by
     ``MARGIN``) serves. At one thread, ``most`` is tried again every ``PROBE_S``, so the model has its cores
     back once the other load ends. While a shape's calls are as fast as they have been, nothing is tried: no
-call is made slower to find out."""
+call is made slower to find out; nor while they are still faster than one thread was at its last try (for
+    ``LOST_S``): in edge-predict's own pipeline the calls at ``most`` run 1.3-1.6x their best without any load
+    beside, and trying one thread there every few seconds made three calls in each try slower (21-40 ms
+    against 23-27 ms, one person, the pool's processes) for nothing."""
 
     SLOWER = 1.3
     MARGIN = 0.9  # the other count serves when its calls took at most this fraction of the serving count's
     TRY_CALLS = 3
     RETRY_S, RETRY_MAX_S = 1.0, 30.0
     PROBE_S = 5.0
+    LOST_S = 60.0  # how long a try that was not faster says what the other count costs
     SMOOTHING = 0.3
 
     def __init__(self, most: int, adapt: bool = True, clock=time.monotonic):
@@ -85,6 +89,7 @@ call is made slower to find out."""
         self._tried: dict[tuple, float] = {}  # (key, threads) -> when a try of that count last ended
         self._measured: dict[tuple, float] = {}  # (key, threads) -> when its smoothed time was last updated
         self._trial: tuple | None = None  # (key, threads, call times so far, started): a try under way
+        self._lost: dict[tuple, tuple[float, float]] = {}  # (key, threads) -> (median, when) of a try not faster
         self._retry_s = self.RETRY_S
         self.switches = 0
 
@@ -105,6 +110,10 @@ call is made slower to find out."""
                 return self.most
             if since < self._retry_s:
                 return self.most
+            lost = self._lost.get((key, other))
+            serving = self.MARGIN * self._seconds[key, self.most]
+            if lost is not None and now - lost[1] < self.LOST_S and serving < lost[0]:
+                return self.most  # still faster than the other count was when last tried
         elif since < self.PROBE_S:
             return self.current
         self._trial = (key, other, [], now)
@@ -124,8 +133,11 @@ call is made slower to find out."""
                     self._clock()
                 self.switches += 1
                 self._retry_s = self.RETRY_S
-            elif threads == 1:
-                self._retry_s = min(2 * self._retry_s, self.RETRY_MAX_S)
+                self._lost.pop((key, threads), None)
+            else:
+                self._lost[key, threads] = (tried, self._clock())
+                if threads == 1:
+                    self._retry_s = min(2 * self._retry_s, self.RETRY_MAX_S)
             if threads == self.most:
                 self._best[key] = min(self._best.get(key, math.inf), tried)
             return

@@ -9,25 +9,31 @@ from edge.schedule import PredictionScheduler
 
 
 def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int = 8, rate: float = 10.0,
-             input_rate: float = 120.0):
+             input_rate: float = 120.0, per_call: int = 1, stagger: float = 0.0):
     """Run the predict loop's use of the scheduler: frames arrive at ``input_rate`` for every track, a model
-    call costs ``cost_per_track`` per track in it. Returns per-track prediction times, calls' batch sizes, and
-    each prediction's latency (call end minus the capture time of the newest frame it used)."""
+    call costs ``cost_per_track`` per track in it, shared by ``per_call`` model processes. Returns per-track
+    prediction times, calls' batch sizes, and each prediction's latency (call end minus the capture time of
+    the newest frame it used). Track ``k`` appears ``k x stagger`` seconds after the first."""
     s = PredictionScheduler(rate, max_batch, model_rate=50.0)
     ids = [f"person{k}" for k in range(tracks)]
-    for k in ids:
-        s.on_track_event("appeared", k)
+    appears = {k: 0.5 + i * stagger for i, k in enumerate(ids)}
     now, times, batches, latency, behind = 0.5, {k: [] for k in ids}, [], [], []
+    seen = []
     while now < seconds:
+        for k in ids:
+            if k not in seen and appears[k] <= now:
+                s.on_track_event("appeared", k)
+                seen.append(k)
         newest = np.floor(now * input_rate) / input_rate
-        due = s.due(now, {k: newest for k in ids})
+        due = s.due(now, {k: newest for k in seen}, per_call)
         if not due:
             now += 0.002
             continue
         jobs = s.jobs({k: (newest, None) for k in due})
-        now += cost_per_track * len(jobs)
-        s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None,
-                                    compute_s=cost_per_track * len(jobs)) for j in jobs], now)
+        cost = cost_per_track * len(jobs) / per_call
+        now += cost
+        s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None, compute_s=cost)
+                    for j in jobs], now)
         batches.append(len(jobs))
         for j in jobs:
             times[j.track_id].append(now)
@@ -48,6 +54,24 @@ def test_tracks_that_appear_together_are_predicted_one_call_each_at_their_rate()
     assert batches[4:] and set(batches[4:]) == {1}  # after the first round, one track per call
     assert latency.max() < 0.015 + 1 / 120 + 0.003  # one call's time and at most a frame's age
     assert not any(behind[10:])
+
+
+@pytest.mark.parametrize("tracks, cost", [(3, 0.026), (4, 0.026), (6, 0.02)])
+def test_with_two_model_processes_a_call_holds_two_tracks_that_stay_together_at_their_rate(tracks, cost):
+    """Tracks that appear at different moments: the due one is joined by the one due soonest (within half a
+    period); every track keeps its rate on its own schedule, and the latency is one call of a pair."""
+    times, batches, latency, behind = simulate(tracks, 12.0, cost_per_track=cost, per_call=2, stagger=0.037)
+    r = rates(times)
+    assert np.all(np.abs(r - 10.0) < 0.3), r
+    assert set(batches[10:]) <= {1, 2} and sum(b == 2 for b in batches[10:]) >= 0.95 * len(batches[10:])
+    assert latency.max() < cost + 1 / 120 + 0.003  # a pair's call (each process one track) and a frame's age
+    assert not any(behind[10:])
+
+
+def test_with_as_many_processes_as_tracks_each_call_holds_one_track_cut_across_them():
+    times, batches, latency, behind = simulate(2, 12.0, cost_per_track=0.026, per_call=2)
+    assert set(batches[4:]) == {1} and np.all(np.abs(rates(times) - 10.0) < 0.3)
+    assert latency.max() < 0.013 + 1 / 120 + 0.003
 
 
 def test_overloaded_every_track_gets_the_same_reduced_rate_and_latency_stays_bounded():

@@ -40,6 +40,7 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
         time.sleep(0.5)
         health = json.loads(replies[0])
         snapshot = app.status.snapshot()
+        snapshot["parallel"] = app.models.stage.parallel  # tracks a call holds side by side while keeping up
         faults = dict(app.status.faults)
     finally:
         app.stop()
@@ -77,17 +78,22 @@ def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     assert np.percentile(lat, 99) < snap["compute_p99_ms_all"] / 1e3 + 0.3, (lat, snap["compute_p99_ms_all"])
 
 
-def test_while_the_model_keeps_up_each_call_holds_one_track(tmp_path):
+def test_while_the_model_keeps_up_each_call_holds_one_track_per_model_process(tmp_path):
     # 3 x 5 predictions a second of 8 hypotheses: a fraction of two cores. A stall of the machine itself
     # (this one's is shared: a CI run saw calls at 3x their time) is rightly reported as not keeping up, so
-    # the run is tried up to three times; a predictor that never keeps up, or always batches, fails
+    # the run is tried up to three times; a predictor that never keeps up, or batches beyond one track per
+    # model process, fails. With two processes (the default on two cores) the three tracks are paired (the
+    # scheduler's tests say how); with one, a call holds one track.
     for attempt in range(3):
         health, snap, faults, times, lat, sent = run_cell(tmp_path, people=3, hypotheses=8, rate_hz=5, seconds=5.0)
-        if health["keeping_up"] and health["batch_tracks_mean"] == 1.0:  # kept up over the whole window
+        if health["keeping_up"] and health["batch_tracks_mean"] <= snap["parallel"]:  # kept up, did not batch
             break
     assert snap["frames_accepted"] == sent and not faults
     assert health["keeping_up"] is True, health
-    assert health["batch_tracks_mean"] == 1.0
+    if snap["parallel"] == 1:
+        assert health["batch_tracks_mean"] == 1.0
+    else:
+        assert 1.0 < health["batch_tracks_mean"] <= snap["parallel"], (health["batch_tracks_mean"], snap["parallel"])
     assert all(4.0 < r < 6.0 for r in health["track_rate_hz"].values()), health["track_rate_hz"]
     st = messages.decode(messages.encode(status_message(snap, time.time(), "cell"), messages.PREDICTOR_STATUS),
                          messages.PREDICTOR_STATUS)

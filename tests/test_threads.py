@@ -61,6 +61,21 @@ def test_a_machine_slower_at_any_count_keeps_the_configured_one():
     assert tuner.current == 2 and 1 <= used.count(1) <= 5 * ThreadTuner.TRY_CALLS, used.count(1)
 
 
+def test_calls_slower_than_their_best_but_faster_than_one_thread_was_are_not_tried_again_for_a_while():
+    """edge-predict's own pipeline: the calls at two run ~1.4x their best, one thread is slower still. One try
+    says so; the next waits ``LOST_S`` (before, one every one to two seconds, each three slow calls)."""
+    clock = Clock()
+    tuner = ThreadTuner(2, clock=clock)
+    _serve(tuner, clock, QUIET, 20)
+    pipeline = {2: 1.4 * QUIET[2], 1: 1.2 * QUIET[1]}
+    used = _serve(tuner, clock, pipeline, int(ThreadTuner.LOST_S / 0.1) - 20)
+    assert used.count(1) == ThreadTuner.TRY_CALLS and tuner.current == 2, used.count(1)
+    used = _serve(tuner, clock, pipeline, 40)  # the try's figure is stale: one more try
+    assert used.count(1) == ThreadTuner.TRY_CALLS and tuner.current == 2
+    used = _serve(tuner, clock, BUSY, 60)  # then a busy core: two gets slower than one was: one is tried and serves
+    assert tuner.current == 1 and used.index(1) < 45, used
+
+
 def test_each_batch_shape_has_its_own_figures_and_a_fixed_tuner_never_moves():
     clock = Clock()
     tuner = ThreadTuner(2, clock=clock)
