@@ -127,7 +127,7 @@ log: {{status_line: false}}
     def on_pred(s):
         t = time.time()
         with lock:
-            preds.append((t, str(s.key_expr), s.payload.to_bytes()))
+            preds.append((t, str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else None))
 
     def on_status(s):
         with lock:
@@ -163,12 +163,15 @@ log: {{status_line: false}}
 
     snap = json.loads(health[0]) if health else {}
     by_track: dict[str, list[float]] = collections.defaultdict(list)
-    lat = []
-    for t, key, payload in preds:
+    lat, at_send = [], []
+    for t, key, payload, att in preds:
         if t0 <= t <= t1:
-            lat.append(t - messages.seconds(messages.decode(payload, messages.PREDICTION).header.stamp))
+            captured = messages.seconds(messages.decode(payload, messages.PREDICTION).header.stamp)
+            lat.append(t - captured)
+            sent = messages.Attachment.decode(att)
+            at_send.append(messages.from_ns(sent.source_timestamp) - captured if sent else np.nan)
             by_track[key.rsplit("/", 1)[-1]].append(t)
-    lat = np.array(lat) * 1e3
+    lat, at_send = np.array(lat) * 1e3, np.array(at_send) * 1e3
     rates = {k: rate_while_tracked(v) for k, v in by_track.items() if len(v) > 1}
     last = messages.decode(status[-1], messages.PREDICTOR_STATUS) if status else None
     published = int(replay_out.strip().split("published ")[-1].split()[0]) if "published" in replay_out else -1
@@ -182,6 +185,9 @@ log: {{status_line: false}}
         "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "latency_max_ms": float(lat.max()) if len(lat) else float("nan"),
+        # the same up to the predictor's put (its attachment's source timestamp): the rest is Zenoh and this process
+        "at_send_p50_ms": float(np.nanpercentile(at_send, 50)) if len(lat) else float("nan"),
+        "at_send_p99_ms": float(np.nanpercentile(at_send, 99)) if len(lat) else float("nan"),
         "compute_p50_ms": snap.get("compute_p50_ms"), "compute_p99_ms": snap.get("compute_p99_ms"),
         "batch_tracks_mean": snap.get("batch_tracks_mean"),
         "cpu_percent": cpu_by_thread(cpu0, cpu1, t1 - t0), "rss_mb": rss, "peak_rss_mb": peak,
@@ -228,7 +234,7 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
 
 
 def table(rows: list[dict], alone: dict[int, float]) -> str:
-    head = ["tracks", "pred/s per track (min-max)", "keeping up", "latency p50 / p99 ms",
+    head = ["tracks", "pred/s per track (min-max)", "keeping up", "latency p50 / p99 ms", "at the put p50 / p99",
             "model call in pipeline p50 (tracks/call)", "same call alone p50", "ratio", "CPU % by thread",
             "RSS / peak MB", "valid frames lost"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -239,7 +245,7 @@ def table(rows: list[dict], alone: dict[int, float]) -> str:
         lines.append("| " + " | ".join([
             str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
             "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
-            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
+            f"{r['at_send_p50_ms']:.0f} / {r['at_send_p99_ms']:.0f}", f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
             f"{r['compute_p50_ms'] / solo:.2f}x", cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
             f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")
     return "\n".join(lines)
