@@ -127,7 +127,8 @@ log: {{status_line: false}}
     def on_pred(s):
         t = time.time()
         with lock:
-            preds.append((t, str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else None))
+            att = s.attachment.to_bytes() if s.attachment else None
+            preds.append((t, str(s.key_expr), s.payload.to_bytes(), att))
 
     def on_status(s):
         with lock:
@@ -245,7 +246,8 @@ def table(rows: list[dict], alone: dict[int, float]) -> str:
         lines.append("| " + " | ".join([
             str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
             "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
-            f"{r['at_send_p50_ms']:.0f} / {r['at_send_p99_ms']:.0f}", f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
+            f"{r['at_send_p50_ms']:.0f} / {r['at_send_p99_ms']:.0f}",
+            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
             f"{r['compute_p50_ms'] / solo:.2f}x", cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
             f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")
     return "\n".join(lines)

@@ -27,8 +27,8 @@ class ZenohSection:
     listen: list[str] | None = None
     connect: list[str] | None = None
     multicast_scouting: bool | None = None
-    # Zenoh's shared-memory transport (on in Zenoh 1.x by default): off unless set, since it leaves its
-    # segments in /dev/shm after every session and a cell's subscribers are mostly on other hosts
+    # Zenoh's shared-memory transport (on in Zenoh 1.x by default): off unless set or a config_file decides
+    # (Zenoh's default when the file leaves it out); it leaves its segments in /dev/shm after the session
     shared_memory: bool | None = None
     config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL); the keys above go over it
     prefix: str = "hrc"

@@ -15,7 +15,10 @@ tracks due soonest within half a period (``PAIR_S``), up to ``n``: the pool then
 tracks (no track's hypotheses are split, no envelope is joined in the caller) and the call is one per ``n``
 tracks, where a call of one track cut into ``n`` shards waits for the slowest shard of every track. A track
 taken early keeps its own schedule (its next prediction is due a period after its due time), so the pairs
-stay together and every track keeps its rate. When it cannot keep up (``keeping_up`` false), every track is
+stay together and every track keeps its rate. ``per_call`` is the pool's size, not how many of its processes
+serve now: while the pool's own fallback (:class:`~edge.threads.ThreadTuner`) has one process serving, a
+pair is one process's two tracks (the same core-time as two calls; the due track waits for both). With more
+than two processes, a call of fewer tracks than processes is cut by hypotheses. When it cannot keep up (``keeping_up`` false), every track is
 overdue and they are served in turn, up to ``max_batch`` per call: all get the same reduced rate, none
 starves, and each prediction still uses the newest window, so latency stays bounded (one call) instead of
 growing.
@@ -66,10 +69,11 @@ class PredictionScheduler:
                 s.recent.clear()  # a gap in its input is not the model falling behind
 
     def due(self, now: float, ready: dict[str, float], per_call: int = 1) -> list[str]:
-        """Of the ready tracks (id -> newest stamp), those to predict now, least recently predicted first
-        (``per_call``: how many tracks a call holds while the model keeps up, see the module's docstring)."""
+        """Of the ready tracks (id -> newest stamp), those to predict now: the due ones least recently predicted
+        first, then (``per_call`` > 1, see the module's docstring) partners soonest due first; never more than
+        ``max_batch``."""
         with self._lock:
-            due, soon = {}, []
+            due, soon, live = {}, [], 0
             for k, newest in ready.items():
                 s = self._state.get(k)  # None: expired since the table was read
                 if s is None:
@@ -77,6 +81,7 @@ class PredictionScheduler:
                 fresh = s.previous_stamp is None or newest > s.previous_stamp
                 # no frame for a while: its input stopped (or the ingest is behind; the filter resets after 0.5 s)
                 s.stalled = not fresh and now - s.last > max(2 * self.period, 0.5)
+                live += not s.stalled
                 if s.next_due <= now and fresh:
                     due[k] = s.last
                 elif fresh and s.next_due <= now + self.PAIR_S * self.period:
@@ -84,9 +89,9 @@ class PredictionScheduler:
             order = sorted(due, key=due.__getitem__)
             if not self.keeping_up:
                 return order[:self.max_batch]
-            if not order or per_call <= 1 or len(ready) <= per_call:
+            if not order or per_call <= 1 or live <= per_call:  # a track whose input stopped pairs with no one
                 return order[:1]
-            return (order + [k for _, k in sorted(soon)])[:per_call]
+            return (order + [k for _, k in sorted(soon)])[:min(per_call, self.max_batch)]
 
     def slack(self, now: float, due: list[str]) -> float:
         """Seconds until any track other than ``due`` is next due (0 for one never predicted; inf if none):

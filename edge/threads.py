@@ -134,8 +134,8 @@ call is made slower to find out; nor while they are still faster than one thread
                 self.switches += 1
                 self._retry_s = self.RETRY_S
                 self._lost.pop((key, threads), None)
-            else:
-                self._lost[key, threads] = (tried, self._clock())
+            else:  # what it costs there, read while serving at ``most`` (a try of ``most`` from one thread is
+                self._lost[key, threads] = (tried, self._clock())  # stored but not read: back as soon as faster)
                 if threads == 1:
                     self._retry_s = min(2 * self._retry_s, self.RETRY_MAX_S)
             if threads == self.most:

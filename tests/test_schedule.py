@@ -113,3 +113,23 @@ def test_slack_is_the_time_until_someone_else_is_due():
     assert s.last_call_s == 0.02
     assert s.slack(1.03, ["a"]) == pytest.approx(0.07)  # b is next due at 1.1
     assert s.slack(1.2, ["a"]) == 0.0  # overdue
+
+
+def test_a_partner_is_live_and_fresh_and_pairs_respect_max_batch():
+    def done(sched, ids, stamp, at):
+        sched.finished([SimpleNamespace(track_id=k, stamp=stamp, model_frame=None, compute_s=0.02) for k in ids], at)
+
+    s = PredictionScheduler(10.0, 8, model_rate=50.0)
+    for k in "abcd":
+        s.on_track_event("appeared", k)
+    done(s, "acd", 0.95, 1.0)  # next due at 1.1
+    done(s, "b", 0.99, 1.03)  # next due at 1.13: within half a period of 1.1
+    # c and d are due but have no frame newer than their last prediction's; b is due soon
+    assert s.due(1.1, {"a": 1.09, "b": 0.99, "c": 0.95, "d": 0.95}, per_call=2) == ["a"]  # b: no fresh frame
+    assert s.due(1.1, {"a": 1.09, "b": 1.09, "c": 0.95, "d": 0.95}, per_call=2) == ["a", "b"]
+    # at 1.7 c and d have had no frame for 0.7 s: stalled, so two people are live, as many as processes
+    assert s.due(1.7, {"a": 1.69, "b": 1.69, "c": 0.95, "d": 0.95}, per_call=2) == ["a"]
+    one = PredictionScheduler(10.0, 1, model_rate=50.0)  # max_batch_tracks: 1 never batches, pairs neither
+    for k in "abc":
+        one.on_track_event("appeared", k)
+    assert one.due(1.0, {"a": 0.99, "b": 0.99, "c": 0.99}, per_call=2) == ["a"]

@@ -5,9 +5,10 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from edge.config import load_config
-from edge.session import open_peer, open_session
+from edge.session import layered_config, open_session
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, free_port
 
@@ -18,17 +19,18 @@ def zenoh_segments() -> set[str]:
     return {p.name for p in SHM.glob("*.zenoh")}
 
 
-@pytest.mark.skipif(not SHM.is_dir(), reason="no /dev/shm on this system")
-def test_a_predictor_and_a_subscriber_exchanging_megabytes_leave_no_shared_memory(tmp_path):
-    """With Zenoh's default (shared memory on) the same exchange left four segments (two of 16 MB) that
-    outlived both sessions, closed cleanly; a cell that restarts its predictor would fill /dev/shm."""
+def exchange(tmp_path, shared_memory: bool) -> set[str]:
+    """A predictor (from a cell YAML) sends ten 1 MB messages to a peer of the same setting; both close.
+    Returns the shared-memory segments that appeared meanwhile."""
     port = free_port()
-    cell = tmp_path / "cell.yaml"
-    cell.write_text(f'zenoh:\n  listen: ["tcp/127.0.0.1:{port}"]\n'
-                    f"predictor:\n  checkpoint: {ROOT}/edge/assets/transfusion-cmu.safetensors\nsource:\n  kind: zenoh\n")
+    cell = tmp_path / f"cell-{shared_memory}.yaml"
+    cell.write_text(f'zenoh:\n  listen: ["tcp/127.0.0.1:{port}"]\n  shared_memory: {str(shared_memory).lower()}\n'
+                    f"predictor:\n  checkpoint: {ROOT}/edge/assets/transfusion-cmu.safetensors\n"
+                    "source:\n  kind: zenoh\n")
     before = zenoh_segments()
     predictor = open_session(load_config(cell))
-    robot = open_peer([f"tcp/127.0.0.1:{port}"])
+    robot = zenoh.open(layered_config(mode="peer", connect=[f"tcp/127.0.0.1:{port}"], listen=[],
+                                      multicast_scouting=False, shared_memory=shared_memory))
     try:
         got = Collector(robot, "hrc/cell1/prediction/*")
         time.sleep(0.5)
@@ -43,4 +45,19 @@ def test_a_predictor_and_a_subscriber_exchanging_megabytes_leave_no_shared_memor
     finally:
         robot.close()
         predictor.close()
-    assert not during and not zenoh_segments() - before, f"shared-memory segments written: {sorted(during)}"
+    return during | (zenoh_segments() - before)
+
+
+@pytest.mark.skipif(not SHM.is_dir(), reason="no /dev/shm on this system")
+def test_a_predictor_and_a_subscriber_exchanging_megabytes_leave_no_shared_memory(tmp_path):
+    """With shared memory on (Zenoh's default, here set in the cell YAML: the control that this check can
+    see them) the exchange leaves segments (Zenoh 1.10: four, two of 16 MB) that outlive both sessions, closed
+    cleanly; a cell that restarts its predictor would fill /dev/shm. The project's default writes none."""
+    left = exchange(tmp_path, shared_memory=True)
+    for name in left:  # the control's own leftovers
+        (SHM / name).unlink(missing_ok=True)
+    if not left:
+        pytest.skip("this Zenoh writes no shared-memory segments even when on: nothing to tell apart")
+    assert not exchange(tmp_path, shared_memory=False)
+    default = load_config(ROOT / "configs" / "cell.yaml")
+    assert default.zenoh.cell_keys()["shared_memory"] is False
