@@ -18,10 +18,10 @@ taken early keeps its own schedule (its next prediction is due a period after it
 stay together and every track keeps its rate. ``per_call`` is the pool's size, not how many of its processes
 serve now: while the pool's own fallback (:class:`~edge.threads.ThreadTuner`) has one process serving, a
 pair is one process's two tracks (the same core-time as two calls; the due track waits for both). With more
-than two processes, a call of fewer tracks than processes is cut by hypotheses. When it cannot keep up (``keeping_up`` false), every track is
-overdue and they are served in turn, up to ``max_batch`` per call: all get the same reduced rate, none
-starves, and each prediction still uses the newest window, so latency stays bounded (one call) instead of
-growing.
+than two processes, a call of fewer tracks than processes is cut by hypotheses. When it cannot keep up
+(``keeping_up`` false), every track is overdue and they are served in turn, up to ``max_batch`` per call:
+all get the same reduced rate, none starves, and each prediction still uses the newest window, so latency
+stays bounded (one call) instead of growing.
 """
 
 from __future__ import annotations

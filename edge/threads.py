@@ -69,9 +69,9 @@ class ThreadTuner:
     ``RETRY_MAX_S``), and the faster count (their median against the serving count's smoothed time, by
     ``MARGIN``) serves. At one thread, ``most`` is tried again every ``PROBE_S``, so the model has its cores
     back once the other load ends. While a shape's calls are as fast as they have been, nothing is tried: no
-call is made slower to find out; nor while they are still faster than one thread was at its last try (for
-    ``LOST_S``): in edge-predict's own pipeline the calls at ``most`` run 1.3-1.6x their best without any load
-    beside, and trying one thread there every few seconds made three calls in each try slower (21-40 ms
+    call is made slower to find out; nor while they are still faster than one thread was at its last try
+    (for ``LOST_S``): in edge-predict's own pipeline the calls at ``most`` run 1.3-1.9x their best without any
+    load beside, and trying one thread there every few seconds made three calls in each try slower (21-40 ms
     against 23-27 ms, one person, the pool's processes) for nothing."""
 
     SLOWER = 1.3
