@@ -37,7 +37,9 @@ def run(tmp_path_factory):
     data = load_dataset(SAMPLE)
     joints = list(data.skeleton.joint_names)
     walk, other = data.clips["S35"]["35_02"], data.clips["S01"]["01_01"]
-    s = Streamer(client, BASE, joints)
+    # every message sent is counted below: the flood must not be dropped by this client's own Zenoh (a CI run
+    # lost 22 of 4,450 there, before the predictor could see or count them)
+    s = Streamer(client, BASE, joints, block=True)
     now = time.time
     bad = {  # frame index -> the bad input sent then (on the track "bad" or as the named fault)
         30: ("malformed", lambda: s.put("bad", b"\x00\x01\x00\x00not cdr")),

@@ -69,17 +69,21 @@ class Streamer:
     """Publishes clip frames at ``rate`` Hz in real time on ``<base>/skeleton/<track>``; keeps every payload."""
 
     def __init__(self, session: zenoh.Session, base: str, joint_names: list[str], key: str | None = None,
-                 attachment=None):
+                 attachment=None, block: bool = False):
         """``key``: one key for every track (a ROS 2 topic) instead of ``<base>/skeleton/<track>``;
-        ``attachment``: a function of the key giving each put's attachment bytes."""
+        ``attachment``: a function of the key giving each put's attachment bytes; ``block``: a put waits while
+        this session's Zenoh queue is full (as ``edge-replay`` does) instead of Zenoh's default, dropping it
+        unseen by anyone: for a test that counts every message sent."""
         self.session, self.base, self.joint_names = session, base, joint_names
         self.key, self.attachment = key, attachment
+        self._congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self.sent: list[tuple[str, bytes, float]] = []  # (key, payload, wall time sent)
         self._pubs = {}
 
     def put(self, track: str, payload: bytes) -> None:
         key = self.key or f"{self.base}/skeleton/{track}"
-        pub = self._pubs.get(key) or self._pubs.setdefault(key, self.session.declare_publisher(key))
+        pub = self._pubs.get(key) or self._pubs.setdefault(
+            key, self.session.declare_publisher(key, congestion_control=self._congestion))
         pub.put(payload, attachment=self.attachment(key) if self.attachment else None)
         self.sent.append((key, payload, time.time()))
 
