@@ -71,8 +71,9 @@ def main() -> None:
     print(f"{len(people)} windows: {', '.join(f'{s} {int((people == s).sum())}' for s in names)}")
     rows = []
     for weight in args.weights:
-        for name in ("model", "zero velocity"):
-            score = np.concatenate([s.scores(FLOOR_M, weight)[0 if name == "model" else 1] for s in sets])
+        both = [s.scores(FLOOR_M, weight) for s in sets]  # (model, zero velocity) of each set
+        for k, name in enumerate(("model", "zero velocity")):
+            score = np.concatenate([b[k] for b in both])
             if args.leave_one_out:
                 for balance in ("window", "person"):
                     per = {q: coverage(score, people != q, people == q,

@@ -84,7 +84,7 @@ class PredictionScheduler:
                 live += not s.stalled
                 if s.next_due <= now and fresh:
                     due[k] = s.last
-                elif fresh and s.next_due <= now + self.PAIR_S * self.period:
+                elif per_call > 1 and fresh and s.next_due <= now + self.PAIR_S * self.period:
                     soon.append((s.next_due, k))
             order = sorted(due, key=due.__getitem__)
             if not self.keeping_up:

@@ -264,9 +264,9 @@ class ModelPool:
     scoring) take a time slice; two processes of one thread do not. In the pipeline that made one person's p99
     latency lower in every comparison (``bench/pipeline.py``); called back to back with nothing beside it, or
     beside a loop that holds a core, one process is the faster (``bench/predict.py``, ``bench/contention.py``).
-    A call is cut into one shard per process: by tracks when they
-    divide evenly (each process returns its tracks' envelope), otherwise by hypotheses (every track's hypotheses
-    drawn half here, half there; the envelope of the joined set is taken here). The hypotheses of one window are
+    A call is cut into one shard per process: by tracks when they divide evenly (each process returns its
+    tracks' envelope), otherwise by hypotheses (every track's hypotheses drawn half here, half there; the
+    envelope of the joined set is taken here). The hypotheses of one window are
     independent samples, so the cut changes which random numbers are drawn, not what is predicted. Each process
     seeds its models differently. One process is exactly a :class:`ModelHost`."""
 

@@ -66,9 +66,10 @@ class HeldOut:
 
 def held_out(checkpoint: str | Path, data, meta=None, subjects: list[str] | None = None, samples: int = 50,
              seed: int = 0, stride: int = 5, batch_windows: int = 8, max_windows: int | None = None,
-             **sampling_overrides) -> HeldOut:
-    """Sample ``checkpoint`` as the edge does on ``subjects`` (default: the clips its training held out)."""
-    ckpt = load_checkpoint(checkpoint)
+             ckpt=None, **sampling_overrides) -> HeldOut:
+    """Sample ``checkpoint`` as the edge does on ``subjects`` (default: the clips its training held out);
+    ``ckpt``: the file already loaded."""
+    ckpt = ckpt or load_checkpoint(checkpoint)
     sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
     predictor = MotionPredictor(ckpt, sampling)
     windows, index, names = select_windows(ckpt, checkpoint, data, meta, subjects or ["validation"], stride)
@@ -112,10 +113,12 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
         raise ValueError(f"balance must be one of {BALANCE}, got {balance!r}")
     subjects = subjects or ["validation"]
     ckpt = load_checkpoint(checkpoint)
-    for other in cross_fit:
-        compatible(ckpt, load_checkpoint(other), str(other))
+    others = [load_checkpoint(other) for other in cross_fit]
+    for path, other in zip(cross_fit, others):
+        compatible(ckpt, other, str(path))
     sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows, max_windows,
-                     **sampling_overrides) for i, c in enumerate([checkpoint, *cross_fit])]
+                     loaded, **sampling_overrides)
+            for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others]))]
     seen: dict[str, str] = {}
     for s in sets:
         for person in s.names:
