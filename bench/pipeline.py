@@ -157,7 +157,10 @@ log: {{status_line: false}}
     replay_out, _ = replay.communicate(timeout=60)
     time.sleep(1.5)
     edge.send_signal(signal.SIGINT)
-    edge.communicate(timeout=60)
+    edge_out, _ = edge.communicate(timeout=60)
+    # backend auto: what each model process measured and chose (edge.worker logs each choice)
+    backends = [line.split("runs its network on ", 1)[1] for line in edge_out.splitlines()
+                if "runs its network on " in line]
     for s in subs:
         s.undeclare()
     session.close()
@@ -194,6 +197,7 @@ log: {{status_line: false}}
         "cpu_percent": cpu_by_thread(cpu0, cpu1, t1 - t0), "rss_mb": rss, "peak_rss_mb": peak,
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
+        "network_backends": backends,
     }
 
 

@@ -60,7 +60,12 @@ def worker(spec: dict) -> dict:
         from edge.worker import ModelPool, ModelSpec
 
         pool = ModelPool(*spec["pool"], adapt_threads=False)
-        model = pool.load(ModelSpec(ckpt, sampling, 0))
+        onnx = None
+        if sampling.backend in ("auto", "onnxruntime"):  # exported here, as edge-predict does (edge/predict.py)
+            from edge.model.backend import export
+
+            onnx = export(ckpt.build())
+        model = pool.load(ModelSpec(ckpt, sampling, 0, onnx))
         predict = lambda gen: model(observed, spec["hypotheses"])  # noqa: E731
     else:
         predictor = MotionPredictor(ckpt, sampling)
@@ -177,6 +182,13 @@ def main(argv=None) -> int:
                                                                   None),
         "edge default, 4 tracks, 2 model processes x 1 thread": (spec(S, {}, tracks=4, repeats=30, pool=[2, 1]),
                                                                  None),
+        "edge default, ONNX Runtime, 1 thread": (spec(S, {"backend": "onnxruntime"}) | {"threads": 1}, None),
+        "edge default, ONNX Runtime, 2 model processes x 1 thread": (spec(S, {"backend": "onnxruntime"}, pool=[2, 1]),
+                                                                     None),
+        "edge default, backend auto, 2 model processes x 1 thread (edge-predict's)": (
+            spec(S, {"backend": "auto"}, pool=[2, 1]), None),
+        "edge default, ONNX Runtime, 4 tracks, 2 model processes x 1 thread": (
+            spec(S, {"backend": "onnxruntime"}, tracks=4, repeats=30, pool=[2, 1]), None),
         "one-block student (distilled, 1 step)": (spec(O, {}), {}),
         "one-block student, 4 tracks per call": (spec(O, {}, tracks=4, repeats=30), None),
     }

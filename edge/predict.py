@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -21,6 +22,27 @@ from .typedconfig import ConfigError
 from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel
 
 log = logging.getLogger(__name__)
+
+
+def _export(ckpt: Checkpoint, sampling: SamplingConfig, source) -> tuple[bytes | None, SamplingConfig]:
+    """The network exported to ONNX here, for the model processes to open (edge.model.backend: the export is
+    Python that holds this process's GIL, the processes keep serving meanwhile); ``auto`` without ONNX Runtime
+    or its exporter installed is ``torch``."""
+    try:
+        import onnxruntime  # noqa: F401  (the processes need it; the exporter needs onnx)
+
+        from .model.backend import export
+
+        t0 = time.perf_counter()
+        onnx = export(ckpt.build())
+    except ImportError as exc:
+        if sampling.backend == "onnxruntime":
+            raise ConfigError(source, "predictor.backend", f"onnxruntime: {exc} (pip install onnxruntime onnx, or "
+                              "backend: torch)") from None
+        log.info("backend auto: %s, so the network runs on torch", exc)
+        return None, dataclasses.replace(sampling, backend="torch")
+    log.info("network exported to ONNX in %.1f s (backend %s)", time.perf_counter() - t0, sampling.backend)
+    return onnx, sampling
 
 
 def checkpoint_id(path: Path) -> str:
@@ -90,7 +112,10 @@ class PredictStage:
         # pool cannot spin for the cores the model needs
         torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
-        spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62))
+        onnx = None
+        if p.process and sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
+            onnx, sampling = _export(ckpt, sampling, cfg.source_file)
+        spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62), onnx)
         own = ModelPool.for_config(p) if p.process and host is None else None
         try:
             model = (host or own).load(spec) if p.process else InProcessModel(spec)

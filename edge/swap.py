@@ -9,10 +9,11 @@ names and order), rate, observed window and horizon; with ``predictor.swap_gate.
 compare`` of the serving and the new checkpoint on those datasets must promote it (run beside the
 predictor, at a lower priority); it is warmed up, then the reference is swapped, so
 the next prediction is the new model's. In the model process (edge/worker.py) the new model is loaded
-beside the serving one; the process answers one request at a time, so the load (tens of milliseconds for
-torch; the export, seconds, for ``backend: onnxruntime``) and a one-track warm-up call delay one of the
-serving model's calls. The old model is unloaded once the round that used it is over. The tracks' filters and histories, the scheduler's state and
-the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
+beside the serving one; the process answers one request at a time, so the load (tens of milliseconds: the
+network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export
+this process made in the asking thread, edge/model/backend.py) and a one-track warm-up call delay one of
+the serving model's calls. The old model is unloaded once the round that used it is over. The tracks'
+filters and histories, the scheduler's state and the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
 in the status (``model_error``) and in the query's reply. Every prediction names its model (``model``).
 """
 

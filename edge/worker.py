@@ -71,13 +71,14 @@ class ModelSpec:
     checkpoint: Checkpoint
     sampling: SamplingConfig
     seed: int
+    onnx: bytes | None = None  # the network exported (edge.model.backend.export) for the backends that run it
 
 
 class InProcessModel:
     """The model called in the calling thread (``predictor.process: false``)."""
 
     def __init__(self, spec: ModelSpec):
-        self.predictor = MotionPredictor(spec.checkpoint, spec.sampling)
+        self.predictor = MotionPredictor(spec.checkpoint, spec.sampling, spec.onnx)
         self.generator = torch.Generator()
         self.generator.manual_seed(spec.seed)
 
@@ -100,6 +101,8 @@ class ModelHost:
         self.shared_replies = 0  # calls whose hypotheses came back through shared memory
         self.threads_in_use = threads  # torch's in the child now (edge.threads.ThreadTuner)
         self.thread_changes, self._threads_seen = 0, {threads}
+        self.backend_in_use: str | None = None  # where the child's network ran its last call (backend: auto)
+        self.backend_note = ""  # the child's measurement behind it
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
         self._process = self._conn = self._buffer = None
@@ -215,6 +218,9 @@ class ModelHost:
                 self._threads_seen.add(reply[2])
                 self.threads_in_use = reply[2]
                 self.thread_changes += 1
+            if reply[3] is not None and reply[3] != (self.backend_in_use, self.backend_note):  # a choice, not a call
+                log.info("the model process %d runs its network on %s (%s)", self.pid, *reply[3])
+                self.backend_in_use, self.backend_note = reply[3]
             return reply[1]
         kind, detail = reply[1], reply[2]
         if reload:  # a model that loaded before and not now: the process is not sound
@@ -493,7 +499,7 @@ def _serve(conn, threads: int, path: str | None = None, size: int = 0, adapt: bo
             trimmed = time.monotonic()
             release_memory()
         try:
-            answer = None
+            answer, backend = None, None
             if request[0] == "load":
                 models[request[1]] = InProcessModel(request[2])
             elif request[0] == "unload":
@@ -506,10 +512,13 @@ def _serve(conn, threads: int, path: str | None = None, size: int = 0, adapt: bo
                 t0 = time.perf_counter()
                 hyps, *rest = models[request[1]](*request[2:])
                 tuner.record(shape, threads_now, time.perf_counter() - t0)
+                predictor = models[request[1]].predictor
+                if predictor.backend_in_use is not None:
+                    backend = predictor.backend_in_use, getattr(predictor.net.net, "note", "as configured")
                 if buffer is not None and buffer.fits(hyps.nbytes):  # else (too many, no space) the pipe
                     np.copyto(np.frombuffer(buffer.map, hyps.dtype, hyps.size).reshape(hyps.shape), hyps)
                     hyps = _InBuffer(hyps.shape, hyps.dtype.str)
                 answer = (hyps, *rest)
-            conn.send(("ok", answer, tuner.current))
+            conn.send(("ok", answer, tuner.current, backend))
         except Exception as exc:  # one bad request is answered, not fatal
             conn.send(("error", type(exc).__name__, str(exc)))

@@ -1,3 +1,5 @@
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -211,13 +213,86 @@ def test_onnxruntime_backend_predicts_what_torch_predicts(tiny_checkpoint):
     ckpt = load_checkpoint(tiny_checkpoint)
     eager = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt))
     onnx = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"))
+    auto = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="auto"))
     assert type(onnx.net.net).__name__ == "OnnxRuntimeNetwork"  # inside the chunking wrapper
+    assert type(auto.net.net).__name__ == "FasterNetwork" and auto.backend_in_use is None
+    assert (eager.backend_in_use, onnx.backend_in_use) == ("torch", "onnxruntime")
     for tracks in (1, 3):
         observed = np.random.default_rng(tracks).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
         a = eager.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
         b = onnx.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
         assert a.shape == b.shape == (tracks, 6, ckpt.model.horizon, ckpt.skeleton.joints, 3)
         assert np.abs(a - b).max() < 1e-4
+        for _ in range(2 * auto.net.net.TRIALS):  # both backends serve while they are compared: the same futures
+            c = auto.predict(observed.astype(np.float32), 6, torch.Generator().manual_seed(0))
+            assert np.abs(a - c).max() < 1e-4
+        assert auto.backend_in_use in ("torch", "onnxruntime")
+
+
+class _Slowed(torch.nn.Module):
+    """The same network, ``delay[0]`` seconds slower per call (a backend that is slower on this machine)."""
+
+    def __init__(self, net, delay):
+        super().__init__()
+        self.net, self.delay, self.calls = net, delay, 0
+
+    def forward(self, x_t, t, condition):
+        self.calls += 1
+        time.sleep(self.delay[0])
+        return self.net(x_t, t, condition)
+
+
+def test_backend_auto_serves_the_one_measured_faster_and_follows_the_machine_when_that_changes():
+    """``backend: auto`` (edge.model.backend.FasterNetwork): the first calls are pairs on the two backends (of
+    the same number of samples each), the faster serves, nothing is timed against it until a probe
+    ``PROBE_S`` later, and a probe that finds the other faster hands the calls over. Real calls of a real
+    network, one backend made slower."""
+    from edge.model.backend import FasterNetwork
+
+    net = TransFusion(small())
+    net.motion_out.weight.data.normal_()
+    slow_a, slow_b = [0.0], [0.02]
+    a, b = _Slowed(net, slow_a), _Slowed(net, slow_b)
+    now = [0.0]
+    auto = FasterNetwork({"a": a, "b": b}, clock=lambda: now[0])
+    x, cond = torch.randn(4, 8, 12), net.embed_observation(torch.randn(1, 8, 12))
+    wide = torch.randn(9, 8, 12)
+    with torch.no_grad():
+        want = net(x, torch.tensor([5]), cond)
+        for i in range(2 * auto.TRIALS - 4):  # two sample counts in turn: each pair is one count's
+            if i % 4 == 0:
+                auto(wide, torch.tensor([5]), cond)
+            assert torch.equal(auto(x, torch.tensor([5]), cond), want)
+        assert auto.choice is None  # not decided yet
+        while auto.choice is None:
+            auto(x, torch.tensor([5]), cond)
+        assert auto.choice == "a" and "b's calls took" in auto.note and abs(a.calls - b.calls) <= 1
+        served = b.calls
+        for _ in range(20):  # served, not timed against the other, until the probe is due
+            auto(x, torch.tensor([5]), cond)
+        assert b.calls == served and auto.changes == 0
+        slow_a[0], slow_b[0] = 0.02, 0.0  # the machine changed: "a" is the slow one now
+        now[0] += auto.PROBE_S
+        for _ in range(2 * auto.PROBE_PAIRS):
+            auto(x, torch.tensor([5]), cond)
+        assert auto.choice == "b" and auto.changes == 1 and "its calls took" in auto.note
+        calls = a.calls
+        for _ in range(5):
+            auto(x, torch.tensor([5]), cond)
+        assert a.calls == calls
+
+
+def test_backend_auto_without_onnx_runtime_is_torch_and_onnxruntime_is_refused(tiny_checkpoint, monkeypatch):
+    """Where ONNX Runtime is not installed (made so here: the one fault this test cannot cause otherwise),
+    ``auto`` runs torch and says so; ``onnxruntime`` is an error naming what is missing."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime -> ImportError
+    ckpt = load_checkpoint(tiny_checkpoint)
+    auto = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="auto"))
+    assert isinstance(auto.net.net, TransFusion) and auto.backend_in_use == "torch"
+    with pytest.raises(ImportError, match="onnxruntime"):
+        MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"))
 
 
 def test_the_network_called_in_chunks_predicts_what_one_call_predicts(tiny_checkpoint):

@@ -85,6 +85,33 @@ def test_a_hosted_model_predicts_what_the_same_model_predicts_here(host, tiny_ch
         other(_window(ckpt), 6)  # unloaded
 
 
+def test_a_hosted_model_runs_the_network_exported_here_and_says_which_backend_serves(host, tiny_checkpoint):
+    """edge-predict exports the network to ONNX in its own process and hands the bytes over, so that a model
+    process (serving meanwhile) only opens a session: the host runs the bytes it is handed (a network exported
+    with other weights predicts otherwise), and under ``auto`` reports the backend measured faster there."""
+    import torch
+
+    from edge.model.backend import FasterNetwork, export
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    onnx = export(ckpt.build())
+    other = ckpt.build()
+    with torch.no_grad():
+        other.motion_out.weight.mul_(-1.0)
+    spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"), seed=7, onnx=onnx)
+    local = InProcessModel(dataclasses.replace(spec, sampling=SamplingConfig.for_checkpoint(ckpt)))  # torch
+    window = _window(ckpt, 2, 5)
+    np.testing.assert_allclose(host.load(spec)(window, 6)[0], local(window, 6)[0], atol=1e-4)
+    assert host.backend_in_use == "onnxruntime"
+    wrong = host.load(dataclasses.replace(spec, seed=8, onnx=export(other)))
+    right = InProcessModel(dataclasses.replace(spec, seed=8, sampling=SamplingConfig.for_checkpoint(ckpt)))
+    assert not np.allclose(wrong(window, 6)[0], right(window, 6)[0], atol=1e-3)  # its bytes, not an export there
+    auto = host.load(dataclasses.replace(spec, seed=9, sampling=SamplingConfig.for_checkpoint(ckpt, backend="auto")))
+    for _ in range(2 * FasterNetwork.TRIALS):  # the first comparison: pairs of calls, one on each backend
+        auto(window, 6)
+    assert host.backend_in_use in ("torch", "onnxruntime") and "pairs of calls side by side" in host.backend_note
+
+
 def test_a_setting_the_model_cannot_take_is_refused_as_in_this_process(host, tiny_checkpoint):
     ckpt = load_checkpoint(tiny_checkpoint)
     bad = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=5000), 0)

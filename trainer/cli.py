@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+from edge.model.sampling import BACKENDS, PRECISIONS  # pure Python: the parser imports no torch
+
 log = logging.getLogger("trainer")
 
 
@@ -154,8 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--guidance", choices=["on", "off"], help="noisy-observation guidance (default: checkpoint's)")
     e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
     e.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
-    e.add_argument("--precision", choices=["fp32", "bf16", "int8"])
-    e.add_argument("--backend", choices=["torch", "onnxruntime"], help="where the network runs (default torch)")
+    e.add_argument("--precision", choices=PRECISIONS)
+    e.add_argument("--backend", choices=BACKENDS, help="where the network runs (default torch; auto: the faster "
+                   "here)")
     e.add_argument("--anchor-frames", type=int, help="frames over which a hypothesis's start is pulled onto the "
                    "current pose and velocity (0: off; default: the predictor's)")
     e.add_argument("--keep-bones", choices=["on", "off"], help="hypotheses keep the observed bone lengths")

@@ -1,22 +1,35 @@
-"""Where the network runs: eager torch (the default), or the same weights exported to ONNX and run by ONNX
-Runtime (``predictor.backend: onnxruntime``, ``pip install '.[onnx]'``). The samplers call
-``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot tell the difference. In the
-edge process ONNX Runtime's win is the GIL: one session call runs the whole network in C++, where eager
-torch returns to Python between ~100 small ops, each a chance to wait for the ingest thread. Its cost: the
-export takes ~2 s of Python, holding the GIL, so a hot swap to an exported model stalls predictions that
-long (tests/test_swap.py caught a 0.66 s gap), which is why it is not the default.
+"""Where the network runs: eager torch, the same weights exported to ONNX and run by ONNX Runtime
+(``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``, the
+edge's default). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
+tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
-The export happens at start-up from the loaded checkpoint (a second or two, nothing written to disk);
-the batch axis is dynamic, so one session serves every number of tracks per call.
+Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
+matrix kernels ran the network's products in 0.7x the time of the MKL that torch calls there (a
+``[525, 128] x [128, 384]`` product: 1.28 ms in numpy's OpenBLAS, 1.84 ms in torch; the two-block network for
+25 samples on one thread: 15.6 against 21.4 ms, alternated, ad hoc), while on an AVX-512 Xeon the two were
+level (``bench/predict.py``). ``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
+
+The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process, nothing written to disk)
+is made where it costs no prediction: ``edge-predict`` makes it in its own process (at start-up, and in the
+asking thread of a swap, the model processes serving meanwhile) and hands the bytes to the model processes,
+which only open a session on them (~0.07 s). In a process that runs the model itself (``predictor.process:
+false``, ``trainer eval --backend``) the export is made there, holding that process's GIL for its duration.
+The batch axis is dynamic, so one session serves every number of tracks per call.
 """
 
 from __future__ import annotations
 
 import io
+import logging
+import math
+import time
 import warnings
 
 import numpy as np
 import torch
+
+log = logging.getLogger(__name__)
+
 
 class _Forward(torch.nn.Module):
     def __init__(self, net: torch.nn.Module):
@@ -27,30 +40,36 @@ class _Forward(torch.nn.Module):
         return self.net(x_t, t, condition)
 
 
-class OnnxRuntimeNetwork(torch.nn.Module):
-    """``net``'s forward exported to ONNX and run by an ONNX Runtime CPU session with ``threads`` threads."""
+def export(net: torch.nn.Module) -> bytes:
+    """``net``'s forward as an ONNX model (opset 17, the batch axis dynamic). Needs the ``onnx`` package."""
+    cfg = net.cfg
+    rows = (cfg.dct_rows + 1, cfg.width) if cfg.condition_rows else (cfg.width,)
+    example = (torch.zeros(2, cfg.dct_rows, cfg.features), torch.full((1,), cfg.diffusion_steps - 1),
+               torch.zeros(2, *rows))
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter's notes on traced constants (t is an input here)
+        torch.onnx.export(_Forward(net.eval()), example, buffer, input_names=["x_t", "t", "condition"],
+                          output_names=["out"], dynamo=False, opset_version=17,
+                          dynamic_axes={"x_t": {0: "batch"}, "condition": {0: "batch"}, "out": {0: "batch"}})
+    return buffer.getvalue()
 
-    def __init__(self, net: torch.nn.Module, threads: int):
+
+class OnnxRuntimeNetwork(torch.nn.Module):
+    """``net``'s forward run by an ONNX Runtime CPU session with ``threads`` threads, on ``model`` (the bytes
+    :func:`export` made of ``net``; none: exported here)."""
+
+    def __init__(self, net: torch.nn.Module, threads: int, model: bytes | None = None):
         super().__init__()
         import onnxruntime as ort
 
         self.net = net.eval()
-        cfg = net.cfg
-        rows = (cfg.dct_rows + 1, cfg.width) if cfg.condition_rows else (cfg.width,)
-        example = (torch.zeros(2, cfg.dct_rows, cfg.features), torch.full((1,), cfg.diffusion_steps - 1),
-                   torch.zeros(2, *rows))
-        buffer = io.BytesIO()
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the exporter's notes on traced constants (t is an input here)
-            torch.onnx.export(_Forward(self.net), example, buffer, input_names=["x_t", "t", "condition"],
-                              output_names=["out"], dynamo=False, opset_version=17,
-                              dynamic_axes={"x_t": {0: "batch"}, "condition": {0: "batch"}, "out": {0: "batch"}})
         options = ort.SessionOptions()
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # its workers must not spin between calls: torch's own threads run the sampler's other steps then
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(model or export(self.net), options, providers=["CPUExecutionProvider"])
 
     def embed_observation(self, *args, **kwargs):
         return self.net.embed_observation(*args, **kwargs)
@@ -60,3 +79,98 @@ class OnnxRuntimeNetwork(torch.nn.Module):
         out = self.session.run(None, {"x_t": x_t.detach().numpy().astype(np.float32, copy=False),
                                       "t": t.numpy(), "condition": condition.detach().numpy()})[0]
         return torch.from_numpy(out)
+
+
+class FasterNetwork(torch.nn.Module):
+    """``backend: auto``: the same network on two backends (``nets``, by name, the incumbent first; the same
+    outputs to float rounding), every call served by the one measured faster on this machine.
+
+    The backends are compared in pairs of calls: a call on one, then the next call of the same number of
+    samples on the other (which opens a pair alternates), so both see the machine of the same moment, and
+    one whose speed drifts over seconds is compared fairly. After ``TRIALS`` pairs, the ratio of the
+    challenger's fastest call to the serving one's, per number of samples (weighed by its pairs), decides:
+    the challenger serves if it is at most ``MARGIN``. The fastest, because what else runs on the cores
+    (edge-predict's own threads, the other model process) only ever adds to a call: in a four-person
+    pipeline on an AMD EPYC the median of the pairs' ratios read 0.96-0.98 in one process where the quiet
+    ratio was 0.74. Every ``PROBE_S``, ``PROBE_PAIRS`` pairs are timed again, so a change of the machine
+    (another load, a throttled clock) is followed, for a few calls on the slower backend a minute. A
+    backend's first call of a number of samples is not timed (ONNX Runtime plans its memory for a new shape
+    then). :attr:`choice` is the serving backend (None until the first comparison ends), :attr:`note` what
+    it was chosen on, :attr:`changes` the switches after the first choice."""
+
+    TRIALS = 15
+    PROBE_PAIRS = 5
+    PROBE_S = 30.0
+    MARGIN = 0.95
+
+    def __init__(self, nets: dict[str, torch.nn.Module], clock=time.monotonic, timer=time.perf_counter):
+        super().__init__()
+        if len(nets) != 2:
+            raise ValueError(f"FasterNetwork compares two backends, got {list(nets)}")
+        self.nets = torch.nn.ModuleDict(nets)
+        self.names = list(nets)
+        self._clock, self._timer = clock, timer
+        self.choice: str | None = None
+        self.note = "not measured yet"
+        self.changes = 0
+        self._serving = self.names[0]
+        self._comparing, self._probe_at = True, math.inf
+        self._pairs: dict[int, list[tuple[float, float]]] = {}  # samples -> (challenger's, serving's seconds)
+        self._half: dict[int, tuple[str, float]] = {}  # samples -> the first call of a pair under way
+        self._opens = 0  # which backend opens the next pair
+        self._seen: set[tuple[str, int]] = set()  # (backend, samples) called before
+
+    def embed_observation(self, *args, **kwargs):
+        return self.nets[self.names[0]].embed_observation(*args, **kwargs)
+
+    def forward(self, x_t, t, condition):
+        key = len(x_t)
+        name = self._next(key)
+        t0 = self._timer()
+        out = self.nets[name](x_t, t, condition)
+        self._record(key, name, self._timer() - t0)
+        return out
+
+    def _other(self, name: str) -> str:
+        return self.names[1 - self.names.index(name)]
+
+    def _next(self, key: int) -> str:
+        if not self._comparing and self._clock() >= self._probe_at:
+            self._comparing, self._pairs, self._half = True, {}, {}
+        if not self._comparing:
+            return self._serving
+        if key in self._half:
+            return self._other(self._half[key][0])
+        self._opens = 1 - self._opens
+        return self.names[1 - self._opens]
+
+    def _record(self, key: int, name: str, seconds: float) -> None:
+        if not self._comparing:
+            return
+        if (name, key) not in self._seen:
+            self._seen.add((name, key))
+            return
+        half = self._half.pop(key, None)
+        if half is None or half[0] == name:
+            self._half[key] = (name, seconds)
+            return
+        times = {name: seconds, half[0]: half[1]}
+        challenger = self._other(self._serving)
+        self._pairs.setdefault(key, []).append((times[challenger], times[self._serving]))
+        needed = self.TRIALS if self.choice is None else self.PROBE_PAIRS
+        if sum(len(v) for v in self._pairs.values()) < needed:
+            return
+        ratio = float(np.average([min(c for c, _ in v) / max(min(s for _, s in v), 1e-9) for v in self._pairs.values()],
+                                 weights=[len(v) for v in self._pairs.values()]))
+        said = f"fastest of {needed} pairs of calls side by side"
+        if ratio <= self.MARGIN:
+            self.changes += self.choice is not None
+            self.choice = self._serving = challenger
+            self.note = f"its calls took {ratio:.2f}x {self._other(challenger)}'s, {said}"
+            log.info("network backend: %s (%s)", self.choice, self.note)
+        elif self.choice is None:
+            self.choice = self._serving
+            self.note = f"{challenger}'s calls took {ratio:.2f}x its, {said}"
+            log.info("network backend: %s (%s)", self.choice, self.note)
+        self._comparing, self._half = False, {}
+        self._probe_at = self._clock() + self.PROBE_S

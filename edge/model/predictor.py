@@ -12,6 +12,7 @@ import logging
 import numpy as np
 import torch
 
+from .backend import FasterNetwork, OnnxRuntimeNetwork
 from .checkpoint import Checkpoint
 from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, make_sampler
@@ -22,14 +23,16 @@ log = logging.getLogger(__name__)
 
 
 class MotionPredictor:
-    def __init__(self, ckpt: Checkpoint, sampling: SamplingConfig | None = None):
+    def __init__(self, ckpt: Checkpoint, sampling: SamplingConfig | None = None, onnx: bytes | None = None):
+        """``onnx``: the network exported already (:func:`edge.model.backend.export`) for the backends that
+        run it; none: exported here when they do."""
         self.ckpt = ckpt
         self.cfg = ckpt.model
         self.sampling = sampling or SamplingConfig.for_checkpoint(ckpt)
         if self.sampling.warm_start_step >= self.cfg.diffusion_steps:
             raise ValueError(f"warm_start_step must be below the model's {self.cfg.diffusion_steps} diffusion steps, "
                              f"got {self.sampling.warm_start_step}")
-        self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend))
+        self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend, onnx))
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
@@ -48,6 +51,15 @@ class MotionPredictor:
     @property
     def rate(self) -> float:
         return self.ckpt.rate
+
+    @property
+    def backend_in_use(self) -> str | None:
+        """Where the network runs (``auto``: the backend measured faster for the last call's samples, None while
+        the first comparison runs)."""
+        net = self.net.net
+        if isinstance(net, FasterNetwork):
+            return net.choice
+        return "onnxruntime" if isinstance(net, OnnxRuntimeNetwork) else "torch"
 
     def _window_features(self, positions: torch.Tensor):
         return to_features(positions, self.cfg.observed, self.ckpt.coordinates)
@@ -117,13 +129,20 @@ class MotionPredictor:
         return self.codec.encode_window(feats).reshape(b, k, self.cfg.dct_rows, self.cfg.features)
 
 
-def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch") -> torch.nn.Module:
-    if backend == "onnxruntime":
-        if precision != "fp32":
-            raise ValueError(f"backend onnxruntime runs fp32 only, got precision {precision}")
-        from .backend import OnnxRuntimeNetwork
-
-        return OnnxRuntimeNetwork(net, torch.get_num_threads())
+def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
+             onnx: bytes | None = None) -> torch.nn.Module:
+    if backend in ("onnxruntime", "auto") and precision == "fp32":
+        try:
+            exported = OnnxRuntimeNetwork(net, torch.get_num_threads(), onnx)
+        except ImportError as exc:
+            if backend == "onnxruntime":
+                raise
+            log.info("backend auto: %s, so the network runs on torch", exc)
+        else:
+            return exported if backend == "onnxruntime" else FasterNetwork({"torch": net, "onnxruntime": exported})
+    elif backend == "onnxruntime":
+        raise ValueError(f"backend onnxruntime runs fp32 only, got precision {precision}")
+    # auto at another precision: torch (ONNX Runtime would compute another thing, in fp32)
     if precision == "int8":
         from torch.ao.quantization import quantize_dynamic
 

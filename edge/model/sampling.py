@@ -20,7 +20,7 @@ from .validate import require
 
 SamplerName = Literal["ddim", "dpmsolver"]  # the keys of edge.model.diffusion.SAMPLERS (a test checks)
 PrecisionName = Literal["fp32", "bf16", "int8"]
-BackendName = Literal["torch", "onnxruntime"]  # edge.model.backend
+BackendName = Literal["torch", "onnxruntime", "auto"]  # edge.model.backend (auto: the faster here)
 SpacingName = Literal["auto", "trailing", "leading"]  # auto: leading for eps-prediction, else trailing
 SAMPLERS: tuple[str, ...] = get_args(SamplerName)
 PRECISIONS: tuple[str, ...] = get_args(PrecisionName)
@@ -72,7 +72,9 @@ class SamplingConfig(RecordedSampling):
     """A checkpoint's recorded sampling as this process runs it."""
 
     precision: PrecisionName = "fp32"
-    backend: BackendName = "torch"  # onnxruntime: the network exported to ONNX at start-up (edge.model.backend)
+    # onnxruntime: the network exported to ONNX at start-up; auto: torch and that, the faster measured here
+    # serving (edge.model.backend)
+    backend: BackendName = "torch"
     warm_start_step: int = 0  # > 0: streaming warm start from the previous prediction noised to this step
     spacing: SpacingName = "auto"
     # after sampling: each hypothesis continues from the current pose and velocity, the offset fading out
