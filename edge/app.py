@@ -32,7 +32,8 @@ class EdgeApp:
     def __init__(self, cfg: CellConfig, session: zenoh.Session | None = None):
         self.cfg = cfg
         p = cfg.predictor
-        self.host = ModelPool.for_config(p) if p.process else None  # the models' processes
+        # the models' processes, started while this one goes on (the first load waits for them)
+        self.host = ModelPool.for_config(p, wait=False) if p.process else None
         try:
             self._build(cfg, PredictStage.from_config(cfg, self.host), session)  # checkpoint, sampling
         except BaseException:

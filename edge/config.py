@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal
 
-from .model.sampling import BackendName, SamplingOverrides
+from .model.sampling import SamplingOverrides
 from .typedconfig import ConfigError, ConfigFile, load_yaml, require
 
 KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
@@ -153,11 +153,10 @@ class SwapGateSection:
 @dataclass
 class PredictorSection(SamplingOverrides):
     """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
-    ``precision`` and ``warm_start_step`` (each null: what the checkpoint records; checked there), and
-    ``backend``, whose default here is ``auto``: the network on torch and on ONNX Runtime, the faster measured
-    on this machine serving (edge/model/backend.py; torch where ONNX Runtime is not installed)."""
+    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records, and torch for
+    the backend; checked there). ``backend: auto``: the network on torch and on ONNX Runtime, the faster
+    measured on this machine serving (edge/model/backend.py)."""
 
-    backend: BackendName | None = "auto"
     checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track

@@ -19,14 +19,15 @@ from .model.calibration import checkpoint_calibration
 from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from .model.predictor import SamplingConfig
 from .typedconfig import ConfigError
-from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel
+from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel, export_beside
 
 log = logging.getLogger(__name__)
 
 
-def _export(ckpt: Checkpoint, sampling: SamplingConfig, source) -> tuple[bytes | None, SamplingConfig]:
-    """The network exported to ONNX here, for the model processes to open (edge.model.backend: the export is
-    Python that holds this process's GIL, the processes keep serving meanwhile); ``auto`` without ONNX Runtime
+def _export(ckpt: Checkpoint, sampling: SamplingConfig, source, beside: bool) -> tuple[bytes | None, SamplingConfig]:
+    """The network exported to ONNX for the model processes to open (edge.model.backend): here at start-up,
+    while they start; ``beside`` (a predictor serving: a swap) in a process of its own at a lower priority,
+    since the export's Python would hold this process's GIL for its duration. ``auto`` without ONNX Runtime
     or its exporter installed is ``torch``."""
     try:
         import onnxruntime  # noqa: F401  (the processes need it; the exporter needs onnx)
@@ -34,7 +35,7 @@ def _export(ckpt: Checkpoint, sampling: SamplingConfig, source) -> tuple[bytes |
         from .model.backend import export
 
         t0 = time.perf_counter()
-        onnx = export(ckpt.build())
+        onnx = export_beside(ckpt) if beside else export(ckpt.build())
     except ImportError as exc:
         if sampling.backend == "onnxruntime":
             raise ConfigError(source, "predictor.backend", f"onnxruntime: {exc} (pip install onnxruntime onnx, or "
@@ -86,10 +87,14 @@ class PredictStage:
         self._own_host = own_host  # a model process made for this stage alone (from_config), ended by close
 
     @classmethod
-    def from_config(cls, cfg: CellConfig, host: ModelPool | None = None) -> PredictStage:
+    def from_config(cls, cfg: CellConfig, host: ModelPool | None = None, serving: bool = False,
+                    refuse=None) -> PredictStage:
         """The cell's model: its checkpoint (an unusable one is a configuration error), its sampling with the
         cell's overrides, torch's thread count, and where it runs: loaded into ``host`` (the app's model
-        process), or, with ``predictor.process`` and no host, into a host of its own that ``close`` ends."""
+        process), or, with ``predictor.process`` and no host, into a host of its own that ``close`` ends.
+        ``serving``: another model serves meanwhile (a swap), so nothing slow runs in this process;
+        ``refuse(checkpoint)``: why the checkpoint read cannot serve (a configuration error of
+        ``predictor.checkpoint``, raised before anything is exported or loaded), or None."""
         p = cfg.predictor
         path = cfg.resolve(p.checkpoint)
         try:
@@ -101,6 +106,9 @@ class PredictStage:
             raise ConfigError(cfg.source_file, "predictor.checkpoint", f"{path}: {exc}") from None
         except CheckpointError as exc:
             raise ConfigError(cfg.source_file, "predictor.checkpoint", str(exc)) from None
+        why = refuse(ckpt) if refuse is not None else None
+        if why:
+            raise ConfigError(cfg.source_file, "predictor.checkpoint", why)
         try:
             calibration = checkpoint_calibration(ckpt)
         except ValueError as exc:
@@ -112,11 +120,16 @@ class PredictStage:
         # pool cannot spin for the cores the model needs
         torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
+        own = ModelPool.for_config(p, wait=False) if p.process and host is None else None  # started meanwhile
         onnx = None
-        if p.process and sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
-            onnx, sampling = _export(ckpt, sampling, cfg.source_file)
+        try:
+            if p.process and sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
+                onnx, sampling = _export(ckpt, sampling, cfg.source_file, serving)
+        except BaseException:
+            if own is not None:
+                own.close()
+            raise
         spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62), onnx)
-        own = ModelPool.for_config(p) if p.process and host is None else None
         try:
             model = (host or own).load(spec) if p.process else InProcessModel(spec)
         except BaseException as exc:

@@ -10,11 +10,12 @@ compare`` of the serving and the new checkpoint on those datasets must promote i
 predictor, at a lower priority); it is warmed up, then the reference is swapped, so
 the next prediction is the new model's. In the model process (edge/worker.py) the new model is loaded
 beside the serving one; the process answers one request at a time, so the load (tens of milliseconds: the
-network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export
-this process made in the asking thread, edge/model/backend.py) and a one-track warm-up call delay one of
-the serving model's calls. The old model is unloaded once the round that used it is over. The tracks'
-filters and histories, the scheduler's state and the self-scores are not touched. A refused checkpoint leaves the old one serving; the reason is logged,
-in the status (``model_error``) and in the query's reply. Every prediction names its model (``model``).
+network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export a
+process of its own made beforehand at a lower priority, edge.worker.export_beside) and a one-track warm-up
+call delay one of the serving model's calls. The old model is unloaded once the round that used it is
+over. The tracks' filters and histories, the scheduler's state and the self-scores are not touched. A
+refused checkpoint leaves the old one serving; the reason is logged, in the status (``model_error``) and in
+the query's reply. Every prediction names its model (``model``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+from .model.checkpoint import Checkpoint
 from .predict import PredictStage, checkpoint_id
 from .typedconfig import ConfigError
 
@@ -44,9 +46,8 @@ def _signature(path: Path) -> tuple | None:
     return s.st_ino, s.st_size, s.st_mtime_ns
 
 
-def incompatibility(old: PredictStage, new: PredictStage) -> str | None:
-    """Why ``new`` cannot take ``old``'s place without resetting the tracks (None: it can)."""
-    a, b = old.checkpoint, new.checkpoint
+def incompatibility(a: Checkpoint, b: Checkpoint) -> str | None:
+    """Why checkpoint ``b`` cannot take ``a``'s place without resetting the tracks (None: it can)."""
     if list(a.skeleton.joint_names) != list(b.skeleton.joint_names):
         return f"its joints {list(b.skeleton.joint_names)[:4]}... differ from the serving model's"
     if a.rate != b.rate:
@@ -130,8 +131,10 @@ class ModelSlot:
                     why = "it is the model already serving"  # known before anything is loaded
                 else:
                     try:
-                        new = PredictStage.from_config(self.cfg, self.host)
-                        why = incompatibility(old, new)
+                        # refused as soon as it is read, before anything is exported or loaded for it
+                        new = PredictStage.from_config(self.cfg, self.host, serving=True,
+                                                       refuse=lambda ckpt: incompatibility(old.checkpoint, ckpt))
+                        why = None
                     except ConfigError as exc:
                         why = str(exc).split(": key 'predictor.checkpoint': ", 1)[-1]
                 if why is None and new.model_id == old.model_id:

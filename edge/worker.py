@@ -90,13 +90,64 @@ class InProcessModel:
         pass
 
 
+EXPORT_NICENESS = 10  # an export beside a serving predictor takes only what the model processes leave
+
+
+def export_beside(checkpoint: Checkpoint, timeout: float = CALL_TIMEOUT_S) -> bytes:
+    """``checkpoint``'s network exported to ONNX (edge.model.backend.export) in a process of its own, at a
+    lower priority: for a predictor that is serving (a swap), whose threads would otherwise wait for the
+    export's Python at every hand-over of the GIL (a swap test saw a 0.45 s gap between predictions, at 5 Hz).
+    Seconds of CPU, most of it the new process importing torch; a failure raises ModelProcessError (an
+    ImportError where the exporter is not installed)."""
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    process = ctx.Process(target=_export_child, args=(checkpoint, child), name="edge-export", daemon=True)
+    process.start()
+    child.close()
+    try:
+        if not parent.poll(timeout):
+            raise ModelProcessError(f"the ONNX export did not finish within {timeout:g} s")
+        kind, payload = parent.recv()
+    except (EOFError, OSError) as exc:
+        raise ModelProcessError(f"the ONNX export's process failed (exit code {process.exitcode}): {exc}") from None
+    finally:
+        parent.close()
+        process.join(5)
+        if process.is_alive():
+            process.kill()
+    if kind == "ImportError":
+        raise ImportError(payload)
+    if kind != "ok":
+        raise ModelProcessError(f"the ONNX export failed: {kind}: {payload}")
+    return payload
+
+
+def _export_child(checkpoint: Checkpoint, conn) -> None:
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM):  # the parent ends it, as a model process
+        signal.signal(sig, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(EXPORT_NICENESS)
+    torch.set_num_threads(1)
+    try:
+        from .model.backend import export
+
+        conn.send(("ok", export(checkpoint.build())))
+    except ImportError as exc:
+        conn.send(("ImportError", str(exc)))
+    except Exception as exc:
+        conn.send((type(exc).__name__, str(exc)))
+    finally:
+        conn.close()
+
+
 class ModelHost:
     """A child process that holds models and answers calls to them, one request at a time."""
 
-    def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True):
+    def __init__(self, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True, wait: bool = True):
         """``threads``: torch's in the child (``adapt_threads``: one while that is faster, ThreadTuner);
         ``buffer_bytes``: the shared memory for the hypotheses' way back (0: none, everything through the
-        pipe; a call whose hypotheses do not fit uses the pipe too)."""
+        pipe; a call whose hypotheses do not fit uses the pipe too); ``wait`` false: the process is spawned
+        and its start is waited for by the first request (meanwhile its caller can do other work)."""
         self.threads, self.buffer_bytes, self.adapt_threads = threads, buffer_bytes, adapt_threads
         self.shared_replies = 0  # calls whose hypotheses came back through shared memory
         self.threads_in_use = threads  # torch's in the child now (edge.threads.ThreadTuner)
@@ -106,11 +157,15 @@ class ModelHost:
         self._lock = threading.Lock()
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads and locks
         self._process = self._conn = self._buffer = None
+        self._launched: tuple[float, str | None] = (0.0, None)  # when the process was spawned, its buffer's file
         self._specs: dict[int, ModelSpec] = {}  # what is loaded, to load again into a restarted process
         self._keys = itertools.count(1)
         self._closed = False
         self.restarts = 0
-        self._start()
+        self._awaiting = False  # spawned, its first answer not read yet (the next request reads it first)
+        self._launch()
+        if wait:
+            self._await_start()
 
     @property
     def pid(self) -> int | None:
@@ -150,6 +205,12 @@ class ModelHost:
         return self._process is not None and self._process.is_alive()
 
     def _start(self) -> None:
+        self._launch()
+        self._await_start()
+
+    def _launch(self) -> None:
+        """Spawn the process (it imports torch, seconds of CPU); :meth:`_await_start` waits for it to answer,
+        so that a pool's processes start side by side."""
         parent, child = self._ctx.Pipe()
         path = _shared_file(self.buffer_bytes) if self.buffer_bytes > 0 else None
         if path is not None:
@@ -162,21 +223,26 @@ class ModelHost:
                 path = None
         process = self._ctx.Process(target=_serve, name="edge-model", daemon=True,
                                     args=(child, self.threads, path, self.buffer_bytes, self.adapt_threads))
-        t0 = time.monotonic()
+        self._launched = (time.monotonic(), path)
         try:
             process.start()
             child.close()
-            self._process, self._conn = process, parent
+            self._process, self._conn, self._awaiting = process, parent, True
+        except BaseException:
+            self._end()  # and the file's name
+            raise
+
+    def _await_start(self) -> None:
+        t0, self._awaiting = self._launched[0], False
+        try:
             if not self._receive(START_TIMEOUT_S, "start")[1]:  # the child could not map it
                 self._close_buffer()
         except BaseException:
             self._end()
             raise
         finally:
-            if path is not None:  # both processes have it mapped (or the start failed): no name left behind
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(path)
-        log.info("model process %d started in %.1f s (hypotheses back through %s)", process.pid,
+            self._unlink_launched()  # both processes have it mapped (or the start failed): no name left behind
+        log.info("model process %d started in %.1f s (hypotheses back through %s)", self._process.pid,
                  time.monotonic() - t0, "shared memory" if self._buffer is not None else "the pipe")
 
     def _request(self, request):
@@ -187,6 +253,8 @@ class ModelHost:
         if self._closed:
             raise ModelProcessError("the model process was closed")
         try:
+            if self._awaiting:
+                self._await_start()
             if not self._alive():
                 code = None if self._process is None else self._process.exitcode
                 self._end()
@@ -240,7 +308,14 @@ class ModelHost:
                 raise ModelProcessError(f"it did not answer a {what} within {timeout:g} s")
         return self._conn.recv()
 
+    def _unlink_launched(self) -> None:
+        path, self._launched = self._launched[1], (self._launched[0], None)
+        if path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+
     def _end(self) -> None:
+        self._unlink_launched()  # a process spawned but never waited for (a pool whose other process failed)
         process, conn, self._process, self._conn = self._process, self._conn, None, None
         self._close_buffer()
         if process is None:
@@ -278,13 +353,18 @@ class ModelPool:
 
     SEED_STRIDE = 0x9E3779B97F4A7C15  # each process's seed: the model's + i x this (mod 2**63)
 
-    def __init__(self, workers: int, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True):
+    def __init__(self, workers: int, threads: int, buffer_bytes: int = BUFFER_BYTES, adapt_threads: bool = True,
+                 wait: bool = True):
+        """``wait`` false: the processes are spawned, and each one's start is waited for by its first request
+        (a load), so that the caller can do its own start-up meanwhile (edge-predict: its ONNX export)."""
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.hosts: list[ModelHost] = []
         try:
-            for _ in range(workers):
-                self.hosts.append(ModelHost(threads, buffer_bytes, adapt_threads))
+            for _ in range(workers):  # spawned side by side (each imports torch, seconds), then waited for
+                self.hosts.append(ModelHost(threads, buffer_bytes, adapt_threads, wait=False))
+            for host in self.hosts if wait else ():
+                host._await_start()
         except BaseException:
             self.close()
             raise
@@ -293,9 +373,10 @@ class ModelPool:
         self.adapt = adapt_threads  # a model's calls made by its first process alone while that is faster
 
     @classmethod
-    def for_config(cls, predictor) -> ModelPool:
+    def for_config(cls, predictor, wait: bool = True) -> ModelPool:
         """The processes a ``predictor:`` section asks for (``workers`` x ``threads // workers``)."""
-        return cls(predictor.model_workers, predictor.worker_threads, adapt_threads=predictor.adapt_threads)
+        return cls(predictor.model_workers, predictor.worker_threads, adapt_threads=predictor.adapt_threads,
+                   wait=wait)
 
     @property
     def workers(self) -> int:

@@ -106,15 +106,12 @@ def test_predictor_sampling_keys_are_overrides_for_the_checkpoint():
         info = {"sampling": {"ddim_steps": 20, "temperature": 0.8}}
 
     cfg = load_config(CELL)
-    # every sampling key left out: the checkpoint's own, but for where the network runs (the edge's default:
-    # the faster backend measured on this machine; a checkpoint records no backend)
-    assert cfg.predictor.values() == {"backend": "auto"}
+    assert cfg.predictor.values() == {}  # every sampling key left out: the checkpoint's own
     cfg.predictor.ddim_steps = 5
     sampling = SamplingConfig.for_checkpoint(Recorded, cfg.predictor)
-    assert (sampling.ddim_steps, sampling.temperature, sampling.backend) == (5, 0.8, "auto")
-    assert SamplingConfig.for_checkpoint(Recorded).backend == "torch"  # trainer eval and the benches: torch
+    assert (sampling.ddim_steps, sampling.temperature, sampling.backend) == (5, 0.8, "torch")
     same = SamplingConfig.for_checkpoint(Recorded, ddim_steps=5, sampler=None, guidance_scale=None, precision=None,
-                                         warm_start_step=None, temperature=None, backend="auto")
+                                         warm_start_step=None, temperature=None)
     assert same == sampling
 
 

@@ -70,15 +70,23 @@ def swap_run(tmp_path_factory, tiny_checkpoint):
     status = Collector(client, f"{BASE}/predictor/status")
     data = load_dataset(SAMPLE)
     s = Streamer(client, BASE, list(data.skeleton.joint_names))
-    streaming = threading.Thread(target=s.stream, args=({"person1": data.clips["S35"]["35_02"]}, 9.0))
+    done = threading.Event()
+    streaming = threading.Thread(target=s.stream, args=({"person1": data.clips["S35"]["35_02"]}, 60.0),
+                                 kwargs={"until": done.is_set})
     streaming.start()
     time.sleep(2.0)
     swapped_at = time.time()
     _replace(tiny_checkpoint, model)  # the watcher sees it replaced, then still: swap
-    time.sleep(3.5)
+    # the swap exports the new network beside the serving one (seconds of a new process importing torch)
+    deadline = time.time() + 60
+    while app.snapshot()["model_swaps"] < 1 and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)  # the new model's predictions
     refused_at = time.time()
     _replace(wrong_rate, model)
     replies = [json.loads(r.ok.payload.to_string()) for r in client.get(f"{BASE}/predictor/model", timeout=30) if r.ok]
+    time.sleep(1.0)
+    done.set()
     streaming.join()
     time.sleep(0.5)
     snapshot = app.snapshot()

@@ -92,12 +92,14 @@ class Streamer:
                                messages.SKELETON_FRAME)
 
     def stream(self, tracks: dict[str, np.ndarray], seconds: float, rate: float = 120.0, clip_rate: float = 50.0,
-               valid_fn=None, between=None) -> None:
+               valid_fn=None, between=None, until=None) -> None:
         """``tracks``: track -> clip [T, J, 3] at ``clip_rate``; interpolated to ``rate`` and sent in real time,
-        forwards then backwards past the clip's end."""
+        forwards then backwards past the clip's end; for ``seconds``, or until ``until()`` is true."""
         start = time.time()
         n = int(seconds * rate)
         for i in range(n):
+            if until is not None and until():
+                break
             due = start + i / rate
             delay = due - time.time()
             if delay > 0:
