@@ -199,12 +199,16 @@ def test_the_swap_gate_refuses_a_worse_model_saying_by_how_much_and_promotes_an_
     cfg = from_dict(CellConfig, {"predictor": {"checkpoint": str(model), "hypotheses": 8, "swap_gate": {
         "data": [str(SAMPLE)], "seeds": 2, "samples": 8, "max_windows": 24}}, "source": {"kind": "zenoh"}}, "test")
     slot = ModelSlot(cfg, PredictStage.from_config(cfg))
-    serving = slot.stage.model_id
-    _replace(worse, model)
-    refused = slot.request("test")
-    assert refused["result"] == "refused" and slot.stage.model_id == serving
-    assert "swap gate refused it" in refused["why"] and re.search(r"ADE worse by \d+\.\d+%", refused["why"]), refused
-    _replace(same, model)
-    promoted = slot.request("test")
-    assert promoted["result"] == "swapped", promoted
-    assert slot.stage.model_id != serving and slot.swaps == 1
+    try:
+        serving = slot.stage.model_id
+        _replace(worse, model)
+        refused = slot.request("test")
+        assert refused["result"] == "refused" and slot.stage.model_id == serving
+        assert "swap gate refused it" in refused["why"] and re.search(r"ADE worse by \d+\.\d+%", refused["why"]), \
+            refused
+        _replace(same, model)
+        promoted = slot.request("test")
+        assert promoted["result"] == "swapped", promoted
+        assert slot.stage.model_id != serving and slot.swaps == 1
+    finally:  # every stage's model processes ended here, not left to the interpreter's exit
+        slot.close()
