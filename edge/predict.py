@@ -24,7 +24,7 @@ from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel, export_be
 log = logging.getLogger(__name__)
 
 
-def _export(ckpt: Checkpoint, sampling: SamplingConfig, source, beside: bool) -> tuple[bytes | None, SamplingConfig]:
+def _export(ckpt: Checkpoint, sampling: SamplingConfig, beside: bool) -> tuple[bytes | None, SamplingConfig]:
     """The network exported to ONNX for the model processes to open (edge.model.backend): here at start-up,
     while they start; ``beside`` (a predictor serving: a swap) in a process of its own at a lower priority,
     since the export's Python would hold this process's GIL for its duration. ``auto`` without ONNX Runtime
@@ -38,8 +38,7 @@ def _export(ckpt: Checkpoint, sampling: SamplingConfig, source, beside: bool) ->
         onnx = export_beside(ckpt) if beside else export(ckpt.build())
     except ImportError as exc:
         if sampling.backend == "onnxruntime":
-            raise ConfigError(source, "predictor.backend", f"onnxruntime: {exc} (pip install onnxruntime onnx, or "
-                              "backend: torch)") from None
+            raise  # the caller's configuration error, as for a model process that cannot import it
         log.info("backend auto: %s, so the network runs on torch", exc)
         return None, dataclasses.replace(sampling, backend="torch")
     log.info("network exported to ONNX in %.1f s (backend %s)", time.perf_counter() - t0, sampling.backend)
@@ -121,16 +120,11 @@ class PredictStage:
         torch.set_num_threads(1 if p.process else p.threads)
         sampling = SamplingConfig.for_checkpoint(ckpt, p)  # p: the cell's overrides
         own = ModelPool.for_config(p, wait=False) if p.process and host is None else None  # started meanwhile
-        onnx = None
         try:
+            onnx = None
             if p.process and sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
-                onnx, sampling = _export(ckpt, sampling, cfg.source_file, serving)
-        except BaseException:
-            if own is not None:
-                own.close()
-            raise
-        spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62), onnx)
-        try:
+                onnx, sampling = _export(ckpt, sampling, serving)
+            spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62), onnx)
             model = (host or own).load(spec) if p.process else InProcessModel(spec)
         except BaseException as exc:
             if own is not None:

@@ -1,6 +1,6 @@
 """Where the network runs: eager torch, the same weights exported to ONNX and run by ONNX Runtime
-(``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``, the
-edge's default). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
+(``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``;
+torch is the default). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
 tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
 Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
@@ -9,10 +9,11 @@ matrix kernels ran the network's products in 0.7x the time of the MKL that torch
 25 samples on one thread: 15.6 against 21.4 ms, alternated, ad hoc), while on an AVX-512 Xeon the two were
 level (``bench/predict.py``). ``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
 
-The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process, nothing written to disk)
-is made where it costs no prediction: ``edge-predict`` makes it in its own process (at start-up, and in the
-asking thread of a swap, the model processes serving meanwhile) and hands the bytes to the model processes,
-which only open a session on them (~0.07 s). In a process that runs the model itself (``predictor.process:
+The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process with importing ``onnx``,
+ad hoc; nothing written to disk) is made where it costs no prediction: ``edge-predict`` makes it in its own
+process at start-up, while the model processes start, and for a swap in a process of its own at a lower
+priority (``edge.worker.export_beside``), and hands the bytes to the model processes, which only open a
+session on them (~0.07 s). In a process that runs the model itself (``predictor.process:
 false``, ``trainer eval --backend``) the export is made there, holding that process's GIL for its duration.
 The batch axis is dynamic, so one session serves every number of tracks per call.
 """
