@@ -122,7 +122,7 @@ class PredictionScheduler:
                 s.next_due = (nxt if nxt > done - self.period else done) if s.next_due else done + self.period
                 s.previous, s.previous_stamp, s.last = r.model_frame, r.stamp, done
                 s.recent.append(done)
-            slow = False
+            slow = unsure = False
             for s in self._state.values():  # a track whose frames stopped is not a sign of being behind
                 if not s.recent or s.stalled:
                     continue
@@ -132,4 +132,8 @@ class PredictionScheduler:
                 elif len(s.recent) >= 4:  # its rate over its last (up to 11) predictions, waiting included
                     span = s.recent[-1] - s.recent[0] + max(0.0, waiting - self.period)
                     slow |= (len(s.recent) - 1) / span < 0.9 / self.period
-            self.keeping_up = not slow
+                else:  # too few predictions to say (one just made says nothing of its rate)
+                    unsure = True
+            # the verdict changes on evidence only: right after a round that served everyone behind, no track is
+            # waiting, and taking that for keeping up made the next round a pair, two tracks ahead of the others
+            self.keeping_up = not slow and (self.keeping_up or not unsure)
