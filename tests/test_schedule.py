@@ -9,11 +9,12 @@ from edge.schedule import PredictionScheduler
 
 
 def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int = 8, rate: float = 10.0,
-             input_rate: float = 120.0, per_call: int = 1, stagger: float = 0.0):
+             input_rate: float = 120.0, per_call: int = 1, stagger: float = 0.0, warm_up: float = 0.0):
     """Run the predict loop's use of the scheduler: frames arrive at ``input_rate`` for every track, a model
     call costs ``cost_per_track`` per track in it, shared by ``per_call`` model processes. Returns per-track
     prediction times, calls' batch sizes, and each prediction's latency (call end minus the capture time of
-    the newest frame it used). Track ``k`` appears ``k x stagger`` seconds after the first."""
+    the newest frame it used). Track ``k`` appears ``k x stagger`` seconds after the first; the first call
+    takes ``warm_up`` seconds more (a model's first call of a shape)."""
     s = PredictionScheduler(rate, max_batch, model_rate=50.0)
     ids = [f"person{k}" for k in range(tracks)]
     appears = {k: 0.5 + i * stagger for i, k in enumerate(ids)}
@@ -30,7 +31,7 @@ def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int 
             now += 0.002
             continue
         jobs = s.jobs({k: (newest, None) for k in due})
-        cost = cost_per_track * len(jobs) / per_call
+        cost = cost_per_track * len(jobs) / per_call + (warm_up if not batches else 0.0)
         now += cost
         s.finished([SimpleNamespace(track_id=j.track_id, stamp=j.stamp, model_frame=None, compute_s=cost)
                     for j in jobs], now)
@@ -133,3 +134,20 @@ def test_a_partner_is_live_and_fresh_and_pairs_respect_max_batch():
     for k in "abc":
         one.on_track_event("appeared", k)
     assert one.due(1.0, {"a": 0.99, "b": 0.99, "c": 0.99}, per_call=2) == ["a"]
+
+
+
+@pytest.mark.parametrize("cost, stagger", [(0.2, 0.01), (0.3, 0.0), (0.5, 0.0)])
+def test_once_behind_it_stays_behind_while_the_new_tracks_have_too_few_predictions_to_say(cost, stagger):
+    """Four people appear together and two model processes cannot keep them at their rate. Right after a
+    round that served all of them nobody waits, and a track with fewer than four predictions says nothing of
+    its rate: read as keeping up, the next round was a pair, two tracks a prediction ahead of the other two
+    (a fresh-clone run of test_several_people: 9, 9, 7, 7 predictions). The verdict changes on evidence."""
+    times, batches, latency, behind = simulate(4, 4.0, cost_per_track=cost, per_call=2, max_batch=8, stagger=stagger)
+    first = behind.index(True)
+    assert all(behind[first:]), "".join("B" if b else "." for b in behind)
+    assert set(batches[batches.index(4):]) == {4}, batches  # once a round served all four, never a pair again
+    start = max(v[0] for v in times.values())
+    for t in sorted(x for v in times.values() for x in v if x >= start):
+        counts = [sum(start <= x <= t for x in v) for v in times.values()]
+        assert max(counts) - min(counts) <= 1, (t, counts)
