@@ -3,7 +3,7 @@ how the calibration people are weighed.
 
     .venv/bin/python bench/calibration_transfer.py [--checkpoint edge/assets/transfusion-cmu.safetensors]
         [--cross-fit runs/fold1/student-shallow/model.safetensors ...] [--data ../shared/data/cmu/clips.npz]
-        [--weights 0 0.25 0.5 0.75 1] [--leave-one-out] [--json out.json]
+        [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--leave-one-out] [--json out.json]
 
 Only held-out people (those the checkpoint's training held out, and with ``--cross-fit`` those each fold's
 model held out, scored by that model; never the test subjects). Two designs:
@@ -15,7 +15,8 @@ model held out, scored by that model; never the test subjects). Two designs:
   that person: how a calibration holds for a person it never saw, the question a new cell asks.
 
 for each weight of the motion term (the radius is ``scale x (spread + weight x speed x frames ahead +
-floor)``, :mod:`edge.model.calibration`; weight 0 is the spread alone), at 0.5/1/1.5/2 s. The rule: the
+floor)``, :mod:`edge.model.calibration`; weight 0 is the spread alone) and each share of the speed that is the
+joint's own (``--joint-speed``; 0: every joint the mean joint speed), at 0.5/1/1.5/2 s. The rule: the
 setting whose worst coverage error over the horizons is smallest: for groups, the worst of both
 directions; left out one by one, the mean over the people of each one's worst (a person of a dozen
 windows is noisy, and one of them must not decide).
@@ -56,6 +57,8 @@ def main() -> None:
     p.add_argument("--group", nargs="+", default=["S60"], help="held-out people fitted against the rest")
     p.add_argument("--leave-one-out", action="store_true", help="each person against all the others")
     p.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
+    p.add_argument("--joint-speed", type=float, nargs="+", default=[0.0],
+                   help="shares of each joint's own speed in its motion term to try (with every weight but 0)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--json")
@@ -70,8 +73,9 @@ def main() -> None:
     cols = list(at.values())
     print(f"{len(people)} windows: {', '.join(f'{s} {int((people == s).sum())}' for s in names)}")
     rows = []
-    for weight in args.weights:
-        both = [s.scores(FLOOR_M, weight) for s in sets]  # (model, zero velocity) of each set
+    grid = [(w, j) for w in args.weights for j in (args.joint_speed if w else [0.0])]
+    for weight, joint in grid:
+        both = [s.scores(FLOOR_M, weight, joint) for s in sets]  # (model, zero velocity) of each set
         for k, name in enumerate(("model", "zero velocity")):
             score = np.concatenate([b[k] for b in both])
             if args.leave_one_out:
@@ -80,7 +84,8 @@ def main() -> None:
                                        people if balance == "person" else None)[cols] for q in names}
                     worst = float(max(np.abs(c - 0.9).max() for c in per.values()))
                     mean = float(np.mean([np.abs(c - 0.9).max() for c in per.values()]))
-                    rows.append({"weight": weight, "envelope": name, "balance": balance, "worst_error": worst,
+                    rows.append({"weight": weight, "joint_speed": joint, "envelope": name, "balance": balance,
+                                 "worst_error": worst,
                                  "mean_worst_error": mean,
                                  "people": {q: dict(zip(at, c.tolist())) for q, c in per.items()}})
             else:
@@ -89,26 +94,29 @@ def main() -> None:
                     raise SystemExit(f"--group {args.group} must name some but not all of the people {names}")
                 one, two = coverage(score, a, ~a)[cols], coverage(score, ~a, a)[cols]
                 worst = float(max(np.abs(one - 0.9).max(), np.abs(two - 0.9).max()))
-                rows.append({"weight": weight, "envelope": name, "forward": dict(zip(at, one.tolist())),
+                rows.append({"weight": weight, "joint_speed": joint, "envelope": name,
+                             "forward": dict(zip(at, one.tolist())),
                              "backward": dict(zip(at, two.tolist())), "worst_error": worst})
     if args.leave_one_out:
-        print("\n| weight | envelope | each | " + " | ".join(f"{q} left out" for q in names)
-              + " | worst error | mean of each person's worst |\n|---|---|---|" + "---|" * (len(names) + 2))
+        print("\n| weight | joint's own speed | envelope | each | " + " | ".join(f"{q} left out" for q in names)
+              + " | worst error | mean of each person's worst |\n|---|---|---|---|" + "---|" * (len(names) + 2))
         for r in rows:
-            print(f"| {r['weight']:g} | {r['envelope']} | {r['balance']} | " + " | ".join(
+            print(f"| {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | {r['balance']} | " + " | ".join(
                 " / ".join(f"{x:.2f}" for x in r["people"][q].values()) for q in names)
                 + f" | {r['worst_error']:.3f} | {r['mean_worst_error']:.3f} |")
     else:
         rest = sorted(set(names) - set(args.group))
-        print(f"\n| weight | envelope | fit {'+'.join(args.group)} -> {'+'.join(rest)} | fit {'+'.join(rest)} -> "
-              f"{'+'.join(args.group)} | worst error |\n|---|---|---|---|---|")
+        print(f"\n| weight | joint's own speed | envelope | fit {'+'.join(args.group)} -> {'+'.join(rest)} | fit "
+              f"{'+'.join(rest)} -> {'+'.join(args.group)} | worst error |\n|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['weight']:g} | {r['envelope']} | {' / '.join(f'{x:.3f}' for x in r['forward'].values())} | "
+            print(f"| {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | "
+                  f"{' / '.join(f'{x:.3f}' for x in r['forward'].values())} | "
                   f"{' / '.join(f'{x:.3f}' for x in r['backward'].values())} | {r['worst_error']:.3f} |")
     model = [r for r in rows if r["envelope"] == "model"]
     key = "mean_worst_error" if args.leave_one_out else "worst_error"  # one small person's noise must not decide
     best = min(model, key=lambda r: r[key])
-    print(f"\nsmallest {key.replace('_', ' ')} of the model's envelope: weight {best['weight']:g}"
+    print(f"\nsmallest {key.replace('_', ' ')} of the model's envelope: weight {best['weight']:g}, joint's own "
+          f"speed {best['joint_speed']:g}"
           + (f", every {best['balance']} alike" if args.leave_one_out else "") + f" ({best[key]:.3f})")
     if args.json:
         Path(args.json).write_text(json.dumps({"checkpoint": args.checkpoint, "cross_fit": args.cross_fit,

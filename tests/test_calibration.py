@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from edge.envelope import Envelope
-from edge.model.calibration import (SPEED_WEIGHT, Calibration, conformal_quantile, motion_term, person_weights, scores,
-                                     spread)
+from edge.model.calibration import (JOINT_SPEED, SPEED_WEIGHT, Calibration, conformal_quantile, motion_term,
+                                     person_weights, scores, spread)
 from edge.model.checkpoint import load_checkpoint
 from edge.model.motion import Skeleton, anchor_start, keep_bone_lengths
 from tests.conftest import SAMPLE
@@ -113,6 +113,47 @@ def test_the_motion_term_carries_the_guarantee_from_slow_people_to_fast_ones():
         Calibration.from_dict(moved.to_dict() | {"speed_weight": float("nan")}, frames=6)
 
 
+def test_a_joints_own_speed_widens_its_own_ball_where_the_mean_speed_would_not():
+    """One joint (a hand) moves and errs with its speed, the others stand: the mean joint speed spreads
+    the hand's motion over every joint (the hand under-covered, the feet over-covered); its own speed
+    (``joint_speed`` 1) covers each joint alike, and the zero-velocity ball follows the same rule."""
+    rng = np.random.default_rng(4)
+
+    def people(n):
+        v = rng.uniform(0.01, 0.08, n)[:, None, None]
+        seen = np.zeros((n, 6, 4, 3), np.float32)
+        seen[:, :, 0, 0] = v[:, :, 0] * np.arange(6)  # joint 0 moves along x, the others stand
+        hyps = 1e-4 * rng.normal(0, 1, (n, 20, 6, 4, 3)).astype(np.float32)
+        sd = np.zeros((n, 6, 4, 1), np.float32)
+        sd[:, :, 0, 0] = 0.5 * v[:, :, 0] * np.arange(1, 7)
+        return seen, hyps, (sd * rng.normal(0, 1, (n, 6, 4, 3)) + 0.005 * rng.normal(0, 1, (n, 6, 4, 3)))
+
+    floor = 0.01
+    seen, hyps, truth = people(3000)
+    mean, s = spread(hyps)
+    zero = np.zeros(truth.shape[:-1], np.float32)
+    cals = {}
+    for share in (0.0, 1.0):
+        motion = motion_term(seen, 6, 1.0, joint_speed=share)
+        assert motion.shape == ((3000, 6) if share == 0 else (3000, 6, 4))
+        cals[share] = Calibration.fit(scores(mean, s, truth, floor, motion), scores(mean, zero, truth, floor, motion),
+                                      0.9, floor, {}, speed_weight=1.0, joint_speed=share)
+    seen, hyps, truth = people(3000)
+    mean, s = spread(hyps)
+    dist = np.linalg.norm(truth - mean, axis=-1)
+    cover = {share: (dist <= cal.radius(s, observed=seen)).mean((0, 1)) for share, cal in cals.items()}  # per joint
+    assert cover[0.0][0] < 0.8 and cover[0.0][1:].min() > 0.95, cover[0.0]  # the hand short, the feet more than enough
+    assert np.all(np.abs(cover[1.0] - 0.9) < 0.04), cover[1.0]
+    still = cals[1.0].zero_velocity_radius("joint", seen)
+    assert still.shape == (3000, 6, 4) and np.all(still[..., 0] > still[..., 1])  # the moving joint's ball is wider
+    back = Calibration.from_dict(json.loads(json.dumps(cals[1.0].to_dict())), frames=6)
+    assert back == cals[1.0] and back.joint_speed == 1.0
+    assert Calibration.from_dict({k: v for k, v in cals[0.0].to_dict().items() if k != "joint_speed"},
+                                 frames=6).joint_speed == 0.0  # calibrated before the option: the mean speed
+    with pytest.raises(ValueError, match="joint_speed"):
+        Calibration.from_dict(cals[1.0].to_dict() | {"joint_speed": 1.5}, frames=6)
+
+
 @pytest.mark.parametrize("start", [0.5, 2.0])
 def test_online_recalibration_brings_coverage_to_the_target_from_a_wrong_start(start):
     rng = np.random.default_rng(2)
@@ -210,6 +251,16 @@ def test_trainer_calibrate_stores_the_envelope_and_eval_reports_its_coverage(tin
             assert 0.0 <= r[part][f"coverage-body@{s}"] <= 1.0 and r[part][f"radius-body@{s}"] > 0
     assert r["config"]["calibrated"] is True
     assert main(["calibrate", "--checkpoint", str(out), "--data", str(SAMPLE), "--subjects", "validation"]) == 2
+    # each joint's own speed: stored, and eval's zero-velocity ball is then one per joint
+    own = tmp_path / "own-speed.safetensors"
+    assert main(["calibrate", "--checkpoint", str(tiny_checkpoint), "--data", str(SAMPLE), "--subjects", "S01",
+                 "--samples", "8", "--stride", "25", "--joint-speed", "1", "--out", str(own)]) == 0
+    assert load_checkpoint(own).info["calibration"]["joint_speed"] == 1.0 and cal["joint_speed"] == JOINT_SPEED
+    assert main(["eval", "--checkpoint", str(own), "--data", str(SAMPLE), "--samples", "8", "--ddim-steps", "3",
+                 "--no-progress", "--max-windows", "8", "--json", str(result)]) == 0
+    assert 0.0 <= json.loads(result.read_text())["baseline"]["coverage@1s"] <= 1.0
+    assert main(["calibrate", "--checkpoint", str(tiny_checkpoint), "--data", str(SAMPLE), "--subjects", "S01",
+                 "--joint-speed", "2", "--out", str(own)]) == 2
 
 
 def test_weighing_every_person_alike_is_the_quantile_of_the_people_mixed_evenly():

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edge.model.calibration import FLOOR_M, SPEED_FRAMES, SPEED_WEIGHT, Calibration, motion_term, scores, spread
+from edge.model.calibration import (FLOOR_M, JOINT_SPEED, SPEED_FRAMES, SPEED_WEIGHT, Calibration, motion_term, scores,
+                                    spread)
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.model.predictor import MotionPredictor, SamplingConfig
 
@@ -52,9 +53,10 @@ class HeldOut:
     sampling: dict
     rate: float
 
-    def scores(self, floor: float, speed_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    def scores(self, floor: float, speed_weight: float, joint_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """``[W, F, J]`` scores of the model and of zero velocity (a ball around the last observed pose)."""
-        motion = motion_term(self.observed, self.truth.shape[1], speed_weight) if speed_weight else None
+        motion = (motion_term(self.observed, self.truth.shape[1], speed_weight, joint_speed=joint_speed)
+                  if speed_weight else None)
         still = np.zeros(self.truth.shape[:-1], np.float32)
         return (scores(self.mean, self.spread, self.truth, floor, motion),
                 scores(self.observed[:, -1:], still, self.truth, floor, motion))
@@ -102,13 +104,15 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
               subjects: list[str] | None = None, samples: int = 50, seed: int = 0, coverage: float = 0.9,
               floor: float = FLOOR_M, stride: int = 5, batch_windows: int = 8, max_windows: int | None = None,
               speed_weight: float = SPEED_WEIGHT, cross_fit: list[str] | tuple = (), balance: str = "window",
-              **sampling_overrides) -> Calibration:
+              joint_speed: float = JOINT_SPEED, **sampling_overrides) -> Calibration:
     """Fit on ``subjects`` (default ``["validation"]``) and each ``cross_fit`` checkpoint's own held-out
     clips, and write the calibrated checkpoint to ``out`` (default: in place). Returns the calibration."""
     if not 0 < coverage < 1:
         raise ValueError(f"coverage must be in (0, 1), got {coverage}")
     if not speed_weight >= 0:
         raise ValueError(f"speed_weight must be >= 0, got {speed_weight}")
+    if not 0 <= joint_speed <= 1:
+        raise ValueError(f"joint_speed must be in [0, 1], got {joint_speed}")
     if balance not in BALANCE:
         raise ValueError(f"balance must be one of {BALANCE}, got {balance!r}")
     subjects = subjects or ["validation"]
@@ -126,7 +130,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
                 raise ValueError(f"{person} is held out by both {seen[person]} and {s.checkpoint}: each person must "
                                  "be scored by one model")
             seen[person] = s.checkpoint
-    model_scores, zero_scores = zip(*(s.scores(floor, speed_weight) for s in sets))
+    model_scores, zero_scores = zip(*(s.scores(floor, speed_weight, joint_speed) for s in sets))
     people = np.concatenate([s.people for s in sets])
     main = sets[0]
     fitted_on = {"data": str(data), "subjects": subjects, "clips": main.clips, "windows": int(len(people)),
@@ -135,7 +139,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     if cross_fit:
         fitted_on["cross_fit"] = [s.source(subjects if i == 0 else ["validation"]) for i, s in enumerate(sets)]
     cal = Calibration.fit(np.concatenate(model_scores), np.concatenate(zero_scores), coverage, floor, fitted_on,
-                          speed_weight, SPEED_FRAMES, people if balance == "person" else None)
+                          speed_weight, SPEED_FRAMES, people if balance == "person" else None, joint_speed)
     ckpt.info = dict(ckpt.info) | {"calibration": cal.to_dict()}
     target = Path(out or checkpoint)
     save_checkpoint(target, ckpt)

@@ -93,7 +93,8 @@ def cmd_calibrate(args) -> int:
         calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples,
                   seed=args.seed, coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
                   cross_fit=args.cross_fit or (), balance=args.balance,
-                  **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}))
+                  **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}),
+                  **({} if args.joint_speed is None else {"joint_speed": args.joint_speed}))
     except ValueError as exc:  # a bad setting or a cross-fit model that does not fit (DatasetError is one too)
         log.error("%s", exc)
         return 2
@@ -200,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--speed-weight", type=float,
                    help="the radius's motion term: this x the observed speed x the time ahead (0: the spread "
                         "alone; default edge.model.calibration.SPEED_WEIGHT, 1.0)")
+    c.add_argument("--joint-speed", type=float,
+                   help="the share of the motion term from each joint's own speed, 0-1 (0: the mean joint speed for "
+                        "every joint; default edge.model.calibration.JOINT_SPEED)")
     c.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT",
                    help="the same recipe trained with other people held out: each is scored on its own held-out "
                         "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
@@ -238,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", required=True)
     d.add_argument("--teacher", help="override teacher (a path from the current directory)")
     d.add_argument("--out", help="override out")
+    d.add_argument("--minutes", type=float,
+                   help="override time_budget_minutes (a slower machine keeps the recipe's iterations)")
     d.set_defaults(func=cmd_distill)
     return p
 

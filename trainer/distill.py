@@ -281,6 +281,8 @@ def distill_main(args) -> int:
         cfg.teacher = str(Path(args.teacher).resolve())
     if getattr(args, "out", None):
         cfg.out = args.out
+    if getattr(args, "minutes", None) is not None:
+        cfg.time_budget_minutes = args.minutes
     path = distill(cfg)
     log.info("student checkpoint: %s", path)
     return 0

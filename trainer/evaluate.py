@@ -89,13 +89,14 @@ def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed:
     for mode in ("joint", "body"):
         r = calibration.radius(spread_, mode, observed=seen)  # [F, J]
         inside = np.linalg.norm(truth - mean, axis=-1) <= r
-        zr = calibration.zero_velocity_radius(mode, seen)  # [F]
-        zinside = np.linalg.norm(truth - last, axis=-1) <= zr[:, None]
+        zr = calibration.zero_velocity_radius(mode, seen)  # [F], or [F, J] with a per-joint motion term
+        zr = np.broadcast_to(zr if zr.ndim == 2 else zr[:, None], r.shape)
+        zinside = np.linalg.norm(truth - last, axis=-1) <= zr
         agg = (lambda x: x.all(-1)) if mode == "body" else (lambda x: x.mean(-1))
         out[f"coverage_{mode}_model"] = agg(inside).astype(np.float64)
         out[f"coverage_{mode}_zero_velocity"] = agg(zinside).astype(np.float64)
         out[f"radius_{mode}_model"] = r.mean(-1)
-        out[f"radius_{mode}_zero_velocity"] = np.asarray(zr, np.float64)
+        out[f"radius_{mode}_zero_velocity"] = zr.mean(-1).astype(np.float64)
     return out
 
 

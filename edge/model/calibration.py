@@ -1,15 +1,17 @@
 """The envelope a planner can trust: split-conformal radii around the hypotheses' mean. Pure numpy.
 
 Per future frame ``f`` and joint ``j`` the envelope is the mean of the hypotheses and the radius
-``r[f, j] = scale[f] * (spread[f, j] + motion[f] + floor)``: ``spread`` is the radius holding 90% of the
-hypotheses about their mean (how unsure the model says it is), ``motion[f] = speed_weight * v * (f + 1)``
-how far the person would go in ``f + 1`` frames at ``v``, the mean joint speed over the last
+``r[f, j] = scale[f] * (spread[f, j] + motion[f, j] + floor)``: ``spread`` is the radius holding 90% of
+the hypotheses about their mean (how unsure the model says it is), ``motion[f, j] = speed_weight * v[j] *
+(f + 1)`` how far the person would go in ``f + 1`` frames at ``v``, the mean joint speed over the last
 ``speed_frames`` observed frames (a person who moves fast is harder to predict than the model's spread
-alone says, and more so on people and motions it never saw), and ``scale[f]`` is fitted on calibration
-windows that no training saw, by split conformal prediction (Angelopoulos & Bates, "A Gentle
-Introduction to Conformal Prediction"). A window's score is the truth's distance from the mean in units
-of ``spread + motion + floor``; ``scale[f]`` is the finite-sample quantile (level ``ceil((n + 1) c) / n``)
-of the ``n`` calibration scores, so a new window's truth lies inside with probability at least ``c``:
+alone says, and more so on people and motions it never saw; with ``joint_speed`` > 0 that share of
+``v[j]`` is joint ``j``'s own speed: a fast hand's ball grows more than a still foot's), and ``scale[f]``
+is fitted on calibration windows that no training saw, by split conformal prediction (Angelopoulos &
+Bates, "A Gentle Introduction to Conformal Prediction"). A window's score is the truth's distance from
+the mean in units of ``spread + motion + floor``; ``scale[f]`` is the finite-sample quantile (level
+``ceil((n + 1) c) / n``) of the ``n`` calibration scores, so a new window's truth lies inside with
+probability at least ``c``:
 
 - ``joint``: each true joint position inside its own ball (scores pooled over the joints),
 - ``body``: every joint of the frame inside at once (a window's score is its worst joint's).
@@ -32,6 +34,7 @@ MODES = ("joint", "body")
 FLOOR_M = 0.02  # metres added to the spread: the first frames' hypotheses agree almost exactly
 SPEED_WEIGHT = 1.0  # the motion term's weight, chosen on held-out people (bench/calibration_transfer.py)
 SPEED_FRAMES = 5  # the observed frames the speed is measured over
+JOINT_SPEED = 0.0  # the share of each joint's own speed in its motion term (bench/calibration_transfer.py)
 
 
 def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
@@ -39,20 +42,26 @@ def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, n
     return envelope(hypotheses, quantile)
 
 
-def motion_term(observed: np.ndarray, frames: int, weight: float, span: int = SPEED_FRAMES) -> np.ndarray:
+def motion_term(observed: np.ndarray, frames: int, weight: float, span: int = SPEED_FRAMES,
+                joint_speed: float = 0.0) -> np.ndarray:
     """``[..., H, J, 3]`` observed -> ``[..., F]``: ``weight`` x the mean joint speed over the last ``span``
-    frames x the frames ahead (metres: how far that speed goes by each future frame)."""
+    frames x the frames ahead (metres: how far that speed goes by each future frame). With ``joint_speed``
+    > 0, ``[..., F, J]``: that share of each joint's speed is its own (1: each joint's speed alone)."""
     span = max(1, min(span, observed.shape[-3] - 1))
-    step = np.linalg.norm(observed[..., -1, :, :] - observed[..., -1 - span, :, :], axis=-1).mean(-1) / span
-    return (weight * step)[..., None].astype(np.float32) * np.arange(1, frames + 1, dtype=np.float32)
+    speed = np.linalg.norm(observed[..., -1, :, :] - observed[..., -1 - span, :, :], axis=-1) / span  # [..., J]
+    ahead = np.arange(1, frames + 1, dtype=np.float32)
+    if not joint_speed:
+        return (weight * speed.mean(-1))[..., None].astype(np.float32) * ahead
+    step = (1.0 - joint_speed) * speed.mean(-1, keepdims=True) + joint_speed * speed  # [..., J]
+    return (weight * step)[..., None, :].astype(np.float32) * ahead[:, None]
 
 
 def units(spread_: np.ndarray, floor: float, motion: np.ndarray | float | None = None) -> np.ndarray:
-    """``spread + motion + floor``, metres, ``[..., F, J]`` (``motion``: ``[..., F]`` from :func:`motion_term`,
-    or a number; none: 0): what a score counts in and a radius is a multiple of."""
+    """``spread + motion + floor``, metres, ``[..., F, J]`` (``motion``: ``[..., F]`` or ``[..., F, J]`` from
+    :func:`motion_term`, or a number; none: 0): what a score counts in and a radius is a multiple of."""
     if motion is None or np.isscalar(motion):
         return spread_ + (floor + (motion or 0.0))
-    return spread_ + motion[..., None] + floor
+    return spread_ + (motion if motion.ndim == spread_.ndim else motion[..., None]) + floor
 
 
 def scores(mean: np.ndarray, spread_: np.ndarray, truth: np.ndarray, floor: float,
@@ -99,11 +108,12 @@ class Calibration:
     fitted_on: dict = field(default_factory=dict)  # data, clips, windows, hypotheses, seed, sampling
     speed_weight: float = 0.0  # the motion term (0: none, as before it existed)
     speed_frames: int = SPEED_FRAMES
+    joint_speed: float = 0.0  # the share of the motion term from each joint's own speed (0: the mean joint's)
 
     @classmethod
     def fit(cls, model_scores: np.ndarray, zero_scores: np.ndarray, coverage: float, floor: float,
             fitted_on: dict, speed_weight: float = 0.0, speed_frames: int = SPEED_FRAMES,
-            people: np.ndarray | None = None) -> Calibration:
+            people: np.ndarray | None = None, joint_speed: float = 0.0) -> Calibration:
         """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows; with
         ``people`` (``[W]``, each window's person) every person weighs alike (:func:`person_weights`), else
         every window does."""
@@ -116,7 +126,7 @@ class Calibration:
             return tuple(float(x) for x in conformal_quantile(values, coverage, n, per_value))
 
         return cls(coverage, floor, scale(model_scores, False), scale(model_scores, True), scale(zero_scores, False),
-                   scale(zero_scores, True), fitted_on, speed_weight, speed_frames)
+                   scale(zero_scores, True), fitted_on, speed_weight, speed_frames, joint_speed)
 
     def scale(self, mode: str = "joint", zero_velocity: bool = False) -> np.ndarray:
         if mode not in MODES:
@@ -125,10 +135,11 @@ class Calibration:
         return np.asarray(getattr(self, name), np.float32)
 
     def motion(self, observed: np.ndarray | None) -> np.ndarray | float:
-        """``[..., H, J, 3]`` observed -> the motion term ``[..., F]`` (0 without a weight or a window)."""
+        """``[..., H, J, 3]`` observed -> the motion term ``[..., F]`` (``[..., F, J]`` with ``joint_speed``; 0
+        without a weight or a window)."""
         if not self.speed_weight or observed is None:
             return 0.0
-        return motion_term(observed, len(self.joint), self.speed_weight, self.speed_frames)
+        return motion_term(observed, len(self.joint), self.speed_weight, self.speed_frames, self.joint_speed)
 
     def radius(self, spread_: np.ndarray, mode: str = "joint", multiplier: np.ndarray | float = 1.0,
                observed: np.ndarray | None = None) -> np.ndarray:
@@ -137,14 +148,17 @@ class Calibration:
         return units(spread_, self.floor, self.motion(observed)) * (self.scale(mode) * multiplier)[:, None]
 
     def zero_velocity_radius(self, mode: str = "joint", observed: np.ndarray | None = None) -> np.ndarray:
-        """``[..., F]``: the radius of the calibrated ball around the last observed pose."""
-        return (self.motion(observed) + self.floor) * self.scale(mode, zero_velocity=True)
+        """``[..., F]`` (``[..., F, J]`` with ``joint_speed`` and a window): the radius of the calibrated ball
+        around the last observed pose."""
+        scale = self.scale(mode, zero_velocity=True)
+        per_joint = self.joint_speed and observed is not None and self.speed_weight
+        return (self.motion(observed) + self.floor) * (scale[:, None] if per_joint else scale)
 
     def to_dict(self) -> dict:
         return {"coverage": self.coverage, "floor": self.floor, "joint": list(self.joint), "body": list(self.body),
                 "zero_velocity_joint": list(self.zero_velocity_joint),
                 "zero_velocity_body": list(self.zero_velocity_body), "fitted_on": self.fitted_on,
-                "speed_weight": self.speed_weight, "speed_frames": self.speed_frames}
+                "speed_weight": self.speed_weight, "speed_frames": self.speed_frames, "joint_speed": self.joint_speed}
 
     @classmethod
     def from_dict(cls, d: dict, frames: int) -> Calibration:
@@ -152,7 +166,8 @@ class Calibration:
         try:
             cal = cls(float(d["coverage"]), float(d["floor"]), *(tuple(float(x) for x in d[k]) for k in (
                 "joint", "body", "zero_velocity_joint", "zero_velocity_body")), dict(d.get("fitted_on", {})),
-                float(d.get("speed_weight", 0.0)), int(d.get("speed_frames", SPEED_FRAMES)))
+                float(d.get("speed_weight", 0.0)), int(d.get("speed_frames", SPEED_FRAMES)),
+                float(d.get("joint_speed", 0.0)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"calibration: missing or malformed {exc}") from None
         for name in ("joint", "body", "zero_velocity_joint", "zero_velocity_body"):
@@ -162,6 +177,8 @@ class Calibration:
         if not (math.isfinite(cal.speed_weight) and cal.speed_weight >= 0 and cal.speed_frames >= 1):
             raise ValueError(f"calibration: speed_weight must be finite and >= 0 and speed_frames >= 1, got "
                              f"{cal.speed_weight}, {cal.speed_frames}")
+        if not 0 <= cal.joint_speed <= 1:
+            raise ValueError(f"calibration: joint_speed must be in [0, 1], got {cal.joint_speed}")
         if not 0 < cal.coverage < 1 or not cal.floor > 0:
             raise ValueError(f"calibration: coverage must be in (0, 1) and floor positive, got {cal.coverage}, "
                              f"{cal.floor}")
