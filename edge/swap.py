@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import subprocess
 import sys
 import tempfile
@@ -173,15 +172,14 @@ class ModelSlot:
                                                                                                              "r.json")
             old_file.write_bytes(self._serving)
             new_file.write_bytes(candidate)
-            cmd = [sys.executable, "-m", "trainer.cli", "--log-level", "warning", "compare", str(old_file),
-                   str(new_file), "--data", *[str(self.cfg.resolve(d)) for d in gate.data], "--seeds",
+            cmd = [sys.executable, "-m", "trainer.cli", "--log-level", "warning", "--nice", "10", "compare",
+                   str(old_file), str(new_file), "--data", *[str(self.cfg.resolve(d)) for d in gate.data], "--seeds",
                    str(gate.seeds), "--samples", str(gate.samples), "--require", *gate.require, "--json", str(out),
                    "--threads", "1"] + (["--max-windows", str(gate.max_windows)] if gate.max_windows else [])
             log.info("swap gate: trainer compare of %s against %s on %s", new.model_id, self._stage.model_id,
                      ", ".join(gate.data))
-            try:
-                run = subprocess.run(cmd, capture_output=True, text=True, timeout=gate.timeout_s,
-                                     preexec_fn=lambda: os.nice(10))
+            try:  # the child lowers its own priority: a preexec_fn would fork this threaded process (unsafe)
+                run = subprocess.run(cmd, capture_output=True, text=True, timeout=gate.timeout_s)
             except subprocess.TimeoutExpired:
                 return f"the swap gate (trainer compare) did not finish in {gate.timeout_s:g} s"
             if run.returncode == 0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -135,6 +136,8 @@ def cmd_import_recordings(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trainer", description=__doc__)
     p.add_argument("--log-level", default="info")
+    p.add_argument("--nice", type=int, default=0,
+                   help="lower this process's priority by N first (edge-predict's swap gate runs compare beside it)")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train TransFusion from a YAML configuration")
@@ -251,6 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.log_level)
+    if args.nice:
+        try:
+            os.nice(args.nice)
+        except OSError as exc:  # not allowed here (a negative N without the right): say so and go on
+            log.warning("--nice %d: %s", args.nice, exc)
     from edge.model.checkpoint import CheckpointError
     from edge.typedconfig import ConfigError
 
