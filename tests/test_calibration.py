@@ -2,6 +2,7 @@
 of the observed motion and the person's bones, and `trainer calibrate` / `trainer eval` on a real model."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -287,14 +288,17 @@ def two_folds(tmp_path_factory):
     from trainer.train import train
 
     out = {}
-    for held in ("S07", "S01"):
+    # and two final models of the recipe, trained on everyone (seeds 0 and 1)
+    for held, seed in (("S07", 0), ("S01", 0), ("all", 0), ("all-1", 1)):
+        data = {"validation_fraction": 0.0} if held.startswith("all") else {"validation_subjects": [held]}
         cfg = from_dict(TrainConfig, {
-            "data": {"path": str(SAMPLE), "validation_subjects": [held]},
+            "data": {"path": str(SAMPLE), **data},
             "model": {"width": 32, "heads": 4, "depth": 2, "ff_width": 64, "dropout": 0.0, "prediction": "x0",
                       "coordinates": "global", "normalise": "dct"},
             "optim": {"batch_size": 8, "iterations": 30},
             "sampling": {"ddim_steps": 3},
-            "run": {"out": str(tmp_path_factory.mktemp(f"fold-{held}")), "log_every": 10, "checkpoint_every": 1000},
+            "run": {"out": str(tmp_path_factory.mktemp(f"fold-{held}")), "log_every": 10, "checkpoint_every": 1000,
+                    "seed": seed},
         })
         out[held] = train(cfg)
     return out
@@ -323,3 +327,24 @@ def test_trainer_calibrate_cross_fits_on_every_folds_held_out_people(two_folds, 
     assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(a), *common,
                  "--out", str(tmp_path / "twice.safetensors")]) == 2
     assert not (tmp_path / "twice.safetensors").exists()
+
+
+def test_a_final_model_that_held_nobody_out_is_calibrated_by_its_folds_alone(two_folds, tmp_path, caplog):
+    final, other = two_folds["all"], two_folds["all-1"]
+    assert not load_checkpoint(final).info["validation_clips"]
+    common = ["--data", str(SAMPLE), "--samples", "8", "--stride", "10",
+              "--cross-fit", str(two_folds["S07"]), str(two_folds["S01"])]
+    assert main(["calibrate", "--checkpoint", str(final), *common, "--out", str(tmp_path / "final.safetensors")]) == 0
+    assert main(["calibrate", "--checkpoint", str(other), *common, "--out", str(tmp_path / "other.safetensors")]) == 0
+    one = load_checkpoint(tmp_path / "final.safetensors").info["calibration"]
+    two = load_checkpoint(tmp_path / "other.safetensors").info["calibration"]
+    assert set(one["fitted_on"]["people"]) == {"S07", "S01"} and one["fitted_on"]["clips"] == []
+    assert [s["checkpoint"] for s in one["fitted_on"]["cross_fit"]] == [str(two_folds["S07"]), str(two_folds["S01"])]
+    # the final model's own hypotheses play no part: another final model gets the same envelope
+    assert one["joint"] == two["joint"] and one["body"] == two["body"]
+    assert one["fitted_on"]["sampling"] == two["fitted_on"]["sampling"]
+    # without folds there is nothing to calibrate it on: refused, saying why, nothing written
+    with caplog.at_level(logging.ERROR):
+        assert main(["calibrate", "--checkpoint", str(final), "--data", str(SAMPLE), "--samples", "8",
+                     "--out", str(tmp_path / "none.safetensors")]) == 2
+    assert "held no clips out" in caplog.text and not (tmp_path / "none.safetensors").exists()

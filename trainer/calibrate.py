@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from edge.model.calibration import (FLOOR_M, JOINT_SPEED, SPEED_FRAMES, SPEED_WEIGHT, Calibration, motion_term, scores,
-                                    spread)
+                                    spread, units)
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.model.predictor import MotionPredictor, SamplingConfig
 
@@ -55,11 +55,20 @@ class HeldOut:
 
     def scores(self, floor: float, speed_weight: float, joint_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """``[W, F, J]`` scores of the model and of zero velocity (a ball around the last observed pose)."""
-        motion = (motion_term(self.observed, self.truth.shape[1], speed_weight, joint_speed=joint_speed)
-                  if speed_weight else None)
+        motion = self._motion(speed_weight, joint_speed)
         still = np.zeros(self.truth.shape[:-1], np.float32)
         return (scores(self.mean, self.spread, self.truth, floor, motion),
                 scores(self.observed[:, -1:], still, self.truth, floor, motion))
+
+    def units(self, floor: float, speed_weight: float, joint_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """``[W, F, J]`` metres a score counts in, of the model and of zero velocity: a radius is its scale
+        times these."""
+        motion = self._motion(speed_weight, joint_speed)
+        return units(self.spread, floor, motion), units(np.zeros_like(self.spread), floor, motion)
+
+    def _motion(self, speed_weight: float, joint_speed: float):
+        return (motion_term(self.observed, self.truth.shape[1], speed_weight, joint_speed=joint_speed)
+                if speed_weight else None)
 
     def source(self, subjects) -> dict:
         return {"checkpoint": self.checkpoint, "sha256": self.sha256, "subjects": subjects, "people": self.names,
@@ -120,9 +129,14 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     others = [load_checkpoint(other) for other in cross_fit]
     for path, other in zip(cross_fit, others):
         compatible(ckpt, other, str(path))
-    sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows, max_windows,
-                     loaded, **sampling_overrides)
-            for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others]))]
+    # a final model trained on every person holds none out: the folds' models alone are scored, standing in for it
+    own = subjects != ["validation"] or bool(ckpt.info.get("validation_clips"))
+    if not own and not cross_fit:
+        raise ValueError(f"{checkpoint} held no clips out of its training: name the people to calibrate on "
+                         "(--subjects) or the models of the same recipe that held people out (--cross-fit)")
+    sets = [held_out(c, data, meta, subjects if c is checkpoint else None, samples, seed + i, stride, batch_windows,
+                     max_windows, loaded, **sampling_overrides)
+            for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others])) if own or i > 0]
     seen: dict[str, str] = {}
     for s in sets:
         for person in s.names:
@@ -132,12 +146,13 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
             seen[person] = s.checkpoint
     model_scores, zero_scores = zip(*(s.scores(floor, speed_weight, joint_speed) for s in sets))
     people = np.concatenate([s.people for s in sets])
-    main = sets[0]
-    fitted_on = {"data": str(data), "subjects": subjects, "clips": main.clips, "windows": int(len(people)),
-                 "stride": stride, "hypotheses": samples, "seed": seed, "sampling": main.sampling, "balance": balance,
+    sampling = asdict(SamplingConfig.for_checkpoint(ckpt, **sampling_overrides))
+    fitted_on = {"data": str(data), "subjects": subjects if own else [], "clips": sets[0].clips if own else [],
+                 "windows": int(len(people)), "stride": stride, "hypotheses": samples, "seed": seed,
+                 "sampling": sampling, "balance": balance,
                  "people": {p: int((people == p).sum()) for p in sorted(seen)}}
     if cross_fit:
-        fitted_on["cross_fit"] = [s.source(subjects if i == 0 else ["validation"]) for i, s in enumerate(sets)]
+        fitted_on["cross_fit"] = [s.source(subjects if own and i == 0 else ["validation"]) for i, s in enumerate(sets)]
     cal = Calibration.fit(np.concatenate(model_scores), np.concatenate(zero_scores), coverage, floor, fitted_on,
                           speed_weight, SPEED_FRAMES, people if balance == "person" else None, joint_speed)
     ckpt.info = dict(ckpt.info) | {"calibration": cal.to_dict()}
