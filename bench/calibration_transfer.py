@@ -12,7 +12,8 @@ model held out, scored by that model; never the test subjects). Two designs:
   and its coverage measured on the others, both ways;
 - ``--leave-one-out``: each person in turn is left out, the envelope fitted on all the others (every
   window alike, and every person alike: :func:`edge.model.calibration.person_weights`) and measured on
-  that person: how a calibration holds for a person it never saw, the question a new cell asks.
+  that person: how a calibration holds for a person it never saw, the question a new cell asks; and the
+  mean radius the left-out person gets (what the coverage costs a planner), each person alike.
 
 for each weight of the motion term (the radius is ``scale x (spread + weight x speed x frames ahead +
 floor)``, :mod:`edge.model.calibration`; weight 0 is the spread alone) and each share of the speed that is the
@@ -41,11 +42,15 @@ from trainer.calibrate import held_out  # noqa: E402
 AT = (0.5, 1.0, 1.5, 2.0)
 
 
-def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray, people: np.ndarray | None = None) -> np.ndarray:
+def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray, people: np.ndarray | None = None,
+             unit: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Per future frame: the share of ``held`` windows' joints inside the per-joint scale that
-    :meth:`Calibration.fit` fits on the ``fit`` windows (every person alike when ``people`` is given)."""
+    :meth:`Calibration.fit` fits on the ``fit`` windows (every person alike when ``people`` is given); with
+    ``unit`` (``[W, F, J]`` metres, :meth:`HeldOut.units`) also the mean radius on the ``held`` windows."""
     cal = Calibration.fit(score[fit], score[fit], 0.9, FLOOR_M, {}, people=None if people is None else people[fit])
-    return (score[held] <= cal.scale("joint")[None, :, None]).mean(axis=(0, 2))
+    scale = cal.scale("joint")[None, :, None]
+    share = (score[held] <= scale).mean(axis=(0, 2))
+    return share if unit is None else (share, (scale * unit[held]).mean(axis=(0, 2)))
 
 
 def main() -> None:
@@ -76,18 +81,25 @@ def main() -> None:
     grid = [(w, j) for w in args.weights for j in (args.joint_speed if w else [0.0])]
     for weight, joint in grid:
         both = [s.scores(FLOOR_M, weight, joint) for s in sets]  # (model, zero velocity) of each set
+        metres = [s.units(FLOOR_M, weight, joint) for s in sets] if args.leave_one_out else None
         for k, name in enumerate(("model", "zero velocity")):
             score = np.concatenate([b[k] for b in both])
             if args.leave_one_out:
+                unit = np.concatenate([m[k] for m in metres])
                 for balance in ("window", "person"):
-                    per = {q: coverage(score, people != q, people == q,
-                                       people if balance == "person" else None)[cols] for q in names}
+                    per, radius = {}, {}
+                    for q in names:
+                        c, r = coverage(score, people != q, people == q, people if balance == "person" else None,
+                                        unit)
+                        per[q], radius[q] = c[cols], r[cols]
                     worst = float(max(np.abs(c - 0.9).max() for c in per.values()))
                     mean = float(np.mean([np.abs(c - 0.9).max() for c in per.values()]))
                     rows.append({"weight": weight, "joint_speed": joint, "envelope": name, "balance": balance,
                                  "worst_error": worst,
                                  "mean_worst_error": mean,
-                                 "people": {q: dict(zip(at, c.tolist())) for q, c in per.items()}})
+                                 "people": {q: dict(zip(at, c.tolist())) for q, c in per.items()},
+                                 "radius": {q: dict(zip(at, r.tolist())) for q, r in radius.items()},
+                                 "mean_radius": dict(zip(at, np.mean(list(radius.values()), axis=0).tolist()))})
             else:
                 a = np.isin(people, args.group)
                 if a.all() or not a.any():
@@ -99,11 +111,13 @@ def main() -> None:
                              "backward": dict(zip(at, two.tolist())), "worst_error": worst})
     if args.leave_one_out:
         print("\n| weight | joint's own speed | envelope | each | " + " | ".join(f"{q} left out" for q in names)
-              + " | worst error | mean of each person's worst |\n|---|---|---|---|" + "---|" * (len(names) + 2))
+              + " | worst error | mean of each person's worst | mean radius, each person alike (m) |\n|---|---|---|---|"
+              + "---|" * (len(names) + 3))
         for r in rows:
             print(f"| {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | {r['balance']} | " + " | ".join(
                 " / ".join(f"{x:.2f}" for x in r["people"][q].values()) for q in names)
-                + f" | {r['worst_error']:.3f} | {r['mean_worst_error']:.3f} |")
+                + f" | {r['worst_error']:.3f} | {r['mean_worst_error']:.3f} | "
+                + " / ".join(f"{x:.3f}" for x in r["mean_radius"].values()) + " |")
     else:
         rest = sorted(set(names) - set(args.group))
         print(f"\n| weight | joint's own speed | envelope | fit {'+'.join(args.group)} -> {'+'.join(rest)} | fit "
