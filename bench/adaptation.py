@@ -35,8 +35,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 PY = sys.executable
-SHIPPED = ROOT / "edge" / "assets" / "transfusion-cmu.safetensors"
-TEACHER = ROOT / "edge" / "assets" / "transfusion-cmu-teacher.safetensors"
+# The student the adaptation starts from and is gated against: the leave-subjects-out one (fold 0), whose
+# teacher held out the CMU people the gate's CMU part is scored on (the shipped default trained on them).
+SHIPPED = ROOT / "edge" / "assets" / "crossfit" / "fold0-student-2block.safetensors"
+TEACHER = ROOT / "edge" / "assets" / "crossfit" / "fold0-teacher.safetensors"
 
 
 def step(name: str, done: Path, fresh: bool) -> bool:

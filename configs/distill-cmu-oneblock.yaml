@@ -2,8 +2,8 @@
 # trainer distill --config configs/distill-cmu-oneblock.yaml. The teacher's pairs as for the shipped
 # student (configs/distill-cmu.yaml); the student starts from the middle block of the shipped two-block student.
 # Relative paths are relative to this file, except `out`, which is relative to the current directory.
-teacher: ../edge/assets/transfusion-cmu-teacher.safetensors
-student_init: ../edge/assets/transfusion-cmu.safetensors
+teacher: ../edge/assets/crossfit/fold0-teacher.safetensors
+student_init: ../edge/assets/crossfit/fold0-student-2block.safetensors
 student_depth: 1
 data: ../../shared/data/cmu/clips.npz
 teacher_sampling:

@@ -77,14 +77,20 @@ def test_replay_source_cannot_join_a_secured_session(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml",
-                                  "distill-cmu-shallow.yaml", "distill-cell.yaml", "finetune-cell.yaml"])
+                                  "distill-cmu-shallow.yaml", "distill-cmu-oneblock.yaml", "distill-cell.yaml",
+                                  "finetune-cell.yaml", "final/train-cmu-all.yaml", "final/distill-all.yaml",
+                                  "final/distill-all-shallow.yaml"])
 def test_shipped_trainer_configs_load(name):
     from trainer.config import TrainConfig
     from trainer.distill import DistillConfig
 
-    cfg = load_yaml(ROOT / "configs" / name, DistillConfig if name.startswith("distill") else TrainConfig)
+    cfg = load_yaml(ROOT / "configs" / name, DistillConfig if Path(name).name.startswith("distill") else TrainConfig)
     if name == "train-cmu.yaml":  # the shipped model's recipe: the paper's network shape, our parameterisation
         assert cfg.model.prediction == "x0" and cfg.model.heading == "canonical" and cfg.sampling.ddim_steps == 100
+    if name == "final/train-cmu-all.yaml":  # the final model: the same recipe, nobody held out
+        fold0 = load_yaml(ROOT / "configs" / "train-cmu.yaml", TrainConfig)
+        assert cfg.model == fold0.model and cfg.optim == fold0.optim and cfg.sampling == fold0.sampling
+        assert cfg.data.validation_fraction == 0 and not cfg.data.validation_subjects
 
 
 @pytest.mark.parametrize("text, key, words", [
