@@ -45,10 +45,10 @@ ingest:                            # bounds on what arrives, checked before anyt
 
 predictor:
   checkpoint: ../edge/assets/transfusion-cmu.safetensors   # the one-step distilled two-block student (see README)
-  # checkpoint: ../edge/assets/transfusion-cmu-4block.safetensors  # four blocks: ~1.7x the call, for one or two
+  # checkpoint: ../edge/assets/transfusion-cmu-4block.safetensors  # four blocks: ~1.5x the call, for one or two
   #                                # people, ADE/FDE 5-6% better on the CMU test subjects (README)
   # checkpoint: ../edge/assets/transfusion-cmu-1block.safetensors  # one block: 0.5-0.7x the call, for more
-  #                                # people, ADE/FDE ~11% worse on the CMU test subjects (README)
+  #                                # people, ADE/FDE 11-12% worse on the CMU test subjects (README)
   # ddim_steps, sampler, temperature, guidance_scale: default to what the checkpoint records
   hypotheses: 50                   # K futures per prediction
   rate_hz: 10                      # predictions per second per track

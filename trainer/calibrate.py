@@ -134,7 +134,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     if not own and not cross_fit:
         raise ValueError(f"{checkpoint} held no clips out of its training: name the people to calibrate on "
                          "(--subjects) or the models of the same recipe that held people out (--cross-fit)")
-    sets = [held_out(c, data, meta, subjects if c is checkpoint else None, samples, seed + i, stride, batch_windows,
+    sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows,
                      max_windows, loaded, **sampling_overrides)
             for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others])) if own or i > 0]
     seen: dict[str, str] = {}
