@@ -58,8 +58,8 @@ predictor:
   # process: true                  # the model in a process of its own (its own GIL); false: in this one
   # workers: null                  # model processes sharing each call, threads // workers torch threads each;
   #                                # null: min(threads, 2). 1: one process with all `threads` (less memory)
-  # backend: torch                 # auto: the network on torch and on ONNX Runtime, the faster measured here
-  #                                # serving (0.75x torch's network on an AVX2 EPYC); or onnxruntime
+  # backend: auto                  # the network on torch and on ONNX Runtime, the faster measured here serving
+  #                                # (ONNX Runtime on AVX2 EPYCs, level on an AVX-512 Xeon); or torch, onnxruntime
   # max_batch_tracks: 8            # tracks per model call when the model is behind (one per model process otherwise)
   envelope: joint                  # radius90 holds each true joint position with the checkpoint's calibrated
                                    # probability (0.9); body: all joints of a frame at once (a larger radius)

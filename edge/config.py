@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal
 
-from .model.sampling import SamplingOverrides
+from .model.sampling import BackendName, SamplingOverrides
 from .typedconfig import ConfigError, ConfigFile, load_yaml, require
 
 KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
@@ -153,10 +153,11 @@ class SwapGateSection:
 @dataclass
 class PredictorSection(SamplingOverrides):
     """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
-    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records, and torch for
-    the backend; checked there). ``backend: auto``: the network on torch and on ONNX Runtime, the faster
-    measured on this machine serving (edge/model/backend.py)."""
+    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records; checked there).
+    ``backend: auto`` (the edge's default): the network on torch and on ONNX Runtime, the faster measured on
+    this machine serving (edge/model/backend.py); ``torch`` or ``onnxruntime`` name one."""
 
+    backend: BackendName | None = "auto"
     checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
     hypotheses: int = 20
     rate_hz: float = 10.0  # predictions per second per track

@@ -122,8 +122,8 @@ class PredictStage:
         own = ModelPool.for_config(p, wait=False) if p.process and host is None else None  # started meanwhile
         try:
             onnx = None
-            if p.process and sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
-                onnx, sampling = _export(ckpt, sampling, serving)
+            if sampling.backend in ("onnxruntime", "auto") and sampling.precision == "fp32":
+                onnx, sampling = _export(ckpt, sampling, serving)  # a swap's beside, even for this process's model
             spec = ModelSpec(ckpt, sampling, p.seed if p.seed is not None else int(time.time_ns() % 2**62), onnx)
             model = (host or own).load(spec) if p.process else InProcessModel(spec)
         except BaseException as exc:

@@ -12,7 +12,9 @@ the next prediction is the new model's. In the model process (edge/worker.py) th
 beside the serving one; the process answers one request at a time, so the load (tens of milliseconds: the
 network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export a
 process of its own made beforehand at a lower priority, edge.worker.export_beside) and a one-track warm-up
-call delay one of the serving model's calls. The old model is unloaded once the round that used it is
+call delay one of the serving model's calls. With ``backend: auto`` the new model starts on the backend each
+process measured faster for the old one (edge.worker.ModelHost.load), so that no comparison of the two
+backends runs among the first calls after the swap. The old model is unloaded once the round that used it is
 over. The tracks' filters and histories, the scheduler's state and the self-scores are not touched. A
 refused checkpoint leaves the old one serving; the reason is logged, in the status (``model_error``) and in
 the query's reply. Every prediction names its model (``model``).

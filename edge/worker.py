@@ -72,13 +72,15 @@ class ModelSpec:
     sampling: SamplingConfig
     seed: int
     onnx: bytes | None = None  # the network exported (edge.model.backend.export) for the backends that run it
+    # backend auto: the backend to serve on until measured (a swap: what the process chose for the model before)
+    start_backend: str | None = None
 
 
 class InProcessModel:
     """The model called in the calling thread (``predictor.process: false``)."""
 
     def __init__(self, spec: ModelSpec):
-        self.predictor = MotionPredictor(spec.checkpoint, spec.sampling, spec.onnx)
+        self.predictor = MotionPredictor(spec.checkpoint, spec.sampling, spec.onnx, spec.start_backend)
         self.generator = torch.Generator()
         self.generator.manual_seed(spec.seed)
 
@@ -173,8 +175,12 @@ class ModelHost:
 
     def load(self, spec: ModelSpec) -> HostedModel:
         """Build ``spec``'s model in the host; a setting the model cannot take raises as in this process
-        (ValueError; ImportError for a backend that is not installed)."""
+        (ValueError; ImportError for a backend that is not installed). With ``backend: auto``, a model loaded
+        into a process whose network already ran (a swap) starts on the backend that process measured faster,
+        so that the swap adds no comparison to the serving calls (it is measured again in its next probe)."""
         key = next(self._keys)
+        if spec.sampling.backend == "auto" and spec.start_backend is None and self.backend_in_use is not None:
+            spec = dataclasses.replace(spec, start_backend=self.backend_in_use)
         with self._lock:
             self._request(("load", key, spec))
             self._specs[key] = spec

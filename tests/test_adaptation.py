@@ -111,7 +111,16 @@ threads: 1
         s = Streamer(client, "hrc/cell1", list(data.skeleton.joint_names))
         shutil.copyfile(student, f"{serving}.new")
         os.replace(f"{serving}.new", serving)
-        s.stream({"walker": walk}, seconds=4.0)
+        # the swap exports the new network beside the serving one (backend auto: a process importing torch,
+        # seconds on a loaded machine); the person walks on until the new model has served for 2 s
+        served_since = []
+
+        def new_model_served() -> bool:
+            if app.models.swaps >= 1 and not served_since:
+                served_since.append(time.time())
+            return bool(served_since) and time.time() - served_since[0] > 2.0
+
+        s.stream({"walker": walk}, seconds=60.0, until=new_model_served)
         time.sleep(0.3)
         from edge import messages
 

@@ -79,7 +79,9 @@ def test_replay_source_cannot_join_a_secured_session(tmp_path):
 @pytest.mark.parametrize("name", ["train-cmu.yaml", "train-h36m.yaml", "train-humaneva.yaml", "distill-cmu.yaml",
                                   "distill-cmu-shallow.yaml", "distill-cmu-oneblock.yaml", "distill-cell.yaml",
                                   "finetune-cell.yaml", "final/train-cmu-all.yaml", "final/distill-all.yaml",
-                                  "final/distill-all-shallow.yaml"])
+                                  "final/distill-all-shallow.yaml", "crossfit/train-cmu-fold1.yaml",
+                                  "crossfit/train-cmu-fold2.yaml", "crossfit/distill-fold2.yaml",
+                                  "crossfit/distill-fold2-shallow.yaml"])
 def test_shipped_trainer_configs_load(name):
     from trainer.config import TrainConfig
     from trainer.distill import DistillConfig
@@ -91,6 +93,27 @@ def test_shipped_trainer_configs_load(name):
         fold0 = load_yaml(ROOT / "configs" / "train-cmu.yaml", TrainConfig)
         assert cfg.model == fold0.model and cfg.optim == fold0.optim and cfg.sampling == fold0.sampling
         assert cfg.data.validation_fraction == 0 and not cfg.data.validation_subjects
+
+
+def test_the_calibration_folds_hold_out_every_training_person_once():
+    """The cross-fitted calibration (trainer calibrate --cross-fit): fold 0 (configs/train-cmu.yaml) and the
+    folds of configs/crossfit/ are the same recipe, each holding out people no other fold holds out, and together
+    every person the final teacher trained on, so that each is scored by a model that never saw them."""
+    import ast
+
+    from edge.model.checkpoint import load_checkpoint
+    from trainer.config import TrainConfig
+
+    fold0 = load_yaml(ROOT / "configs" / "train-cmu.yaml", TrainConfig)
+    folds = [fold0] + [load_yaml(p, TrainConfig) for p in sorted((ROOT / "configs" / "crossfit").glob("train-*.yaml"))]
+    assert len(folds) == 3
+    held = [set(f.data.validation_subjects) for f in folds]
+    for f in folds[1:]:
+        assert f.model == fold0.model and f.optim == fold0.optim and f.sampling == fold0.sampling
+    assert sum(len(h) for h in held) == len(set().union(*held)), held  # nobody in two folds
+    final = load_checkpoint(ROOT / "edge" / "assets" / "transfusion-cmu-teacher.safetensors")
+    trained = final.info["train_subjects"]
+    assert set().union(*held) == set(ast.literal_eval(trained) if isinstance(trained, str) else trained)
 
 
 @pytest.mark.parametrize("text, key, words", [
@@ -112,12 +135,13 @@ def test_predictor_sampling_keys_are_overrides_for_the_checkpoint():
         info = {"sampling": {"ddim_steps": 20, "temperature": 0.8}}
 
     cfg = load_config(CELL)
-    assert cfg.predictor.values() == {}  # every sampling key left out: the checkpoint's own
+    # every sampling key left out: the checkpoint's own, and the edge's backend (auto: the faster here)
+    assert cfg.predictor.values() == {"backend": "auto"}
     cfg.predictor.ddim_steps = 5
     sampling = SamplingConfig.for_checkpoint(Recorded, cfg.predictor)
-    assert (sampling.ddim_steps, sampling.temperature, sampling.backend) == (5, 0.8, "torch")
+    assert (sampling.ddim_steps, sampling.temperature, sampling.backend) == (5, 0.8, "auto")
     same = SamplingConfig.for_checkpoint(Recorded, ddim_steps=5, sampler=None, guidance_scale=None, precision=None,
-                                         warm_start_step=None, temperature=None)
+                                         warm_start_step=None, temperature=None, backend="auto")
     assert same == sampling
 
 

@@ -282,6 +282,29 @@ def test_backend_auto_serves_the_one_measured_faster_and_follows_the_machine_whe
         assert a.calls == calls
 
 
+def test_backend_auto_told_where_to_start_serves_there_until_its_first_probe():
+    """A swap's model (edge.worker.ModelHost.load) starts on the backend its process chose before: no pairs of
+    calls until ``PROBE_S`` has passed, then the probe measures both and may hand the calls over."""
+    from edge.model.backend import FasterNetwork
+
+    net = TransFusion(small())
+    slow_a, slow_b = [0.0], [0.02]
+    a, b = _Slowed(net, slow_a), _Slowed(net, slow_b)
+    now = [0.0]
+    with pytest.raises(ValueError, match="start must be one of"):
+        FasterNetwork({"a": a, "b": b}, start="c")
+    auto = FasterNetwork({"a": a, "b": b}, clock=lambda: now[0], start="b")
+    x, cond = torch.randn(4, 8, 12), net.embed_observation(torch.randn(1, 8, 12))
+    with torch.no_grad():
+        for _ in range(3 * auto.TRIALS):
+            auto(x, torch.tensor([5]), cond)
+        assert (auto.choice, a.calls) == ("b", 0)  # the slower one serves: it was told so, and is not measured yet
+        now[0] += auto.PROBE_S
+        for _ in range(2 * auto.PROBE_PAIRS + 2):
+            auto(x, torch.tensor([5]), cond)
+    assert auto.choice == "a" and auto.changes == 1 and a.calls > 0
+
+
 def test_backend_auto_without_onnx_runtime_is_torch_and_onnxruntime_is_refused(tiny_checkpoint, monkeypatch):
     """Where ONNX Runtime is not installed (made so here: the one fault this test cannot cause otherwise),
     ``auto`` runs torch and says so; ``onnxruntime`` is an error naming what is missing."""

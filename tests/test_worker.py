@@ -106,10 +106,20 @@ def test_a_hosted_model_runs_the_network_exported_here_and_says_which_backend_se
     wrong = host.load(dataclasses.replace(spec, seed=8, onnx=export(other)))
     right = InProcessModel(dataclasses.replace(spec, seed=8, sampling=SamplingConfig.for_checkpoint(ckpt)))
     assert not np.allclose(wrong(window, 6)[0], right(window, 6)[0], atol=1e-3)  # its bytes, not an export there
-    auto = host.load(dataclasses.replace(spec, seed=9, sampling=SamplingConfig.for_checkpoint(ckpt, backend="auto")))
-    for _ in range(2 * FasterNetwork.TRIALS):  # the first comparison: pairs of calls, one on each backend
-        auto(window, 6)
-    assert host.backend_in_use in ("torch", "onnxruntime") and "pairs of calls side by side" in host.backend_note
+    # a model of backend auto loaded where a network already ran (a swap) starts on that process's backend,
+    # measured again at its first probe: the swap adds no comparison to the serving calls
+    auto_spec = dataclasses.replace(spec, seed=9, sampling=SamplingConfig.for_checkpoint(ckpt, backend="auto"))
+    auto = host.load(auto_spec)
+    auto(window, 6)
+    assert host.backend_in_use == "onnxruntime" and "the model it replaced" in host.backend_note
+    fresh = host.load(dataclasses.replace(auto_spec, start_backend="torch"))  # told, not inherited
+    fresh(window, 6)
+    assert host.backend_in_use == "torch"
+    measured = InProcessModel(auto_spec)  # a process where nothing ran yet: the first calls compare the two
+    for _ in range(2 * FasterNetwork.TRIALS):
+        measured(window, 6)
+    assert measured.predictor.backend_in_use in ("torch", "onnxruntime")
+    assert "pairs of calls side by side" in measured.predictor.net.net.note
 
 
 def test_a_setting_the_model_cannot_take_is_refused_as_in_this_process(host, tiny_checkpoint):

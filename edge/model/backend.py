@@ -1,6 +1,6 @@
 """Where the network runs: eager torch, the same weights exported to ONNX and run by ONNX Runtime
-(``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``;
-torch is the default). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
+(``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``, the
+edge's default; ``trainer eval`` and the benches run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
 tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
 Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
@@ -97,14 +97,19 @@ class FasterNetwork(torch.nn.Module):
     (another load, a throttled clock) is followed, for a few calls on the slower backend a minute. A
     backend's first call of a number of samples is not timed (ONNX Runtime plans its memory for a new shape
     then). :attr:`choice` is the serving backend (None until the first comparison ends), :attr:`note` what
-    it was chosen on, :attr:`changes` the switches after the first choice."""
+    it was chosen on, :attr:`changes` the switches after the first choice.
+
+    ``start``: the backend to serve on from the first call, as if already chosen (a model swapped into a
+    model process starts on what that process measured for the model it replaces, so that a swap adds no
+    comparison, and none of its first calls, to the serving calls; it is measured again after ``PROBE_S``)."""
 
     TRIALS = 15
     PROBE_PAIRS = 5
     PROBE_S = 30.0
     MARGIN = 0.95
 
-    def __init__(self, nets: dict[str, torch.nn.Module], clock=time.monotonic, timer=time.perf_counter):
+    def __init__(self, nets: dict[str, torch.nn.Module], clock=time.monotonic, timer=time.perf_counter,
+                 start: str | None = None):
         super().__init__()
         if len(nets) != 2:
             raise ValueError(f"FasterNetwork compares two backends, got {list(nets)}")
@@ -120,6 +125,12 @@ class FasterNetwork(torch.nn.Module):
         self._half: dict[int, tuple[str, float]] = {}  # samples -> the first call of a pair under way
         self._opens = 0  # which backend opens the next pair
         self._seen: set[tuple[str, int]] = set()  # (backend, samples) called before
+        if start is not None:
+            if start not in self.names:
+                raise ValueError(f"start must be one of {self.names}, got {start!r}")
+            self.choice = self._serving = start
+            self.note = "the choice of the model it replaced, measured again within a probe period"
+            self._comparing, self._probe_at = False, self._clock() + self.PROBE_S
 
     def embed_observation(self, *args, **kwargs):
         return self.nets[self.names[0]].embed_observation(*args, **kwargs)

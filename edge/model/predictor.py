@@ -23,16 +23,19 @@ log = logging.getLogger(__name__)
 
 
 class MotionPredictor:
-    def __init__(self, ckpt: Checkpoint, sampling: SamplingConfig | None = None, onnx: bytes | None = None):
+    def __init__(self, ckpt: Checkpoint, sampling: SamplingConfig | None = None, onnx: bytes | None = None,
+                 start_backend: str | None = None):
         """``onnx``: the network exported already (:func:`edge.model.backend.export`) for the backends that
-        run it; none: exported here when they do."""
+        run it; none: exported here when they do. ``start_backend``: with ``backend: auto``, the backend to
+        serve on until it is measured (:class:`~edge.model.backend.FasterNetwork`'s ``start``)."""
         self.ckpt = ckpt
         self.cfg = ckpt.model
         self.sampling = sampling or SamplingConfig.for_checkpoint(ckpt)
         if self.sampling.warm_start_step >= self.cfg.diffusion_steps:
             raise ValueError(f"warm_start_step must be below the model's {self.cfg.diffusion_steps} diffusion steps, "
                              f"got {self.sampling.warm_start_step}")
-        self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend, onnx))
+        self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend, onnx,
+                                     start_backend))
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
@@ -130,7 +133,7 @@ class MotionPredictor:
 
 
 def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
-             onnx: bytes | None = None) -> torch.nn.Module:
+             onnx: bytes | None = None, start_backend: str | None = None) -> torch.nn.Module:
     if backend in ("onnxruntime", "auto") and precision == "fp32":
         try:
             exported = OnnxRuntimeNetwork(net, torch.get_num_threads(), onnx)
@@ -139,7 +142,9 @@ def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
                 raise
             log.info("backend auto: %s, so the network runs on torch", exc)
         else:
-            return exported if backend == "onnxruntime" else FasterNetwork({"torch": net, "onnxruntime": exported})
+            if backend == "onnxruntime":
+                return exported
+            return FasterNetwork({"torch": net, "onnxruntime": exported}, start=start_backend)
     elif backend == "onnxruntime":
         raise ValueError(f"backend onnxruntime runs fp32 only, got precision {precision}")
     # auto at another precision: torch (ONNX Runtime would compute another thing, in fp32)
