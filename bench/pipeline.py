@@ -213,6 +213,7 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
     """p50 ms of ``PredictStage.run`` alone (from this process, the predictor's config: its model in its own
     process by default, as in the pipeline) per batch of tracks."""
     from edge.config import load_config
+    from edge.model.backend import FasterNetwork
     from edge.predict import PredictionJob, PredictStage
     from edge.replay import load_npz_clips
 
@@ -228,6 +229,8 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
     for b in sorted(set(batches)):
         jobs = [PredictionJob(f"t{i}", 0.0, clip[10 * i: 10 * i + h]) for i in range(b)]
         stage.warm_up(b)
+        for _ in range(2 * FasterNetwork.TRIALS + 4):  # backend auto: its first comparison done before timing
+            stage.run(jobs)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()

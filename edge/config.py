@@ -153,7 +153,8 @@ class SwapGateSection:
 @dataclass
 class PredictorSection(SamplingOverrides):
     """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
-    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records; checked there).
+    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records, torch for the
+    backend, which no checkpoint records; checked there).
     ``backend: auto`` (the edge's default): the network on torch and on ONNX Runtime, the faster measured on
     this machine serving (edge/model/backend.py); ``torch`` or ``onnxruntime`` name one."""
 

@@ -25,10 +25,12 @@ log = logging.getLogger(__name__)
 
 
 def _export(ckpt: Checkpoint, sampling: SamplingConfig, beside: bool) -> tuple[bytes | None, SamplingConfig]:
-    """The network exported to ONNX for the model processes to open (edge.model.backend): here at start-up,
-    while they start; ``beside`` (a predictor serving: a swap) in a process of its own at a lower priority,
-    since the export's Python would hold this process's GIL for its duration. ``auto`` without ONNX Runtime
-    or its exporter installed is ``torch``."""
+    """The network exported to ONNX for the model (in its processes, or in this one) to open
+    (edge.model.backend): here at start-up, while the processes start; ``beside`` (a predictor serving: a
+    swap) in a process of its own at a lower priority, since the export's Python would hold this process's
+    GIL for its duration. ``auto`` without ONNX Runtime or its exporter installed, or whose export fails
+    (an operator the exporter cannot take, the export's process failing), is ``torch``, with the reason
+    logged; ``onnxruntime`` raises."""
     try:
         import onnxruntime  # noqa: F401  (the processes need it; the exporter needs onnx)
 
@@ -40,6 +42,12 @@ def _export(ckpt: Checkpoint, sampling: SamplingConfig, beside: bool) -> tuple[b
         if sampling.backend == "onnxruntime":
             raise  # the caller's configuration error, as for a model process that cannot import it
         log.info("backend auto: %s, so the network runs on torch", exc)
+        return None, dataclasses.replace(sampling, backend="torch")
+    except Exception as exc:  # auto is the default: a failed export costs the faster backend, not the predictor
+        if sampling.backend == "onnxruntime":
+            raise
+        log.warning("backend auto: the ONNX export failed (%s: %s), so the network runs on torch",
+                    type(exc).__name__, exc)
         return None, dataclasses.replace(sampling, backend="torch")
     log.info("network exported to ONNX in %.1f s (backend %s)", time.perf_counter() - t0, sampling.backend)
     return onnx, sampling

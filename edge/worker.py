@@ -268,9 +268,11 @@ class ModelHost:
                 log.warning("model process ended (exit code %s): starting it again with its %d models", code,
                             len(self._specs))
                 self._start()
+                # a new process has measured nothing: no backend is inherited (backend auto compares afresh)
+                self.backend_in_use, self.backend_note = None, ""
                 for key, spec in self._specs.items():
-                    self._exchange(("load", key, dataclasses.replace(spec, seed=spec.seed + self.restarts)),
-                                   reload=True)
+                    self._exchange(("load", key, dataclasses.replace(spec, seed=spec.seed + self.restarts,
+                                                                     start_backend=None)), reload=True)
             return self._exchange(request)
         except _Answered as answered:
             raise answered.error from None

@@ -128,6 +128,20 @@ def test_sampling_errors_name_the_predictor_key(tmp_path, text, key, words):
     assert f"'{key}'" in str(info.value) and words in str(info.value), str(info.value)
 
 
+@pytest.mark.parametrize("value, backend", [("", "auto"), ("  backend: torch\n", "torch"),
+                                            ("  backend: null\n", "torch"), ("  backend: onnxruntime\n", "onnxruntime")])
+def test_the_edge_backend_is_auto_unless_the_cell_names_one(tmp_path, value, backend):
+    """The edge's default backend is auto; a cell names torch or onnxruntime; null is what the checkpoint
+    records, and no checkpoint records a backend: torch."""
+    from edge.model.checkpoint import load_checkpoint
+    from edge.model.predictor import SamplingConfig
+
+    shipped = ROOT / "edge" / "assets" / "transfusion-cmu.safetensors"
+    cfg = load_config(write(tmp_path, f"source:\n  kind: zenoh\npredictor:\n  checkpoint: {shipped}\n" + value))
+    ckpt = load_checkpoint(shipped)
+    assert SamplingConfig.for_checkpoint(ckpt, cfg.predictor).backend == backend
+
+
 def test_predictor_sampling_keys_are_overrides_for_the_checkpoint():
     from edge.model.predictor import SamplingConfig
 

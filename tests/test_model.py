@@ -1,3 +1,4 @@
+import logging
 import time
 
 import numpy as np
@@ -295,6 +296,7 @@ def test_backend_auto_told_where_to_start_serves_there_until_its_first_probe():
         FasterNetwork({"a": a, "b": b}, start="c")
     auto = FasterNetwork({"a": a, "b": b}, clock=lambda: now[0], start="b")
     x, cond = torch.randn(4, 8, 12), net.embed_observation(torch.randn(1, 8, 12))
+    now[0] += 2 * auto.PROBE_S  # a swap's gate ran long between the load and the first call: no probe is due yet
     with torch.no_grad():
         for _ in range(3 * auto.TRIALS):
             auto(x, torch.tensor([5]), cond)
@@ -316,6 +318,19 @@ def test_backend_auto_without_onnx_runtime_is_torch_and_onnxruntime_is_refused(t
     assert isinstance(auto.net.net, TransFusion) and auto.backend_in_use == "torch"
     with pytest.raises(ImportError, match="onnxruntime"):
         MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"))
+
+
+def test_backend_auto_whose_onnx_runtime_session_fails_runs_torch_and_onnxruntime_raises(tiny_checkpoint, caplog):
+    """``auto`` is the edge's default, so an ONNX Runtime that cannot open the export (here a real one, handed
+    bytes that are no ONNX model) costs the faster backend, not the predictor: torch, with the reason logged;
+    the explicit ``onnxruntime`` is an error."""
+    ckpt = load_checkpoint(tiny_checkpoint)
+    with caplog.at_level(logging.WARNING, logger="edge.model.predictor"):
+        auto = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="auto"), onnx=b"not an onnx model")
+    assert isinstance(auto.net.net, TransFusion) and auto.backend_in_use == "torch"
+    assert "ONNX Runtime failed" in caplog.text
+    with pytest.raises(Exception):
+        MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"), onnx=b"not an onnx model")
 
 
 def test_the_network_called_in_chunks_predicts_what_one_call_predicts(tiny_checkpoint):

@@ -1,6 +1,7 @@
 """Where the network runs: eager torch, the same weights exported to ONNX and run by ONNX Runtime
 (``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``, the
-edge's default; ``trainer eval`` and the benches run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
+edge's default, so also in ``bench/pipeline.py`` and ``bench/calibration.py``, which run edge-predict;
+``trainer eval`` and ``bench/predict.py`` run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
 tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
 Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
@@ -13,8 +14,9 @@ The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process
 ad hoc; nothing written to disk) is made where it costs no prediction: ``edge-predict`` makes it in its own
 process at start-up, while the model processes start, and for a swap in a process of its own at a lower
 priority (``edge.worker.export_beside``), and hands the bytes to the model processes, which only open a
-session on them (~0.07 s). In a process that runs the model itself (``predictor.process:
-false``, ``trainer eval --backend``) the export is made there, holding that process's GIL for its duration.
+session on them (~0.07 s); with ``predictor.process: false`` edge-predict exports the same way and hands
+the bytes to its own model (a swap's export beside it too). ``trainer eval --backend`` exports in its own
+process, holding its GIL for the export's duration.
 The batch axis is dynamic, so one session serves every number of tracks per call.
 """
 
@@ -130,12 +132,15 @@ class FasterNetwork(torch.nn.Module):
                 raise ValueError(f"start must be one of {self.names}, got {start!r}")
             self.choice = self._serving = start
             self.note = "the choice of the model it replaced, measured again within a probe period"
-            self._comparing, self._probe_at = False, self._clock() + self.PROBE_S
+            self._comparing = False  # the probe is due PROBE_S after the first call (a swap's gate may run long)
+        self._first_call = start is not None
 
     def embed_observation(self, *args, **kwargs):
         return self.nets[self.names[0]].embed_observation(*args, **kwargs)
 
     def forward(self, x_t, t, condition):
+        if self._first_call:
+            self._first_call, self._probe_at = False, self._clock() + self.PROBE_S
         key = len(x_t)
         name = self._next(key)
         t0 = self._timer()

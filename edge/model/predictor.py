@@ -141,6 +141,11 @@ def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
             if backend == "onnxruntime":
                 raise
             log.info("backend auto: %s, so the network runs on torch", exc)
+        except Exception as exc:  # an ONNX Runtime session that will not open: auto serves on torch
+            if backend == "onnxruntime":
+                raise
+            log.warning("backend auto: ONNX Runtime failed (%s: %s), so the network runs on torch",
+                        type(exc).__name__, exc)
         else:
             if backend == "onnxruntime":
                 return exported
