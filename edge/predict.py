@@ -38,16 +38,12 @@ def _export(ckpt: Checkpoint, sampling: SamplingConfig, beside: bool) -> tuple[b
 
         t0 = time.perf_counter()
         onnx = export_beside(ckpt) if beside else export(ckpt.build())
-    except ImportError as exc:
-        if sampling.backend == "onnxruntime":
-            raise  # the caller's configuration error, as for a model process that cannot import it
-        log.info("backend auto: %s, so the network runs on torch", exc)
-        return None, dataclasses.replace(sampling, backend="torch")
     except Exception as exc:  # auto is the default: a failed export costs the faster backend, not the predictor
         if sampling.backend == "onnxruntime":
-            raise
-        log.warning("backend auto: the ONNX export failed (%s: %s), so the network runs on torch",
-                    type(exc).__name__, exc)
+            raise  # the caller's configuration error (ImportError), as for a model process that cannot import it
+        missing = isinstance(exc, ImportError)
+        log.log(logging.INFO if missing else logging.WARNING, "backend auto: %s, so the network runs on torch",
+                exc if missing else f"the ONNX export failed ({type(exc).__name__}: {exc})")
         return None, dataclasses.replace(sampling, backend="torch")
     log.info("network exported to ONNX in %.1f s (backend %s)", time.perf_counter() - t0, sampling.backend)
     return onnx, sampling

@@ -132,15 +132,15 @@ class FasterNetwork(torch.nn.Module):
                 raise ValueError(f"start must be one of {self.names}, got {start!r}")
             self.choice = self._serving = start
             self.note = "the choice of the model it replaced, measured again within a probe period"
-            self._comparing = False  # the probe is due PROBE_S after the first call (a swap's gate may run long)
-        self._first_call = start is not None
+            # the probe is due PROBE_S after the first call, not the load (a swap's gate may run long): None
+            self._comparing, self._probe_at = False, None
 
     def embed_observation(self, *args, **kwargs):
         return self.nets[self.names[0]].embed_observation(*args, **kwargs)
 
     def forward(self, x_t, t, condition):
-        if self._first_call:
-            self._first_call, self._probe_at = False, self._clock() + self.PROBE_S
+        if self._probe_at is None:
+            self._probe_at = self._clock() + self.PROBE_S
         key = len(x_t)
         name = self._next(key)
         t0 = self._timer()

@@ -137,15 +137,12 @@ def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
     if backend in ("onnxruntime", "auto") and precision == "fp32":
         try:
             exported = OnnxRuntimeNetwork(net, torch.get_num_threads(), onnx)
-        except ImportError as exc:
+        except Exception as exc:  # not installed, or a session that will not open: auto serves on torch
             if backend == "onnxruntime":
                 raise
-            log.info("backend auto: %s, so the network runs on torch", exc)
-        except Exception as exc:  # an ONNX Runtime session that will not open: auto serves on torch
-            if backend == "onnxruntime":
-                raise
-            log.warning("backend auto: ONNX Runtime failed (%s: %s), so the network runs on torch",
-                        type(exc).__name__, exc)
+            missing = isinstance(exc, ImportError)
+            log.log(logging.INFO if missing else logging.WARNING, "backend auto: %s, so the network runs on torch",
+                    exc if missing else f"ONNX Runtime failed ({type(exc).__name__}: {exc})")
         else:
             if backend == "onnxruntime":
                 return exported
