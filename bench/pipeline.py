@@ -9,9 +9,18 @@ one, like a robot would. Reports per track count:
 - the achieved prediction rate per track (while tracked: the replay's 1 s pauses between clips are left
   out) for the slowest and the fastest track, and the predictor's ``keeping_up``;
 - capture-time-to-prediction latency p50/p99 (the prediction's stamp is the capture time of the newest
-  frame it used; latency = arrival here minus that stamp, so it includes Zenoh transport both ways);
+  frame it used; latency = arrival here minus that stamp, so it includes Zenoh transport both ways) of
+  the predictions made while their person's input flowed. A
+  prediction whose frame was the last before a pause of the input (the replay's 1 s between clips: no
+  newer frame for over 2.5 input periods among those edge-predict accepted, read from its recording) was
+  made from the newest frame there was, which was already up to a prediction period old when its round
+  began (a stopped input, not the predictor's delay). Those are counted and their latency is reported
+  apart (``after_pause``), not left out unsaid (with ``--no-recording`` none is told apart);
 - the model call's time inside the pipeline (p50, and tracks per call) against the same call with the
-  same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config);
+  same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config),
+  back to back and at the pipeline's own call rate (the calls per second the row made, the idle between
+  them kept: on the machines measured a call after ~80 ms of idle took 1.2-1.6x a back-to-back one, with
+  nothing else running);
 - the CPU each of the predictor's threads used over the measured seconds (% of one core), its resident
   memory and peak (with its model process: the sum of each process's), and whether any valid frame was lost
   (frames published vs frames accepted).
@@ -24,6 +33,7 @@ import collections
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -161,21 +171,28 @@ log: {{status_line: false}}
     # backend auto: what each model process measured and chose (edge.worker logs each choice)
     backends = [line.split("runs its network on ", 1)[1] for line in edge_out.splitlines()
                 if "runs its network on " in line]
+    # the pool's process count (edge.worker.PooledModel logs each count's first time) and torch's threads
+    adapted = [line.split("] ", 1)[-1] for line in edge_out.splitlines() if "from now" in line]
     for s in subs:
         s.undeclare()
     session.close()
 
     snap = json.loads(health[0]) if health else {}
     by_track: dict[str, list[float]] = collections.defaultdict(list)
-    lat, at_send = [], []
+    lat, at_send, paused = [], [], []
+    inputs = None if args.no_recording else input_stamps(tmp / "rec")
     for t, key, payload, att in preds:
         if t0 <= t <= t1:
+            track = key.rsplit("/", 1)[-1]
             captured = messages.seconds(messages.decode(payload, messages.PREDICTION).header.stamp)
+            by_track[track].append(t)
+            if inputs is not None and after_pause(inputs.get(track), captured, args.input_rate):
+                paused.append(t - captured)
+                continue
             lat.append(t - captured)
             sent = messages.Attachment.decode(att)
             at_send.append(messages.from_ns(sent.source_timestamp) - captured if sent else np.nan)
-            by_track[key.rsplit("/", 1)[-1]].append(t)
-    lat, at_send = np.array(lat) * 1e3, np.array(at_send) * 1e3
+    lat, at_send, paused = np.array(lat) * 1e3, np.array(at_send) * 1e3, np.array(paused) * 1e3
     rates = {k: rate_while_tracked(v) for k, v in by_track.items() if len(v) > 1}
     last = messages.decode(status[-1], messages.PREDICTOR_STATUS) if status else None
     published = int(replay_out.strip().split("published ")[-1].split()[0]) if "published" in replay_out else -1
@@ -189,6 +206,9 @@ log: {{status_line: false}}
         "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "latency_max_ms": float(lat.max()) if len(lat) else float("nan"),
+        # made from the last frame before a pause of the input (left out of the latency above)
+        "after_pause": None if inputs is None else {
+            "predictions": int(len(paused)), "latency_max_ms": float(paused.max()) if len(paused) else None},
         # the same up to the predictor's put (its attachment's source timestamp): the rest is Zenoh and this process
         "at_send_p50_ms": float(np.nanpercentile(at_send, 50)) if len(lat) else float("nan"),
         "at_send_p99_ms": float(np.nanpercentile(at_send, 99)) if len(lat) else float("nan"),
@@ -198,7 +218,33 @@ log: {{status_line: false}}
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
         "network_backends": backends,
+        "calls_per_s": (len(lat) + len(paused)) / (t1 - t0) / max(1.0, snap.get("batch_tracks_mean") or 1.0), "adapted": adapted,
     }
+
+
+def input_stamps(folder: Path) -> dict[str, np.ndarray]:
+    """Per track, the capture stamps (s, sorted) of the input frames edge-predict accepted, read from its
+    recording (every accepted frame is recorded byte for byte: CDR, the header's sec int32 and nanosec
+    uint32 after the 4-byte encapsulation)."""
+    from mcap.reader import make_reader
+
+    stamps = collections.defaultdict(list)
+    for path in sorted(folder.glob("**/*.mcap")):
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages():
+                if "/skeleton/" in channel.topic and len(message.data) >= 12:
+                    sec, nanosec = struct.unpack_from("<iI", message.data, 4)
+                    stamps[channel.topic.rsplit("/", 1)[-1]].append(sec + nanosec * 1e-9)
+    return {k: np.sort(v) for k, v in stamps.items()}
+
+
+def after_pause(stamps: np.ndarray | None, captured: float, input_rate: float, periods: float = 2.5) -> bool:
+    """Whether the frame stamped ``captured`` was the last before a pause of its input: no frame among
+    ``stamps`` (the track's input, sorted) within ``periods`` input periods after it."""
+    if stamps is None or not len(stamps):
+        return False
+    i = int(np.searchsorted(stamps, captured + 1e-6))
+    return i == len(stamps) or stamps[i] - captured > periods / input_rate
 
 
 def rate_while_tracked(stamps: list[float], longer_than: float = 1.2) -> float:
@@ -209,9 +255,11 @@ def rate_while_tracked(stamps: list[float], longer_than: float = 1.2) -> float:
     return float((gaps <= longer_than).sum() / span) if span > 0 else float("nan")
 
 
-def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
-    """p50 ms of ``PredictStage.run`` alone (from this process, the predictor's config: its model in its own
-    process by default, as in the pipeline) per batch of tracks."""
+def isolated(args, rows: list[dict], repeats: int = 60) -> list[dict[str, float]]:
+    """Per row: p50 ms of ``PredictStage.run`` alone (from this process, the predictor's config: its model in
+    its own process by default, as in the pipeline) on the row's tracks per call, back to back and at the
+    row's calls per second (each call started a period after the one before, or at once when that one ran
+    longer)."""
     from edge.config import load_config
     from edge.model.backend import FasterNetwork
     from edge.predict import PredictionJob, PredictStage
@@ -225,37 +273,51 @@ def isolated(args, batches: list[int], repeats: int = 30) -> dict[int, float]:
         stage = PredictStage.from_config(load_config(cfg_file))
     clip = load_npz_clips(ROOT / "edge/assets/demo_clips.npz", "S02")[0][0]  # 50 Hz, the model's frame
     h = stage.checkpoint.model.observed
-    out = {}
-    for b in sorted(set(batches)):
-        jobs = [PredictionJob(f"t{i}", 0.0, clip[10 * i: 10 * i + h]) for i in range(b)]
-        stage.warm_up(b)
-        for _ in range(2 * FasterNetwork.TRIALS + 4):  # backend auto: its first comparison done before timing
-            stage.run(jobs)
-        times = []
+
+    def timed(jobs, period: float) -> float:
+        times, start = [], time.perf_counter()
         for _ in range(repeats):
             t0 = time.perf_counter()
             stage.run(jobs)
             times.append(time.perf_counter() - t0)
-        out[b] = float(np.percentile(times, 50) * 1e3)
+            start = max(start + period, time.perf_counter())
+            time.sleep(max(0.0, start - time.perf_counter()))
+        return float(np.percentile(times, 50) * 1e3)
+
+    out, back_to_back = [], {}
+    for r in rows:
+        b = max(1, round(r["batch_tracks_mean"] or 1))
+        jobs = [PredictionJob(f"t{i}", 0.0, clip[10 * i: 10 * i + h]) for i in range(b)]
+        if b not in back_to_back:
+            stage.warm_up(b)
+            for _ in range(2 * FasterNetwork.TRIALS + 4):  # backend auto: its first comparison done before timing
+                stage.run(jobs)
+            back_to_back[b] = timed(jobs, 0.0)
+        period = 1.0 / r["calls_per_s"] if r.get("calls_per_s") else 0.0
+        out.append({"back_to_back_ms": back_to_back[b], "paced_ms": timed(jobs, period), "period_ms": period * 1e3})
     stage.close()
     return out
 
 
-def table(rows: list[dict], alone: dict[int, float]) -> str:
+def table(rows: list[dict], alone: list[dict[str, float]]) -> str:
     head = ["tracks", "pred/s per track (min-max)", "keeping up", "latency p50 / p99 ms", "at the put p50 / p99",
-            "model call in pipeline p50 (tracks/call)", "same call alone p50", "ratio", "CPU % by thread",
+            "after a pause of the input (n, max ms)", "model call in pipeline p50 (tracks/call)",
+            "same call alone p50: back to back / at the row's call rate", "ratio to each", "CPU % by thread",
             "RSS / peak MB", "valid frames lost"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        b = max(1, round(r["batch_tracks_mean"] or 1))
-        solo = alone.get(b, float("nan"))
+    for r, solo in zip(rows, alone):
         cpu = ", ".join(f"{k.removeprefix('edge-')} {v:.0f}" for k, v in r["cpu_percent"].items() if v >= 1)
+        paused = r["after_pause"]
         lines.append("| " + " | ".join([
             str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
             "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
             f"{r['at_send_p50_ms']:.0f} / {r['at_send_p99_ms']:.0f}",
-            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})", f"{solo:.1f}",
-            f"{r['compute_p50_ms'] / solo:.2f}x", cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
+            "not told apart" if paused is None else
+            f"{paused['predictions']}" + (f", {paused['latency_max_ms']:.0f}" if paused["predictions"] else ""),
+            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})",
+            f"{solo['back_to_back_ms']:.1f} / {solo['paced_ms']:.1f} (every {solo['period_ms']:.0f} ms)",
+            f"{r['compute_p50_ms'] / solo['back_to_back_ms']:.2f}x / {r['compute_p50_ms'] / solo['paced_ms']:.2f}x",
+            cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
             f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")
     return "\n".join(lines)
 
@@ -280,7 +342,7 @@ def main(argv=None) -> int:
         print(f"{n} tracks ...", file=sys.stderr, flush=True)
         rows.append(run_once(args, n))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    alone = isolated(args, [max(1, round(r["batch_tracks_mean"] or 1)) for r in rows])
+    alone = isolated(args, rows)
     print(table(rows, alone))
     print(f"\n{args.hypotheses} hypotheses x 2 s, {args.rate:g} predictions/s per track asked, {args.input_rate:g} Hz "
           f"per person in, {args.seconds:g} s measured per row after {args.warmup:g} s, {os.cpu_count()} CPUs; "

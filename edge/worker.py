@@ -2,7 +2,8 @@
 
 Both are callables ``model(observed [B, H, J, 3], hypotheses, previous, shift) -> (hypotheses [B, K, F, J, 3],
 mean [B, F, J, 3], spread [B, F, J])`` in the model's frame (``spread``: the radius holding 90% of the
-hypotheses, which the envelope calibrates), so :class:`~edge.predict.PredictStage` cannot tell them apart.
+hypotheses, which the envelope calibrates), so :class:`~edge.predict.PredictStage` cannot tell them apart
+(``envelope=False``: mean and spread None, for a shard whose caller takes the envelope of the joined set).
 
 The hypotheses (~1 MB per person) come back through a file in shared memory that both processes map (its
 name is removed as soon as both have it open), the rest through the pipe; writing a megabyte into a pipe
@@ -84,9 +85,10 @@ class InProcessModel:
         self.generator = torch.Generator()
         self.generator.manual_seed(spec.seed)
 
-    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0,
+                 envelope: bool = True):
         hyps = self.predictor.predict(observed, hypotheses, self.generator, previous=previous, shift=shift)
-        return (hyps, *spread(hyps))
+        return (hyps, *spread(hyps)) if envelope else (hyps, None, None)
 
     def close(self) -> None:
         pass
@@ -186,10 +188,10 @@ class ModelHost:
             self._specs[key] = spec
         return HostedModel(self, key)
 
-    def call(self, key: int, observed: np.ndarray, hypotheses: int, previous, shift):
+    def call(self, key: int, observed: np.ndarray, hypotheses: int, previous, shift, envelope: bool = True):
         with self._lock:
             hyps, *rest = self._request(("call", key, np.ascontiguousarray(observed, np.float32), hypotheses,
-                                         previous, shift))
+                                         previous, shift, envelope))
             if isinstance(hyps, _InBuffer):  # copied out before the next call writes over it
                 hyps = np.frombuffer(self._buffer, hyps.dtype, int(np.prod(hyps.shape))).reshape(hyps.shape).copy()
                 self.shared_replies += 1
@@ -439,11 +441,12 @@ class PooledModel:
     def processes_in_use(self) -> int:
         return self.tuner.current
 
-    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0,
+                 envelope: bool = True):
         shape = (len(observed), hypotheses)
         n = self.tuner.choose(shape)
         t0 = time.perf_counter()
-        out = self._cut(self.models[:n], observed, hypotheses, previous, shift)
+        out = self._cut(self.models[:n], observed, hypotheses, previous, shift, envelope)
         self.tuner.record(shape, n, time.perf_counter() - t0)
         if self.tuner.current not in self._seen:  # each count's first time at INFO
             self._seen.add(self.tuner.current)
@@ -452,10 +455,11 @@ class PooledModel:
                      "they were faster so: another load shares the cores")
         return out
 
-    def _cut(self, models: list[HostedModel], observed: np.ndarray, hypotheses: int, previous, shift):
+    def _cut(self, models: list[HostedModel], observed: np.ndarray, hypotheses: int, previous, shift,
+             envelope: bool):
         b, n = len(observed), len(models)
         if n == 1:
-            return models[0](observed, hypotheses, previous, shift)
+            return models[0](observed, hypotheses, previous, shift, envelope)
         by_tracks = b % n == 0 or hypotheses < n
         cuts = _cuts(b if by_tracks else hypotheses, n)
         shifts = np.asarray(shift)
@@ -463,9 +467,9 @@ class PooledModel:
         for lo, hi in cuts:
             if by_tracks:
                 jobs.append((observed[lo:hi], hypotheses, None if previous is None else previous[lo:hi],
-                             shift if shifts.ndim == 0 else shifts[lo:hi]))
-            else:
-                jobs.append((observed, hi - lo, None if previous is None else previous[:, lo:hi], shift))
+                             shift if shifts.ndim == 0 else shifts[lo:hi], envelope))
+            else:  # the envelope is the joined set's, taken here: none per shard
+                jobs.append((observed, hi - lo, None if previous is None else previous[:, lo:hi], shift, False))
         pending = [self._shards.submit(model, *job) for model, job in zip(models[1:len(jobs)], jobs[1:])]
         parts, errors = [], []
         try:
@@ -479,9 +483,11 @@ class PooledModel:
                 errors.append(exc)
         if errors:
             raise errors[0]
-        if by_tracks:
-            return tuple(np.concatenate(arrays) for arrays in zip(*parts))
-        hyps = np.concatenate([part[0] for part in parts], axis=1)
+        hyps = np.concatenate([part[0] for part in parts], axis=0 if by_tracks else 1)
+        if not envelope:
+            return hyps, None, None
+        if by_tracks:  # each shard's own tracks' envelope
+            return hyps, np.concatenate([part[1] for part in parts]), np.concatenate([part[2] for part in parts])
         return (hyps, *spread(hyps))
 
     def close(self) -> None:
@@ -503,8 +509,9 @@ class HostedModel:
     def __init__(self, host: ModelHost, key: int):
         self.host, self.key = host, key
 
-    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0):
-        return self.host.call(self.key, observed, hypotheses, previous, shift)
+    def __call__(self, observed: np.ndarray, hypotheses: int, previous: np.ndarray | None = None, shift=0,
+                 envelope: bool = True):
+        return self.host.call(self.key, observed, hypotheses, previous, shift, envelope)
 
     def close(self) -> None:
         self.host.unload(self.key)

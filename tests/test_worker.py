@@ -175,12 +175,17 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
                 assert not np.allclose(hyps[0, :3], hyps[0, 3:])
             again = model(window, 6, previous=hyps, shift=np.arange(tracks))  # the warm start, cut alike
             assert again[0].shape == hyps.shape
+            bare = model(window, 6, envelope=False)  # as the pool's caller may ask: hypotheses alone
+            assert bare[0].shape == hyps.shape and bare[1] is None and bare[2] is None
         one = ModelHost(1)
         try:  # a process of the pool predicts what a host of its own does with that process's seed
             alone = one.load(dataclasses.replace(spec, seed=(5 + ModelPool.SEED_STRIDE) % 2**63))
             second = pool.load(spec).models[1]
             window = _window(ckpt, 2, 9)
             np.testing.assert_allclose(second(window, 4)[0], alone(window, 4)[0], atol=1e-5)
+            # a shard cut by hypotheses is asked for its hypotheses alone: the envelope is the joined set's
+            shard, no_mean, no_radius = alone(window, 4, envelope=False)
+            assert shard.shape == (2, 4, *shape, 3) and no_mean is None and no_radius is None
         finally:
             one.close()
         before = [host.shared_replies for host in pool.hosts]
