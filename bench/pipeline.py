@@ -21,7 +21,8 @@ one, like a robot would. Reports per track count:
   back to back and at the pipeline's own call rate (the calls per second the row made, the idle between
   them kept: on the machines measured a call after ~80 ms of idle took 1.2-1.6x a back-to-back one, with
   nothing else running);
-- the CPU each of the predictor's threads used over the measured seconds (% of one core), its resident
+- the CPU each of the predictor's threads used over the measured seconds (% of one core), beside it the
+  replay's and this process's (the subscriber) and how busy the whole machine was (% of all its cores), its resident
   memory and peak (with its model process: the sum of each process's), and whether any valid frame was lost
   (frames published vs frames accepted).
 """
@@ -102,6 +103,22 @@ def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]
         {"total": 100 * total / seconds}
 
 
+def process_cpu(pid: int) -> float:
+    """CPU seconds so far of the process ``pid`` (all its threads; 0.0 once it ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def machine_cpu() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine so far, from /proc/stat (idle and iowait are not busy)."""
+    ticks = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return (sum(ticks) - ticks[3] - ticks[4]) / TICK, sum(ticks) / TICK
+
+
 def memory_mb(pid: int) -> tuple[float, float]:
     """Resident memory and its peak, MB, of ``pid`` and its child processes together."""
     fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
@@ -159,9 +176,11 @@ log: {{status_line: false}}
                                "--duration", str(args.seconds + args.warmup + 1)],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     time.sleep(args.warmup)
+    beside0 = process_cpu(replay.pid), sum(os.times()[:2]), machine_cpu()
     cpu0, t0 = thread_cpu(edge.pid), time.time()
     time.sleep(args.seconds)
     cpu1, t1 = thread_cpu(edge.pid), time.time()
+    beside1 = process_cpu(replay.pid), sum(os.times()[:2]), machine_cpu()
     health = [r.ok.payload.to_string() for r in session.get("hrc/bench/predictor/health", timeout=5) if r.ok]
     rss, peak = memory_mb(edge.pid)
     replay_out, _ = replay.communicate(timeout=60)
@@ -215,6 +234,11 @@ log: {{status_line: false}}
         "compute_p50_ms": snap.get("compute_p50_ms"), "compute_p99_ms": snap.get("compute_p99_ms"),
         "batch_tracks_mean": snap.get("batch_tracks_mean"),
         "cpu_percent": cpu_by_thread(cpu0, cpu1, t1 - t0), "rss_mb": rss, "peak_rss_mb": peak,
+        # what else used the cores meanwhile (% of one core; the machine's busy share as % of all its cores)
+        "cpu_beside_percent": {
+            "replay": 100 * (beside1[0] - beside0[0]) / (t1 - t0),
+            "subscriber": 100 * (beside1[1] - beside0[1]) / (t1 - t0),
+            "machine_busy_of_all": 100 * (beside1[2][0] - beside0[2][0]) / max(1e-9, beside1[2][1] - beside0[2][1])},
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
         "network_backends": backends,
@@ -303,11 +327,12 @@ def table(rows: list[dict], alone: list[dict[str, float]]) -> str:
     head = ["tracks", "pred/s per track (min-max)", "keeping up", "latency p50 / p99 ms", "at the put p50 / p99",
             "after a pause of the input (n, max ms)", "model call in pipeline p50 (tracks/call)",
             "same call alone p50: back to back / at the row's call rate", "ratio to each", "CPU % by thread",
+            "beside it: replay / subscriber CPU %, machine busy %",
             "RSS / peak MB", "valid frames lost"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r, solo in zip(rows, alone):
         cpu = ", ".join(f"{k.removeprefix('edge-')} {v:.0f}" for k, v in r["cpu_percent"].items() if v >= 1)
-        paused = r["after_pause"]
+        paused, beside = r["after_pause"], r["cpu_beside_percent"]
         lines.append("| " + " | ".join([
             str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
             "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
@@ -317,7 +342,8 @@ def table(rows: list[dict], alone: list[dict[str, float]]) -> str:
             f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})",
             f"{solo['back_to_back_ms']:.1f} / {solo['paced_ms']:.1f} (every {solo['period_ms']:.0f} ms)",
             f"{r['compute_p50_ms'] / solo['back_to_back_ms']:.2f}x / {r['compute_p50_ms'] / solo['paced_ms']:.2f}x",
-            cpu, f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
+            cpu, f"{beside['replay']:.0f} / {beside['subscriber']:.0f}, {beside['machine_busy_of_all']:.0f}%",
+            f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
             f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")
     return "\n".join(lines)
 
