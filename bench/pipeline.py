@@ -12,15 +12,15 @@ one, like a robot would. Reports per track count:
   frame it used; latency = arrival here minus that stamp, so it includes Zenoh transport both ways) of
   the predictions made while their person's input flowed. A
   prediction whose frame was the last before a pause of the input (the replay's 1 s between clips: no
-  newer frame for over 2.5 input periods among those edge-predict accepted, read from its recording) was
+  newer frame for over 0.25 s among those edge-predict accepted, read from its recording) was
   made from the newest frame there was, which was already up to a prediction period old when its round
   began (a stopped input, not the predictor's delay). Those are counted and their latency is reported
   apart (``after_pause``), not left out unsaid (with ``--no-recording`` none is told apart);
 - the model call's time inside the pipeline (p50, and tracks per call) against the same call with the
   same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config),
-  back to back and at the pipeline's own call rate (the calls per second the row made, the idle between
-  them kept: on the machines measured a call after ~80 ms of idle took 1.2-1.6x a back-to-back one, with
-  nothing else running);
+  back to back and at the pipeline's own call rate (the calls per second the row made while its people
+  were tracked, the idle between them kept: on the machines measured a call after ~80 ms of idle took
+  1.2-1.6x a back-to-back one, with nothing else running);
 - the CPU each of the predictor's threads used over the measured seconds (% of one core), beside it the
   replay's and this process's (the subscriber) and how busy the whole machine was (% of all its cores), its resident
   memory and peak (with its model process: the sum of each process's), and whether any valid frame was lost
@@ -104,19 +104,21 @@ def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]
 
 
 def process_cpu(pid: int) -> float:
-    """CPU seconds so far of the process ``pid`` (all its threads; 0.0 once it ended)."""
+    """CPU seconds so far of the process ``pid`` (all its threads; NaN once it ended)."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
-        return 0.0
+        return float("nan")
     fields = stat[stat.rindex(")") + 2:].split()
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
-def machine_cpu() -> tuple[float, float]:
-    """(busy, total) CPU seconds of the whole machine so far, from /proc/stat (idle and iowait are not busy)."""
-    ticks = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return (sum(ticks) - ticks[3] - ticks[4]) / TICK, sum(ticks) / TICK
+def machine_cpu() -> tuple[float, float, float]:
+    """(busy, stolen, total) CPU seconds of the whole machine so far, from /proc/stat's first eight fields
+    (user nice system idle iowait irq softirq steal; guest time is already in user): busy is neither idle,
+    iowait nor steal (the hypervisor's other guests)."""
+    ticks = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    return (sum(ticks) - ticks[3] - ticks[4] - ticks[7]) / TICK, ticks[7] / TICK, sum(ticks) / TICK
 
 
 def memory_mb(pid: int) -> tuple[float, float]:
@@ -205,7 +207,7 @@ log: {{status_line: false}}
             track = key.rsplit("/", 1)[-1]
             captured = messages.seconds(messages.decode(payload, messages.PREDICTION).header.stamp)
             by_track[track].append(t)
-            if inputs is not None and after_pause(inputs.get(track), captured, args.input_rate):
+            if inputs is not None and after_pause(inputs.get(track), captured):
                 paused.append(t - captured)
                 continue
             lat.append(t - captured)
@@ -238,18 +240,21 @@ log: {{status_line: false}}
         "cpu_beside_percent": {
             "replay": 100 * (beside1[0] - beside0[0]) / (t1 - t0),
             "subscriber": 100 * (beside1[1] - beside0[1]) / (t1 - t0),
-            "machine_busy_of_all": 100 * (beside1[2][0] - beside0[2][0]) / max(1e-9, beside1[2][1] - beside0[2][1])},
+            "machine_busy_of_all": 100 * (beside1[2][0] - beside0[2][0]) / max(1e-9, beside1[2][2] - beside0[2][2]),
+            "machine_steal_of_all": 100 * (beside1[2][1] - beside0[2][1]) / max(1e-9, beside1[2][2] - beside0[2][2])},
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
         "network_backends": backends,
-        "calls_per_s": (len(lat) + len(paused)) / (t1 - t0) / max(1.0, snap.get("batch_tracks_mean") or 1.0), "adapted": adapted,
+        # the model's calls per second while the tracks were tracked (the replay's pauses left out, as in the rates)
+        "calls_per_s": sum(rates.values()) / max(1.0, snap.get("batch_tracks_mean") or 1.0) if rates else None,
+        "adapted": adapted,
     }
 
 
 def input_stamps(folder: Path) -> dict[str, np.ndarray]:
     """Per track, the capture stamps (s, sorted) of the input frames edge-predict accepted, read from its
     recording (every accepted frame is recorded byte for byte: CDR, the header's sec int32 and nanosec
-    uint32 after the 4-byte encapsulation)."""
+    uint32 after the 4-byte encapsulation, whose second byte says the byte order)."""
     from mcap.reader import make_reader
 
     stamps = collections.defaultdict(list)
@@ -257,18 +262,20 @@ def input_stamps(folder: Path) -> dict[str, np.ndarray]:
         with open(path, "rb") as f:
             for _, channel, message in make_reader(f).iter_messages():
                 if "/skeleton/" in channel.topic and len(message.data) >= 12:
-                    sec, nanosec = struct.unpack_from("<iI", message.data, 4)
+                    order = "<" if message.data[1] & 1 else ">"  # CDR_LE is 0x0001, CDR_BE 0x0000
+                    sec, nanosec = struct.unpack_from(order + "iI", message.data, 4)
                     stamps[channel.topic.rsplit("/", 1)[-1]].append(sec + nanosec * 1e-9)
     return {k: np.sort(v) for k, v in stamps.items()}
 
 
-def after_pause(stamps: np.ndarray | None, captured: float, input_rate: float, periods: float = 2.5) -> bool:
+def after_pause(stamps: np.ndarray | None, captured: float, pause_s: float = 0.25) -> bool:
     """Whether the frame stamped ``captured`` was the last before a pause of its input: no frame among
-    ``stamps`` (the track's input, sorted) within ``periods`` input periods after it."""
+    ``stamps`` (the track's input, sorted) within ``pause_s`` after it (the replay pauses 1 s between clips;
+    a shorter stall of the input stays in the latency figures)."""
     if stamps is None or not len(stamps):
         return False
     i = int(np.searchsorted(stamps, captured + 1e-6))
-    return i == len(stamps) or stamps[i] - captured > periods / input_rate
+    return i == len(stamps) or stamps[i] - captured > pause_s
 
 
 def rate_while_tracked(stamps: list[float], longer_than: float = 1.2) -> float:
