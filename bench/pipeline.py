@@ -34,7 +34,6 @@ import collections
 import json
 import os
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -84,8 +83,7 @@ def thread_cpu(pid: int, group: str | None = None) -> dict[int, tuple[str, float
         except OSError:  # the thread ended
             continue
         name = group or stat[stat.index("(") + 1: stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
-        out[int(task.name)] = (name, (int(fields[11]) + int(fields[12])) / TICK)
+        out[int(task.name)] = (name, stat_cpu(stat))
     return out
 
 
@@ -103,14 +101,18 @@ def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]
         {"total": 100 * total / seconds}
 
 
+def stat_cpu(stat: str) -> float:
+    """User plus system CPU seconds from a /proc ``stat`` line (a process's or a thread's)."""
+    fields = stat[stat.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
 def process_cpu(pid: int) -> float:
     """CPU seconds so far of the process ``pid`` (all its threads; NaN once it ended)."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat_cpu(Path(f"/proc/{pid}/stat").read_text())
     except OSError:
         return float("nan")
-    fields = stat[stat.rindex(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def machine_cpu() -> tuple[float, float, float]:
@@ -199,6 +201,7 @@ log: {{status_line: false}}
     session.close()
 
     snap = json.loads(health[0]) if health else {}
+    machine0, machine = beside0[2], beside1[2]
     by_track: dict[str, list[float]] = collections.defaultdict(list)
     lat, at_send, paused = [], [], []
     inputs = None if args.no_recording else input_stamps(tmp / "rec")
@@ -240,8 +243,8 @@ log: {{status_line: false}}
         "cpu_beside_percent": {
             "replay": 100 * (beside1[0] - beside0[0]) / (t1 - t0),
             "subscriber": 100 * (beside1[1] - beside0[1]) / (t1 - t0),
-            "machine_busy_of_all": 100 * (beside1[2][0] - beside0[2][0]) / max(1e-9, beside1[2][2] - beside0[2][2]),
-            "machine_steal_of_all": 100 * (beside1[2][1] - beside0[2][1]) / max(1e-9, beside1[2][2] - beside0[2][2])},
+            "machine_busy_of_all": 100 * (machine[0] - machine0[0]) / max(1e-9, machine[2] - machine0[2]),
+            "machine_steal_of_all": 100 * (machine[1] - machine0[1]) / max(1e-9, machine[2] - machine0[2])},
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
         "network_backends": backends,
@@ -253,18 +256,19 @@ log: {{status_line: false}}
 
 def input_stamps(folder: Path) -> dict[str, np.ndarray]:
     """Per track, the capture stamps (s, sorted) of the input frames edge-predict accepted, read from its
-    recording (every accepted frame is recorded byte for byte: CDR, the header's sec int32 and nanosec
-    uint32 after the 4-byte encapsulation, whose second byte says the byte order)."""
+    recording (every accepted frame is recorded byte for byte, read here by edge-predict's own reader)."""
     from mcap.reader import make_reader
 
-    stamps = collections.defaultdict(list)
+    from edge import messages
+    from edge.messages.skeleton_cdr import SkeletonReader
+
+    reader, stamps = SkeletonReader([]), collections.defaultdict(list)
     for path in sorted(folder.glob("**/*.mcap")):
         with open(path, "rb") as f:
             for _, channel, message in make_reader(f).iter_messages():
-                if "/skeleton/" in channel.topic and len(message.data) >= 12:
-                    order = "<" if message.data[1] & 1 else ">"  # CDR_LE is 0x0001, CDR_BE 0x0000
-                    sec, nanosec = struct.unpack_from(order + "iI", message.data, 4)
-                    stamps[channel.topic.rsplit("/", 1)[-1]].append(sec + nanosec * 1e-9)
+                if "/skeleton/" in channel.topic:
+                    frame = reader.read(message.data)
+                    stamps[frame.track_id].append(messages.from_ns(frame.sec * messages.NS_PER_S + frame.nanosec))
     return {k: np.sort(v) for k, v in stamps.items()}
 
 

@@ -13,8 +13,8 @@ _spec.loader.exec_module(pipeline)
 
 def test_a_prediction_counts_as_after_a_pause_only_when_its_frame_had_no_successor_within_a_quarter_second():
     period = 1 / 120
-    clip = np.arange(240) * period  # 2 s of input, then the replay's 1 s pause, then the next clip
-    stall = clip[-1] + 0.1 + np.arange(120) * period  # a 0.1 s stall: input that flowed, slowly
+    clip = np.arange(240) * period  # 2 s of input, a 0.1 s stall, 1 s more, the replay's 1 s pause, 1 s more
+    stall = clip[-1] + 0.1 + np.arange(120) * period  # after the stall: input that flowed, slowly
     stamps = np.concatenate([clip, stall, stall[-1] + 1.0 + np.arange(120) * period])
     last_before_pause = stall[-1]
     assert pipeline.after_pause(stamps, last_before_pause)
