@@ -94,10 +94,10 @@ predictor: {{checkpoint: {SHIPPED}, hypotheses: 20}}
 recording: {{folder: {folder}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([PY, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.DEVNULL,
+    edge = subprocess.Popen([PY, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.STDOUT)
     time.sleep(6)
-    sh(PY, "-m", "edge.replay", session, "--subject", subject, "--rate", "120", "--drop-joints", "0.03",
+    sh(PY, "-m", "edge.recording.replay", session, "--subject", subject, "--rate", "120", "--drop-joints", "0.03",
        "--noise", "0.003", "--connect", f"tcp/127.0.0.1:{port}", "--seed", "1")
     time.sleep(1.0)
     edge.send_signal(signal.SIGTERM)
@@ -113,7 +113,7 @@ def swap_check(work: Path, student: Path, port: int) -> dict:
 
 
     from edge import messages
-    from edge.session import open_peer
+    from edge.io.zenoh_session import open_peer
 
     model = work / "serving.safetensors"
     shutil.copyfile(SHIPPED, model)
@@ -126,7 +126,7 @@ predictor: {{checkpoint: {model}, hypotheses: 50, rate_hz: 10}}
 recording: {{folder: {folder}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([PY, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.PIPE,
+    edge = subprocess.Popen([PY, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines = []
     for line in edge.stdout:
@@ -140,7 +140,7 @@ log: {{status_line: false}}
                 (time.time(), messages.decode(s.payload.to_bytes(), messages.PREDICTION).model))),
             session.declare_subscriber("hrc/cell1/predictor/status", lambda s: statuses.append(
                 messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS)))]
-    replay = subprocess.Popen([PY, "-m", "edge.replay", str(work / "session-heldout.npz"), "--subject", "S05",
+    replay = subprocess.Popen([PY, "-m", "edge.recording.replay", str(work / "session-heldout.npz"), "--subject", "S05",
                                "--rate", "120", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(6.0)
@@ -170,7 +170,7 @@ log: {{status_line: false}}
             "file_replaced_to_first_new_prediction_s": float(times[switch] - replaced),
             "frames_received": int(last.frames_received), "frames_accepted": int(last.frames_accepted),
             "faults": faults, "model_swaps": int(last.model_swaps),
-            "track_events": [ln.split("edge.tracks: ", 1)[1].strip() for ln in lines if "edge.tracks: " in ln][:40]}
+            "track_events": [ln.split("edge.pipeline.tracks: ", 1)[1].strip() for ln in lines if "edge.pipeline.tracks: " in ln][:40]}
 
 
 def cmu_validation(cmu: Path, teacher: Path, out: Path) -> Path:

@@ -71,7 +71,7 @@ predictor: {{checkpoint: {Path(args.checkpoint).resolve()}, hypotheses: {args.hy
 recording: {{folder: {tmp / 'rec'}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
+    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()

@@ -22,8 +22,9 @@ sys.path.insert(0, str(ROOT))
 def main(argv=None) -> int:
     from edge import messages
     from edge.config import FilterSection
-    from edge.ingest import FrameDecoder, RawMessage
-    from edge.tracks import TrackTable
+    from edge.io.decode import FrameDecoder
+    from edge.types import RawMessage
+    from edge.pipeline.tracks import TrackTable
 
     p = argparse.ArgumentParser()
     p.add_argument("--frames", type=int, default=5000)

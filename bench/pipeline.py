@@ -135,7 +135,7 @@ def memory_mb(pid: int) -> tuple[float, float]:
 
 def run_once(args, tracks: int) -> dict:
     from edge import messages
-    from edge.session import open_peer
+    from edge.io.zenoh_session import open_peer
     from tests.zenoh_util import free_port
 
     port = free_port()
@@ -149,7 +149,7 @@ predictor: {{checkpoint: {args.checkpoint}, hypotheses: {args.hypotheses}, rate_
 recording: {{folder: {tmp / 'rec'}, enabled: {'false' if args.no_recording else 'true'}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
+    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     session = open_peer([f"tcp/127.0.0.1:{port}"])
     lock = threading.Lock()
@@ -174,7 +174,7 @@ log: {{status_line: false}}
     else:
         edge.kill()
         raise RuntimeError(edge.stdout.read())
-    replay = subprocess.Popen([sys.executable, "-m", "edge.replay", str(ROOT / "edge/assets/demo_clips.npz"),
+    replay = subprocess.Popen([sys.executable, "-m", "edge.recording.replay", str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--connect", f"tcp/127.0.0.1:{port}", "--cell", "bench",
                                "--rate", str(args.input_rate), "--loop", "--tracks", str(tracks),
                                "--duration", str(args.seconds + args.warmup + 1)],
@@ -191,10 +191,10 @@ log: {{status_line: false}}
     time.sleep(1.5)
     edge.send_signal(signal.SIGINT)
     edge_out, _ = edge.communicate(timeout=60)
-    # backend auto: what each model process measured and chose (edge.worker logs each choice)
+    # backend auto: what each model process measured and chose (edge.runtime.worker logs each choice)
     backends = [line.split("runs its network on ", 1)[1] for line in edge_out.splitlines()
                 if "runs its network on " in line]
-    # the pool's process count (edge.worker.PooledModel logs each count's first time) and torch's threads
+    # the pool's process count (edge.runtime.worker.PooledModel logs each count's first time) and torch's threads
     adapted = [line.split("] ", 1)[-1] for line in edge_out.splitlines() if "from now" in line]
     for s in subs:
         s.undeclare()
@@ -297,8 +297,8 @@ def isolated(args, rows: list[dict], repeats: int = 60) -> list[dict[str, float]
     longer)."""
     from edge.config import load_config
     from edge.model.backend import FasterNetwork
-    from edge.predict import PredictionJob, PredictStage
-    from edge.replay import load_npz_clips
+    from edge.pipeline.predict_stage import PredictionJob, PredictStage
+    from edge.recording.replay import load_npz_clips
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg_file = Path(tmp) / "cell.yaml"

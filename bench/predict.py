@@ -56,12 +56,12 @@ def worker(spec: dict) -> dict:
     observed = observed.astype(np.float32)
     t0 = time.perf_counter()
     pool = None
-    if spec.get("pool"):  # model processes x threads each, as edge-predict calls them (edge.worker.ModelPool)
-        from edge.worker import ModelPool, ModelSpec
+    if spec.get("pool"):  # model processes x threads each, as edge-predict calls them (edge.runtime.worker.ModelPool)
+        from edge.runtime.worker import ModelPool, ModelSpec
 
         pool = ModelPool(*spec["pool"], adapt_threads=False)
         onnx = None
-        if sampling.backend in ("auto", "onnxruntime"):  # exported here, as edge-predict does (edge/predict.py)
+        if sampling.backend in ("auto", "onnxruntime"):  # exported here, as edge-predict does (edge/pipeline/predict_stage.py)
             from edge.model.backend import export
 
             onnx = export(ckpt.build())

@@ -54,7 +54,7 @@ def run(config: Path, seconds: float, tracks: int, name: str, tmp: Path) -> dict
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     overrides = tmp / f"{rec.name}.yaml"
     overrides.write_text(yaml.safe_dump(data))
-    subprocess.run([sys.executable, "-m", "edge.cli", "--config", str(overrides), "--duration", str(seconds),
+    subprocess.run([sys.executable, "-m", "edge.runtime.cli", "--config", str(overrides), "--duration", str(seconds),
                     "--recordings", str(rec)], cwd=ROOT, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
     files = sorted(rec.glob("*.mcap"))

@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     except ImportError:
         sys.exit("needs the rerun extra: pip install -e '.[rerun]'")
     tmp = Path(tempfile.mkdtemp(prefix="screenshot-"))
-    demo = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", args.config, "--recordings",
+    demo = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", args.config, "--recordings",
                              str(tmp / "rec")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     browser, status = None, []
     try:

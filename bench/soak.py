@@ -111,7 +111,7 @@ predictor: {{checkpoint: {ROOT / 'edge/assets/transfusion-cmu.safetensors'}, hyp
 recording: {{folder: {tmp / 'rec'}, prediction_every: 50}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(cfg)], cwd=ROOT,
+    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()
@@ -148,7 +148,7 @@ log: {{status_line: false}}
     replay_conf = tmp / "replay.json5"
     replay_conf.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": []}, "scouting": {"multicast": {
         "enabled": False}}, "connect": {"endpoints": [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{robot_port}"]}}))
-    replay = subprocess.Popen([sys.executable, "-m", "edge.replay", str(ROOT / "edge/assets/demo_clips.npz"),
+    replay = subprocess.Popen([sys.executable, "-m", "edge.recording.replay", str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--zenoh-config", str(replay_conf), "--cell", "soak",
                                "--rate", "120", "--loop", "--tracks", str(args.tracks),
                                "--track-period", str(args.track_period), "--drop-joints", "0.05",

@@ -10,15 +10,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal
 
-from .model.sampling import BackendName, SamplingOverrides
-from .typedconfig import ConfigError, ConfigFile, load_yaml, require
+from edge.model.sampling import BackendName, SamplingOverrides
+from edge.typedconfig import ConfigError, ConfigFile, load_yaml, require
 
 KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
 
 
 @dataclass
 class ZenohSection:
-    """The session (layered by :mod:`edge.session`: ``config_file`` first, then the keys set here over
+    """The session (layered by :mod:`edge.io.zenoh_session`: ``config_file`` first, then the keys set here over
     it) and the key space. ``None``: the file's value, or without a file the default in ``DEFAULTS``."""
 
     DEFAULTS: ClassVar[dict] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [],
@@ -132,7 +132,7 @@ class FilterSection:
 
 @dataclass
 class SwapGateSection:
-    """A hot swap's promotion gate (:mod:`edge.swap`): ``trainer compare SERVING NEW --data ...`` must promote
+    """A hot swap's promotion gate (:mod:`edge.runtime.swap`): ``trainer compare SERVING NEW --data ...`` must promote
     the new checkpoint (none of ``require``'s metrics worse beyond the seed spread and the tolerance on any
     dataset's held-out split). Off while ``data`` is empty."""
 
@@ -164,12 +164,12 @@ class PredictorSection(SamplingOverrides):
     rate_hz: float = 10.0  # predictions per second per track
     threads: int = 2
     # the model process calls with one thread while another load holds a core and its calls are faster so
-    # (edge/threads.py ThreadTuner); false: always `threads`
+    # (edge/runtime/threads.py ThreadTuner); false: always `threads`
     adapt_threads: bool = True
-    # the model in a process of its own (edge/worker.py): its own GIL, so the ingest thread's Python never
+    # the model in a process of its own (edge/runtime/worker.py): its own GIL, so the ingest thread's Python never
     # slows a model call; false: in edge-predict's process
     process: bool = True
-    # model processes that share each call, `threads` // workers torch threads each (edge/worker.py ModelPool):
+    # model processes that share each call, `threads` // workers torch threads each (edge/runtime/worker.py ModelPool):
     # the hypotheses (or tracks) of a call are cut between them. null: min(threads, 2). In the pipeline two processes
     # of one thread answered one person sooner than one of two threads (bench/pipeline.py); beside software that
     # holds a core for long, 1 is better (bench/contention.py)
@@ -264,7 +264,7 @@ ROS_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")  # a fully qualified ROS 2 
 
 @dataclass
 class Ros2Section:
-    """ROS 2 native mode (:mod:`edge.ros2`): the topics named and announced as rmw_zenoh does. A topic left
+    """ROS 2 native mode (:mod:`edge.io.ros2_keys`): the topics named and announced as rmw_zenoh does. A topic left
     null is ``/<prefix>/<cell>/<predictions|predictor_status|skeletons>``."""
 
     enabled: bool = False
@@ -301,7 +301,7 @@ class Ros2Section:
 
 @dataclass
 class ViewSection:
-    """The live 3D view (:mod:`edge.view`): ``foxglove`` (a WebSocket for the Foxglove app), ``rerun`` (a
+    """The live 3D view (:mod:`edge.io.view`): ``foxglove`` (a WebSocket for the Foxglove app), ``rerun`` (a
     web viewer served here), ``auto`` (Rerun when its extra is installed, else Foxglove) or ``none``."""
 
     backend: Literal["none", "auto", "foxglove", "rerun"] = "none"  # auto: rerun if installed, else foxglove

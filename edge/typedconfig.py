@@ -17,8 +17,8 @@ from typing import Any, Literal, Union
 
 import yaml
 
-from .files import resolve_path
-from .model.validate import Invalid, require  # noqa: F401  (re-exported: what sections raise)
+from edge.files import resolve_path
+from edge.model.validate import Invalid, require  # noqa: F401  (re-exported: what sections raise)
 
 _YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 

@@ -10,10 +10,10 @@ import os
 import shutil
 import time
 
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig
 from edge.model.checkpoint import load_checkpoint
-from edge.predict import checkpoint_id
+from edge.pipeline.predict_stage import checkpoint_id
 from edge.typedconfig import from_dict
 from tests.conftest import SAMPLE, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected

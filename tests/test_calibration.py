@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from edge.envelope import Envelope
+from edge.pipeline.envelope import Envelope
 from edge.model.calibration import (JOINT_SPEED, SPEED_WEIGHT, Calibration, conformal_quantile, motion_term,
                                      person_weights, scores, spread)
 from edge.model.checkpoint import load_checkpoint

@@ -13,10 +13,10 @@ import pytest
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, RecordingSection
-from edge.record import Record, Recorder, compact_prediction
-from edge.replay import RecordingReplayer, load_mcap_frames
+from edge.recording.recorder import Record, Recorder, compact_prediction
+from edge.recording.replay import RecordingReplayer, load_mcap_frames
 from edge.typedconfig import from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Streamer, open_client, wait_connected

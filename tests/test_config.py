@@ -199,7 +199,7 @@ def _zenoh_cell(tmp_path, zenoh_yaml: str) -> Path:
 
 def test_zenoh_file_and_cell_keys_are_layered(tmp_path):
     """The file first, the keys the cell YAML sets over it; a key it leaves out keeps the file's value."""
-    from edge.session import listen_endpoints, zenoh_config
+    from edge.io.zenoh_session import listen_endpoints, zenoh_config
 
     (tmp_path / "z.json5").write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:17447"]},'
                                       ' adminspace: {enabled: false}, scouting: {gossip: {enabled: false}}}')
@@ -222,7 +222,7 @@ def test_zenoh_file_and_cell_keys_are_layered(tmp_path):
 
 
 def test_a_broken_zenoh_file_names_the_key_and_the_file(tmp_path):
-    from edge.session import zenoh_config
+    from edge.io.zenoh_session import zenoh_config
 
     (tmp_path / "z.json5").write_text("{mode: ")
     cfg = load_config(_zenoh_cell(tmp_path, "  config_file: z.json5\n"))

@@ -19,7 +19,7 @@ from tests.zenoh_util import Collector, open_client, wait_connected
 
 @pytest.mark.timeout(180)
 def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, port):
-    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", "configs/cell.yaml",
+    proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", "configs/cell.yaml",
                              "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(os.environ))
     client = open_client(port)

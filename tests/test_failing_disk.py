@@ -20,7 +20,7 @@ import pytest
 from mcap.reader import make_reader
 
 from edge.config import RecordingSection
-from edge.record import Record, Recorder
+from edge.recording.recorder import Record, Recorder
 from tests.conftest import ROOT, SHIPPED_CHECKPOINT, make_frames
 from tests.zenoh_util import Streamer, open_client, wait_connected
 
@@ -41,7 +41,7 @@ log: {{status_line: false}}
 
 
 def _run(config: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "edge.cli", "--config", str(config), "--duration", "30"], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "edge.runtime.cli", "--config", str(config), "--duration", "30"], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -121,7 +121,7 @@ def test_a_record_mcap_cannot_hold_is_counted_and_skipped(tmp_path):
 
 def test_a_full_disk_is_reported_and_shutdown_still_clean(tmp_path, tmpfs, port):
     config = _config(tmp_path, f"tcp/127.0.0.1:{port}", tmpfs, hypotheses=50)  # ~1 MB per recorded prediction
-    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(config)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(config)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = open_client(port)
     try:
@@ -152,8 +152,8 @@ def test_a_full_disk_is_reported_and_shutdown_still_clean(tmp_path, tmpfs, port)
 
 def test_the_status_message_and_line_carry_the_recording_state():
     from edge import messages
-    from edge.publish import status_message
-    from edge.status import Status
+    from edge.io.publisher import status_message
+    from edge.runtime.status import Status
 
     rec = {"state": "failed", "error": "OSError: No space left on device", "failed_since": 1797000000.0,
            "dropped": 42, "channels": 7, "files": 1}

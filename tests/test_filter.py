@@ -4,7 +4,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from edge.config import FilterSection
-from edge.filter import INITIAL_VELOCITY_VAR, JointFilter, process_noise
+from edge.pipeline.kalman import INITIAL_VELOCITY_VAR, JointFilter, process_noise
 from tests.conftest import make_frames
 
 

@@ -22,7 +22,7 @@ import pytest
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig
 from edge.typedconfig import from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
@@ -241,7 +241,8 @@ def test_expired_tracks_release_their_publishers_and_channels_stay_bounded(attac
 
 
 def test_ingest_refuses_names_that_only_match_up_to_a_newline():
-    from edge.ingest import FrameDecoder, RawMessage
+    from edge.io.decode import FrameDecoder
+    from edge.types import RawMessage
 
     joints = ["Hip", "Spine"]
     dec = FrameDecoder("hrc/c", joints, joints)

@@ -7,8 +7,11 @@ import pytest
 
 from edge import messages
 from edge.config import FilterSection
-from edge.ingest import FrameDecoder, Inbox, RawMessage, up_rotation
-from edge.tracks import TrackTable
+from edge.io.axes import up_rotation
+from edge.io.decode import FrameDecoder
+from edge.io.inbox import Inbox
+from edge.types import RawMessage
+from edge.pipeline.tracks import TrackTable
 
 JOINTS = ["Hip", "RHip", "LHip", "Spine"]
 BASE = "hrc/cell1"
@@ -85,7 +88,7 @@ def test_up_axis_rotation_is_proper():
 
 
 def test_the_cell_rotation_is_the_matrix_product_in_the_inputs_dtype():
-    from edge.ingest import CellRotation
+    from edge.io.axes import CellRotation
 
     x = np.random.default_rng(0).normal(size=(2, 5, 4, 3)).astype(np.float32)
     before = x.copy()

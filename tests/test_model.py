@@ -284,7 +284,7 @@ def test_backend_auto_serves_the_one_measured_faster_and_follows_the_machine_whe
 
 
 def test_backend_auto_told_where_to_start_serves_there_until_its_first_probe():
-    """A swap's model (edge.worker.ModelHost.load) starts on the backend its process chose before: no pairs of
+    """A swap's model (edge.runtime.worker.ModelHost.load) starts on the backend its process chose before: no pairs of
     calls until ``PROBE_S`` has passed, then the probe measures both and may hand the calls over."""
     from edge.model.backend import FasterNetwork
 

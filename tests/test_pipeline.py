@@ -269,7 +269,7 @@ def test_a_z_up_cell_gets_its_predictions_in_its_own_frame(tmp_path):
     """A cell whose up axis is z (as ROS cells are) streams the y-up clip turned to z-up: the model sees it
     upright (turned to its frame on the way in) and the predictions come back turned to the cell's frame,
     the head above the hip along z, and the first predicted frame where the person is."""
-    from edge.ingest import CellRotation
+    from edge.io.axes import CellRotation
     from trainer.data.dataset import load_dataset
 
     data = load_dataset(SAMPLE)

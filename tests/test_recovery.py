@@ -12,7 +12,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.recover import main as recover_main
+from edge.recording.recover import main as recover_main
 from tests.conftest import ROOT, SHIPPED_CHECKPOINT, make_frames
 from tests.zenoh_util import Streamer, open_client, wait_connected
 
@@ -34,7 +34,7 @@ log: {{status_line: false}}
 
 def _start(tmp_path, port):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", _config(tmp_path, port)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", _config(tmp_path, port)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     client = open_client(port)
     try:

@@ -11,9 +11,9 @@ import pytest
 
 from edge import messages
 from edge.config import RecordingSection, load_config
-from edge.record import Record, Recorder
-from edge.session import open_peer
-from edge.replay import RecordingReplayer, Replayer, ReplayOptions, ReplaySource, load_mcap_frames, load_npz_clips
+from edge.recording.recorder import Record, Recorder
+from edge.io.zenoh_session import open_peer
+from edge.recording.replay import RecordingReplayer, Replayer, ReplayOptions, ReplaySource, load_mcap_frames, load_npz_clips
 from edge.typedconfig import ConfigError
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, open_client
@@ -124,7 +124,7 @@ def test_source_lifecycle_is_idempotent(zpair):
 
 # -- recordings -------------------------------------------------------------------------------------------------
 def _write_recording(folder, base="hrc/rt", seconds=1.5, rate=120.0, seed=0):
-    """An edge recording (edge.record.Recorder, as the pipeline writes it): two tracks' frames as received, with
+    """An edge recording (edge.recording.recorder.Recorder, as the pipeline writes it): two tracks' frames as received, with
     capture stamps 40 minutes in the past, jittered arrivals 4-10 ms after capture, and two undecodable
     payloads on track a's channel. Returns (path, {(track, index): recorded stamp ns}, [bad payloads], rows)."""
     rng = np.random.default_rng(seed)
@@ -185,7 +185,7 @@ def test_edge_replay_cli_restamps_a_recording_at_send_time(tmp_path, port):
     rx = open_client(port + 1, listen_port=port)
     got = Collector(rx, "hrc/rt/skeleton/*")
     try:
-        out = subprocess.run([sys.executable, "-m", "edge.replay", str(path), "--connect", f"tcp/127.0.0.1:{port}"],
+        out = subprocess.run([sys.executable, "-m", "edge.recording.replay", str(path), "--connect", f"tcp/127.0.0.1:{port}"],
                              cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
                              timeout=60)
         assert out.returncode == 0, out.stderr
@@ -285,6 +285,6 @@ def test_from_config_refuses_a_missing_subject_naming_the_key(tmp_path, port):
 def test_cli_refuses_options_a_recording_does_not_use(tmp_path):
     path, *_ = _write_recording(tmp_path, seconds=0.1)
     for flag in (["--tracks", "2"], ["--loop"], ["--drop-frames", "0.1"], ["--track-period", "5"]):
-        out = subprocess.run([sys.executable, "-m", "edge.replay", str(path), *flag], cwd=ROOT, capture_output=True,
+        out = subprocess.run([sys.executable, "-m", "edge.recording.replay", str(path), *flag], cwd=ROOT, capture_output=True,
                              text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
         assert out.returncode == 2 and "not used for a .mcap recording" in out.stderr, (flag, out.stderr)

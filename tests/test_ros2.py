@@ -1,7 +1,7 @@
 """ROS 2 native mode against rmw_zenoh's documented format (ros2/rmw_zenoh docs/design.md).
 
 The expected keys and tokens are written out here from that document, and the type hashes are computed
-here from scratch (REP 2011, from the .msg files' text), independently of ``edge.ros2`` and rosbags;
+here from scratch (REP 2011, from the .msg files' text), independently of ``edge.io.ros2_keys`` and rosbags;
 the from-scratch hasher is first checked against hashes published for standard ROS 2 types. Then a real
 ``edge-predict`` in ROS 2 mode is driven as a ROS 2 mocap driver and a ROS 2 subscriber would drive it.
 """
@@ -20,9 +20,9 @@ import pytest
 import xxhash
 
 from edge import messages
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, load_config
-from edge.ros2 import type_hash
+from edge.io.ros2_keys import type_hash
 from edge.typedconfig import ConfigError, from_dict
 from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
@@ -267,7 +267,7 @@ def test_ros_topic_input_is_checked_as_untrusted(ros_run):
 
 
 def test_a_ros_cell_recording_replays_onto_per_track_keys(ros_run):
-    from edge.replay import RecordingReplayer, load_mcap_frames
+    from edge.recording.replay import RecordingReplayer, load_mcap_frames
 
     frames = [f for path in ros_run["files"] for f in load_mcap_frames(path)]
     assert {k for _, k, _ in frames} == {ros_run["key"]}  # recorded on the key it arrived on

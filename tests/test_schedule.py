@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from edge.schedule import PredictionScheduler
+from edge.pipeline.scheduler import PredictionScheduler
 
 
 def simulate(tracks: int, seconds: float, cost_per_track: float, max_batch: int = 8, rate: float = 10.0,

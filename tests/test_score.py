@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from edge.envelope import Envelope
+from edge.pipeline.envelope import Envelope
 from edge.model.motion import pose_features
-from edge.predict import PredictionResult
-from edge.score import SelfScorer
+from edge.pipeline.predict_stage import PredictionResult
+from edge.pipeline.self_score import SelfScorer
 from tests.test_calibration import fit, synthetic
 
 F, J, K, STEP = 6, 4, 10, 0.1

@@ -8,7 +8,7 @@ import pytest
 import zenoh
 
 from edge.config import load_config
-from edge.session import layered_config, open_session
+from edge.io.zenoh_session import layered_config, open_session
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, free_port
 

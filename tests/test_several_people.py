@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from edge import messages
-from edge.publish import status_message
+from edge.io.publisher import status_message
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT
 from tests.zenoh_util import Collector, Streamer, start_cell
 
@@ -104,7 +104,7 @@ def test_the_predictor_threads_have_os_names():
     import threading
     from pathlib import Path
 
-    from edge.threads import start_thread
+    from edge.runtime.threads import start_thread
 
     release = threading.Event()
     thread = start_thread("probe", release.wait)

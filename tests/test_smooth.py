@@ -3,7 +3,7 @@
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from edge.filter import process_noise, transition
+from edge.pipeline.kalman import process_noise, transition
 from tests.conftest import make_frames
 from trainer.data.smooth import UNKNOWN_VAR, rts_smooth
 

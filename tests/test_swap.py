@@ -20,10 +20,10 @@ import pytest
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
-from edge.predict import checkpoint_id
+from edge.pipeline.predict_stage import checkpoint_id
 from edge.typedconfig import from_dict
 from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
@@ -155,7 +155,7 @@ def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
     config.write_text(f"zenoh:\n  listen: [tcp/127.0.0.1:{port}]\nsource:\n  kind: zenoh\n"
                       f"predictor:\n  checkpoint: {SHIPPED_CHECKPOINT}\nrecording:\n  folder: {tmp_path / 'rec'}\n"
                       "log:\n  status_line: false\n")
-    proc = subprocess.Popen([sys.executable, "-m", "edge.cli", "--config", str(config)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(config)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     try:
@@ -184,8 +184,8 @@ def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
 def test_the_swap_gate_refuses_a_worse_model_saying_by_how_much_and_promotes_an_equal_one(tmp_path):
     import torch
 
-    from edge.predict import PredictStage
-    from edge.swap import ModelSlot
+    from edge.pipeline.predict_stage import PredictStage
+    from edge.runtime.swap import ModelSlot
 
     model = tmp_path / "model.safetensors"
     shutil.copyfile(SHIPPED_CHECKPOINT, model)

@@ -1,4 +1,4 @@
-"""Torch's thread count in the model process (edge.threads.ThreadTuner): the configured count on a quiet
+"""Torch's thread count in the model process (edge.runtime.threads.ThreadTuner): the configured count on a quiet
 machine with no call tried at another, one thread while another load holds a core and that is faster, the
 configured count again once the load is gone; and a real model process going to one thread under a real busy
 loop."""
@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from edge.threads import ThreadTuner
+from edge.runtime.threads import ThreadTuner
 
 QUIET = {2: 0.025, 1: 0.040}  # seconds a call takes at 2 and 1 threads (about the shipped model's, 50 hypotheses)
 BUSY = {2: 0.090, 1: 0.032}  # with a busy loop on one of the two cores
@@ -96,7 +96,7 @@ def test_the_model_process_goes_to_one_thread_under_a_busy_loop():
     from edge.model.checkpoint import load_checkpoint
     from tests.conftest import SHIPPED_CHECKPOINT
     from edge.model.predictor import SamplingConfig
-    from edge.worker import ModelHost, ModelSpec
+    from edge.runtime.worker import ModelHost, ModelSpec
     import os
 
     if len(os.sched_getaffinity(0)) != 2:  # the effect measured here is one busy loop on two cores

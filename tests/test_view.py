@@ -14,7 +14,7 @@ from foxglove.messages import SceneUpdate
 from mcap.reader import make_reader
 from websockets.sync.client import connect
 
-from edge.app import EdgeApp
+from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, load_config
 from edge.typedconfig import ConfigError, from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from edge.window import MotionHistory
+from edge.pipeline.window import MotionHistory
 
 
 @pytest.mark.parametrize("input_rate", [30.0, 120.0, 240.0])

@@ -1,4 +1,4 @@
-"""The model's own process (edge/worker.py): the same hypotheses as in this process, a second model beside the
+"""The model's own process (edge/runtime/worker.py): the same hypotheses as in this process, a second model beside the
 first, a dead process started again with its models, settings refused as they are in this process."""
 
 import dataclasses
@@ -11,7 +11,7 @@ import pytest
 
 from edge.model.checkpoint import load_checkpoint
 from edge.model.predictor import SamplingConfig
-from edge.worker import InProcessModel, ModelHost, ModelSpec
+from edge.runtime.worker import InProcessModel, ModelHost, ModelSpec
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +29,9 @@ def _window(ckpt, tracks=2, seed=0):
 @pytest.mark.parametrize("buffer_bytes", [None, 4096, 0])  # shared memory; too small for these: the pipe; none
 def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_pipe(tiny_checkpoint, buffer_bytes,
                                                                                   tmp_path, monkeypatch):
-    import edge.worker
+    import edge.runtime.worker
 
-    monkeypatch.setattr(edge.worker, "SHARED_DIR", str(tmp_path))  # where this host's buffer file is made
+    monkeypatch.setattr(edge.runtime.worker, "SHARED_DIR", str(tmp_path))  # where this host's buffer file is made
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=3)
     h = ModelHost(1) if buffer_bytes is None else ModelHost(1, buffer_bytes)
@@ -49,19 +49,19 @@ def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_p
 
 
 def test_shared_space_is_reserved_before_it_is_written_and_a_full_one_means_the_pipe(tmp_path, monkeypatch):
-    import edge.worker
+    import edge.runtime.worker
 
     path = tmp_path / "buffer"
     path.write_bytes(b"")
     os.truncate(path, 1 << 20)  # sparse, as the host makes it
-    out = edge.worker._SharedOut(str(path), 1 << 20)
+    out = edge.runtime.worker._SharedOut(str(path), 1 << 20)
     assert out.fits(4096) and out.reserved == 4096 and os.stat(path).st_blocks * 512 >= 4096
     assert not out.fits((1 << 20) + 1)  # bigger than the buffer
 
     def full(fd, offset, length):  # a full /dev/shm: the one fault this test cannot cause for real
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(edge.worker.os, "posix_fallocate", full)
+    monkeypatch.setattr(edge.runtime.worker.os, "posix_fallocate", full)
     assert out.fits(4096)  # already reserved: no new reservation needed
     assert not out.fits(8192) and out.reserved == 4096  # would need more: the pipe, no SIGBUS
 
@@ -154,7 +154,7 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
     by hypotheses (each track's hypotheses drawn half in each process, the envelope taken of the joined set);
     a warm start's previous hypotheses are cut the same way; the processes draw different numbers."""
     from edge.model.calibration import spread
-    from edge.worker import ModelPool
+    from edge.runtime.worker import ModelPool
 
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=50), seed=5)
@@ -200,7 +200,7 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
 
 
 def test_a_pool_of_one_is_a_host_and_a_bad_setting_loads_into_no_process(tiny_checkpoint):
-    from edge.worker import HostedModel, ModelPool
+    from edge.runtime.worker import HostedModel, ModelPool
 
     ckpt = load_checkpoint(tiny_checkpoint)
     pool = ModelPool(1, 1)

@@ -332,7 +332,7 @@ def test_consumer_cannot_impersonate_the_predictor(predictor, open_client):
 def test_edge_predict_serves_the_robot_and_ignores_forged_frames(certs):
     """EdgeApp on a session opened from predictor.json5: mocap's frames become predictions that the robot
     receives; frames the robot forges never reach the pipeline."""
-    from edge.app import EdgeApp
+    from edge.runtime.app import EdgeApp
     from edge.config import CellConfig
     from edge.typedconfig import from_dict
     from tests.conftest import SHIPPED_CHECKPOINT, make_frames

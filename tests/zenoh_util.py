@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from edge import messages
-from edge.session import open_peer
+from edge.io.zenoh_session import open_peer
 
 
 def free_port() -> int:
@@ -127,7 +127,7 @@ def start_cell(cell: str, predictor: dict, recording: dict, skeleton: dict | Non
     it: (app, client). ``predictor``, ``recording`` (and ``skeleton``) are those sections of the cell YAML (the
     predictor must name its checkpoint). Tracks do not expire for 30 s: a loaded CI machine can leave the
     ingest seconds behind during a flood."""
-    from edge.app import EdgeApp
+    from edge.runtime.app import EdgeApp
     from edge.config import CellConfig
     from edge.typedconfig import from_dict
 

@@ -13,7 +13,7 @@ level (``bench/predict.py``). ``auto`` (:class:`FasterNetwork`) times both on th
 The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process with importing ``onnx``,
 ad hoc; nothing written to disk) is made where it costs no prediction: ``edge-predict`` makes it in its own
 process at start-up, while the model processes start, and for a swap in a process of its own at a lower
-priority (``edge.worker.export_beside``), and hands the bytes to the model processes, which only open a
+priority (``edge.runtime.worker.export_beside``), and hands the bytes to the model processes, which only open a
 session on them (~0.07 s); with ``predictor.process: false`` edge-predict exports the same way and hands
 the bytes to its own model (a swap's export beside it too). ``trainer eval --backend`` exports in its own
 process, holding its GIL for the export's duration.

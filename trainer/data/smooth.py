@@ -2,7 +2,7 @@
 
 The live filter only knows the past, so where a track begins, or a joint is hidden, it can only guess
 (a joint never seen yet sits at the centroid of the visible ones). Offline the future is known: this
-runs the same per-coordinate motion model (``edge.filter``'s transition and process noise) forward over
+runs the same per-coordinate motion model (``edge.pipeline.kalman``'s transition and process noise) forward over
 the frames a recording holds, taking a joint-frame as a measurement only where the live filter was
 confident in it (its recorded variance below ``confident_var``), then smooths backwards, so that a
 track's first frames and a hidden joint are filled from the frames around them (before *and* after).
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.filter import process_noise, transition
+from edge.pipeline.kalman import process_noise, transition
 
 CONFIDENT_VAR = 0.05**2  # m^2: a live-filtered joint less certain than 5 cm is not used as a measurement
 UNKNOWN_VAR = 1e4  # m^2: the prior of a coordinate nothing has measured yet

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import xxhash
 import zenoh
 
-from . import messages
-from .config import ROS_NAME
+from edge import messages
+from edge.config import ROS_NAME
 
 log = logging.getLogger(__name__)
 

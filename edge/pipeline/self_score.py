@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .envelope import Envelope
-from .model.motion import pose_features
+from edge.pipeline.envelope import Envelope
+from edge.model.motion import pose_features
 
 FIELDS = ("ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde", "coverage", "body_coverage")
 MAX_PENDING_PER_TRACK = 256  # 25 s of predictions at 10/s: beyond that the input has stalled
@@ -51,7 +51,7 @@ class SelfScorer:
         self.unscored = 0
 
     def submit(self, results) -> None:
-        """Predictions just published (:class:`edge.predict.PredictionResult`): kept until their truth is in."""
+        """Predictions just published (:class:`edge.pipeline.predict_stage.PredictionResult`): kept until their truth is in."""
         with self._lock:
             for r in results:
                 q = self._pending.setdefault(r.track_id, collections.deque())

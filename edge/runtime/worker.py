@@ -2,7 +2,7 @@
 
 Both are callables ``model(observed [B, H, J, 3], hypotheses, previous, shift) -> (hypotheses [B, K, F, J, 3],
 mean [B, F, J, 3], spread [B, F, J])`` in the model's frame (``spread``: the radius holding 90% of the
-hypotheses, which the envelope calibrates), so :class:`~edge.predict.PredictStage` cannot tell them apart
+hypotheses, which the envelope calibrates), so :class:`~edge.pipeline.predict_stage.PredictStage` cannot tell them apart
 (``envelope=False``: mean and spread None, for a shard whose caller takes the envelope of the joined set).
 
 The hypotheses (~1 MB per person) come back through a file in shared memory that both processes map (its
@@ -39,10 +39,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .model.calibration import spread
-from .model.checkpoint import Checkpoint
-from .model.predictor import MotionPredictor, SamplingConfig
-from .threads import ThreadTuner, release_memory
+from edge.model.calibration import spread
+from edge.model.checkpoint import Checkpoint
+from edge.model.predictor import MotionPredictor, SamplingConfig
+from edge.runtime.threads import ThreadTuner, release_memory
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +133,7 @@ def _export_child(checkpoint: Checkpoint, conn) -> None:
         os.nice(EXPORT_NICENESS)
     torch.set_num_threads(1)
     try:
-        from .model.backend import export
+        from edge.model.backend import export
 
         conn.send(("ok", export(checkpoint.build())))
     except ImportError as exc:
@@ -154,7 +154,7 @@ class ModelHost:
         and its start is waited for by the first request (meanwhile its caller can do other work)."""
         self.threads, self.buffer_bytes, self.adapt_threads = threads, buffer_bytes, adapt_threads
         self.shared_replies = 0  # calls whose hypotheses came back through shared memory
-        self.threads_in_use = threads  # torch's in the child now (edge.threads.ThreadTuner)
+        self.threads_in_use = threads  # torch's in the child now (edge.runtime.threads.ThreadTuner)
         self.thread_changes, self._threads_seen = 0, {threads}
         self.backend_in_use: str | None = None  # where the child's network ran its last call (backend: auto)
         self.backend_note = ""  # the child's measurement behind it
@@ -428,7 +428,7 @@ class PooledModel:
 
     A call waits for its slowest shard, so when another load holds one core for long (a busy neighbour, not
     edge-predict's own bursts) the cut costs more than it saves: as the model process does with its threads
-    (:class:`~edge.threads.ThreadTuner`, the same rule, here counting processes), while a shape's cut calls are
+    (:class:`~edge.runtime.threads.ThreadTuner`, the same rule, here counting processes), while a shape's cut calls are
     ``SLOWER`` than their best, the first process alone is tried, serves while it is faster, and the cut is
     tried again every ``PROBE_S``. ``bench/contention.py``."""
 

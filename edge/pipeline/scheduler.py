@@ -8,7 +8,7 @@ that prediction's hypotheses (for warm starts). It hears of the track table's ch
 Rate: a fixed schedule per track; a slow prediction is made up by starting the next at once, and
 beyond one period behind, the schedule restarts from now (never a queue of stale work). Of the tracks
 due now, the least recently predicted goes first. While the model keeps up, a call holds one track per
-model process (``per_call``: one, or the pool's processes, :mod:`edge.worker`): with one process, tracks that
+model process (``per_call``: one, or the pool's processes, :mod:`edge.runtime.worker`): with one process, tracks that
 appeared together drift apart by one call each, and each prediction waits for one call, not for
 everyone's. With a pool of ``n`` processes and more tracks than processes, the due track is joined by the
 tracks due soonest within half a period (``PAIR_S``), up to ``n``: the pool then gives each process whole
@@ -16,7 +16,7 @@ tracks (no track's hypotheses are split, no envelope is joined in the caller) an
 tracks, where a call of one track cut into ``n`` shards waits for the slowest shard of every track. A track
 taken early keeps its own schedule (its next prediction is due a period after its due time), so the pairs
 stay together and every track keeps its rate. ``per_call`` is the pool's size, not how many of its processes
-serve now: while the pool's own fallback (:class:`~edge.threads.ThreadTuner`) has one process serving, a
+serve now: while the pool's own fallback (:class:`~edge.runtime.threads.ThreadTuner`) has one process serving, a
 pair is one process's two tracks (the same core-time as two calls; the due track waits for both). With more
 than two processes, a call of fewer tracks than processes is cut by hypotheses. When it cannot keep up
 (``keeping_up`` false), every track is overdue and they are served in turn, up to ``max_batch`` per call:
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .predict import PredictionJob, PredictionResult
+from edge.pipeline.predict_stage import PredictionJob, PredictionResult
 
 
 @dataclass

@@ -15,8 +15,8 @@ import time
 import numpy as np
 import zenoh
 
-from . import messages
-from .predict import PredictionResult
+from edge import messages
+from edge.pipeline.predict_stage import PredictionResult
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class Publisher:
     def __init__(self, session: zenoh.Session, base: str, gid: bytes | None = None, ros2=None,
                  per_track_keys: bool = True):
         self.session, self.base = session, base
-        self.ros2, self.per_track_keys = ros2, per_track_keys or ros2 is None  # ros2: an edge.ros2.Ros2Bridge
+        self.ros2, self.per_track_keys = ros2, per_track_keys or ros2 is None  # ros2: an edge.io.ros2_keys.Ros2Bridge
         self.gid = gid or os.urandom(16)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._sequence: dict[str, int] = {}

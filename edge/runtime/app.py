@@ -1,4 +1,4 @@
-"""``edge-predict --config cell.yaml``: builds the stages, wires them (the data flow is in :mod:`edge.loops`)
+"""``edge-predict --config cell.yaml``: builds the stages, wires them (the data flow is in :mod:`edge.runtime.loops`)
 and owns their lifecycle. A start-up problem is a configuration error: one line naming file and key, exit 2."""
 
 from __future__ import annotations
@@ -8,22 +8,24 @@ import threading
 
 import zenoh
 
-from . import __version__, loops
-from .config import CellConfig
-from .ingest import FrameDecoder, Inbox, sample_queuer
-from .predict import PredictStage
-from .publish import Publisher
-from .record import RecordTap, open_recorder
-from .ros2 import Ros2Bridge
-from .schedule import PredictionScheduler
-from .score import SelfScorer
-from .session import open_session
-from .status import Status
-from .tracks import TrackTable
-from .swap import ModelSlot
-from .threads import start_thread
-from .view import LiveView
-from .worker import ModelPool
+from edge import __version__
+from edge.runtime import loops
+from edge.config import CellConfig
+from edge.io.decode import FrameDecoder
+from edge.io.inbox import Inbox, sample_queuer
+from edge.pipeline.predict_stage import PredictStage
+from edge.io.publisher import Publisher
+from edge.recording.recorder import RecordTap, open_recorder
+from edge.io.ros2_keys import Ros2Bridge
+from edge.pipeline.scheduler import PredictionScheduler
+from edge.pipeline.self_score import SelfScorer
+from edge.io.zenoh_session import open_session
+from edge.runtime.status import Status
+from edge.pipeline.tracks import TrackTable
+from edge.runtime.swap import ModelSlot
+from edge.runtime.threads import start_thread
+from edge.io.view import LiveView
+from edge.runtime.worker import ModelPool
 
 log = logging.getLogger("edge")
 
@@ -95,7 +97,7 @@ class EdgeApp:
                            self.session.declare_queryable(f"{base}/predictor/model", self.models.on_query),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]
         if cfg.source.kind == "replay":
-            from .replay import ReplaySource
+            from edge.recording.replay import ReplaySource
 
             self.source = ReplaySource.from_config(cfg, open_session(cfg, client_of_self=True)).start()
         log.info("edge-predict %s: %s on %s/skeleton/*%s", __version__, self.models.stage.describe(), base,

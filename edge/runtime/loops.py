@@ -18,16 +18,18 @@ import sys
 import threading
 import time
 
-from . import messages
-from .ingest import FrameDecoder, Inbox, RawMessage, escape, parse_attachment
-from .publish import Publisher, prediction_message, status_message
-from .record import RecordTap
-from .schedule import PredictionScheduler
-from .score import SelfScorer
-from .status import Status
-from .swap import ModelSlot
-from .threads import release_memory
-from .tracks import TrackTable
+from edge import messages
+from edge.io.decode import FrameDecoder, parse_attachment
+from edge.io.inbox import Inbox
+from edge.types import RawMessage, escape
+from edge.io.publisher import Publisher, prediction_message, status_message
+from edge.recording.recorder import RecordTap
+from edge.pipeline.scheduler import PredictionScheduler
+from edge.pipeline.self_score import SelfScorer
+from edge.runtime.status import Status
+from edge.runtime.swap import ModelSlot
+from edge.runtime.threads import release_memory
+from edge.pipeline.tracks import TrackTable
 
 log = logging.getLogger("edge")
 

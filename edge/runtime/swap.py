@@ -1,6 +1,6 @@
 """Hot swap: a new checkpoint serves without a restart, between two predictions, every track kept.
 
-:class:`ModelSlot` owns which :class:`~edge.predict.PredictStage` serves. A swap is asked for on SIGHUP,
+:class:`ModelSlot` owns which :class:`~edge.pipeline.predict_stage.PredictStage` serves. A swap is asked for on SIGHUP,
 when the configured checkpoint file is replaced (its size, mtime or inode change and then hold still
 for a poll), or by a query on ``<base>/predictor/model`` (the locked-down configuration lets only the
 operator identity query it). The new checkpoint is loaded and checked beside the serving one, in the
@@ -8,12 +8,12 @@ asking thread, while predictions go on: it must be a usable checkpoint of the sa
 names and order), rate, observed window and horizon; with ``predictor.swap_gate.data`` set, ``trainer
 compare`` of the serving and the new checkpoint on those datasets must promote it (run beside the
 predictor, at a lower priority); it is warmed up, then the reference is swapped, so
-the next prediction is the new model's. In the model process (edge/worker.py) the new model is loaded
+the next prediction is the new model's. In the model process (edge/runtime/worker.py) the new model is loaded
 beside the serving one; the process answers one request at a time, so the load (tens of milliseconds: the
 network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export a
-process of its own made beforehand at a lower priority, edge.worker.export_beside) and a one-track warm-up
+process of its own made beforehand at a lower priority, edge.runtime.worker.export_beside) and a one-track warm-up
 call delay one of the serving model's calls. With ``backend: auto`` the new model starts on the backend each
-process measured faster for the old one (edge.worker.ModelHost.load), so that no comparison of the two
+process measured faster for the old one (edge.runtime.worker.ModelHost.load), so that no comparison of the two
 backends runs among the first calls after the swap. The old model is unloaded once the round that used it is
 over. The tracks' filters and histories, the scheduler's state and the self-scores are not touched. A
 refused checkpoint leaves the old one serving; the reason is logged, in the status (``model_error``) and in
@@ -32,9 +32,9 @@ import threading
 import time
 from pathlib import Path
 
-from .model.checkpoint import Checkpoint
-from .predict import PredictStage, checkpoint_id
-from .typedconfig import ConfigError
+from edge.model.checkpoint import Checkpoint
+from edge.pipeline.predict_stage import PredictStage, checkpoint_id
+from edge.typedconfig import ConfigError
 
 log = logging.getLogger(__name__)
 

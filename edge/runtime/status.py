@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from .ingest import escape
+from edge.types import escape
 
 log = logging.getLogger(__name__)
 

@@ -210,7 +210,7 @@ class LiveView:
     @classmethod
     def open(cls, cfg, parents, rate: float, rotation) -> LiveView | None:
         """None when ``view.backend`` is ``none``; a missing extra or a port in use is a config error."""
-        from .typedconfig import ConfigError
+        from edge.typedconfig import ConfigError
 
         v = cfg.view
         if v.backend == "none":

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import FilterSection
-from .filter import FilterOutput, JointFilter
-from .ingest import Fault, Frame
-from .window import MotionHistory
+from edge.config import FilterSection
+from edge.pipeline.kalman import FilterOutput, JointFilter
+from edge.types import Fault, Frame
+from edge.pipeline.window import MotionHistory
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 With a calibrated checkpoint (``trainer calibrate``), the radius is the split-conformal one
 (:mod:`edge.model.calibration`) times a multiplier per future frame that adapts to the cell: every
-prediction's truth arrives a horizon later (:mod:`edge.score`), and each scored prediction moves the
+prediction's truth arrives a horizon later (:mod:`edge.pipeline.self_score`), and each scored prediction moves the
 log-multiplier of each future frame by ``rate * (miss - (1 - coverage))``, where ``miss`` is the
 fraction of the true joint positions outside the radius that was published (``joint``), or 1 if any
 joint was (``body``). This is online quantile tracking, the adaptive conformal inference of Gibbs &
@@ -21,7 +21,7 @@ import threading
 
 import numpy as np
 
-from .model.calibration import Calibration, spread
+from edge.model.calibration import Calibration, spread
 
 MAX_LOG_MULTIPLIER = np.log(20.0)  # the adaptation never takes the radius beyond 20x or below 1/20 of its fit
 

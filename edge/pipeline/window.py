@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model.motion import resample_at
+from edge.model.motion import resample_at
 
 
 class MotionHistory:

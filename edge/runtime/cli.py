@@ -1,5 +1,5 @@
-"""``edge-predict``: the command line around :class:`edge.app.EdgeApp` (signals: SIGINT/SIGTERM stop it,
-SIGHUP asks for a hot swap of the configured checkpoint, see :mod:`edge.swap`)."""
+"""``edge-predict``: the command line around :class:`edge.runtime.app.EdgeApp` (signals: SIGINT/SIGTERM stop it,
+SIGHUP asks for a hot swap of the configured checkpoint, see :mod:`edge.runtime.swap`)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import sys
 import threading
 from pathlib import Path
 
-from .app import EdgeApp
-from .config import load_config
-from .session import init_zenoh_log
-from .status import setup_logging
-from .typedconfig import ConfigError
+from edge.runtime.app import EdgeApp
+from edge.config import load_config
+from edge.io.zenoh_session import init_zenoh_log
+from edge.runtime.status import setup_logging
+from edge.typedconfig import ConfigError
 
 log = logging.getLogger("edge")
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import FilterSection
+from edge.config import FilterSection
 
 INITIAL_VELOCITY_VAR = 1.0  # (m/s)^2
 INITIAL_ACCEL_VAR = 100.0  # (m/s^2)^2

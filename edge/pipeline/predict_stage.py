@@ -11,15 +11,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import CellConfig
-from .envelope import Envelope
-from .files import sha256_of
-from .ingest import CellRotation
-from .model.calibration import checkpoint_calibration
-from .model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
-from .model.predictor import SamplingConfig
-from .typedconfig import ConfigError
-from .worker import InProcessModel, ModelPool, ModelSpec, PooledModel, export_beside
+from edge.config import CellConfig
+from edge.pipeline.envelope import Envelope
+from edge.files import sha256_of
+from edge.io.axes import CellRotation
+from edge.model.calibration import checkpoint_calibration
+from edge.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from edge.model.predictor import SamplingConfig
+from edge.typedconfig import ConfigError
+from edge.runtime.worker import InProcessModel, ModelPool, ModelSpec, PooledModel, export_beside
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ def _export(ckpt: Checkpoint, sampling: SamplingConfig, beside: bool) -> tuple[b
     try:
         import onnxruntime  # noqa: F401  (the processes need it; the exporter needs onnx)
 
-        from .model.backend import export
+        from edge.model.backend import export
 
         t0 = time.perf_counter()
         onnx = export_beside(ckpt) if beside else export(ckpt.build())
@@ -70,13 +70,13 @@ class PredictionResult:
     hypotheses: np.ndarray  # [K, F, J, 3] cell frame
     model_frame: np.ndarray  # [K, F, J, 3] model frame (kept for the next warm start)
     mean: np.ndarray  # [F, J, 3]
-    radius90: np.ndarray  # [F, J] the envelope's radius (see edge.envelope)
+    radius90: np.ndarray  # [F, J] the envelope's radius (see edge.pipeline.envelope)
     compute_s: float
     observed_last: np.ndarray | None = None  # [J, 3] model frame: the newest observed pose
 
 
 class PredictStage:
-    """The serving model (a checkpoint, its sampling, and the call: :mod:`edge.worker`, in its own process by
+    """The serving model (a checkpoint, its sampling, and the call: :mod:`edge.runtime.worker`, in its own process by
     default) and the envelope of its hypotheses."""
 
     def __init__(self, checkpoint: Checkpoint, sampling: SamplingConfig, model, hypotheses: int,

@@ -28,15 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import messages
-from .config import CellConfig, ReplaySection
-from .files import dataset_meta_path
-from .ingest import TRACK_ID
-from .ros2 import dds_type_name
-from .model.motion import resample
-from .typedconfig import ConfigError
+from edge import messages
+from edge.config import CellConfig, ReplaySection
+from edge.files import dataset_meta_path
+from edge.types import TRACK_ID
+from edge.io.ros2_keys import dds_type_name
+from edge.model.motion import resample
+from edge.typedconfig import ConfigError
 
-# a ROS 2 native skeletons topic's data key (edge.ros2.topic_key), as recorded by a predictor in ROS 2 mode
+# a ROS 2 native skeletons topic's data key (edge.io.ros2_keys.topic_key), as recorded by a predictor in ROS 2 mode
 ROS_SKELETONS = re.compile(r"\d+/([A-Za-z_][A-Za-z0-9_]*/)+" + re.escape(dds_type_name(messages.SKELETON_FRAME))
                            + r"/RIHS01_[0-9a-f]{64}")
 log = logging.getLogger(__name__)
@@ -594,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import zenoh
 
-    from .session import init_zenoh_log, open_peer
+    from edge.io.zenoh_session import init_zenoh_log, open_peer
 
     init_zenoh_log()
     try:

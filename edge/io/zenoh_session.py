@@ -22,8 +22,8 @@ from pathlib import Path
 
 import zenoh
 
-from .config import CellConfig
-from .typedconfig import ConfigError
+from edge.config import CellConfig
+from edge.typedconfig import ConfigError
 
 #: Zenoh's own log (its Rust core) goes to stderr at this level unless RUST_LOG says otherwise.
 ZENOH_LOG_DEFAULT = "warn"

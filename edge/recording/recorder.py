@@ -28,12 +28,13 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from . import messages
-from .messages import skeleton_cdr
-from .threads import name_this_thread
-from .config import CellConfig, RecordingSection
-from .ingest import CellRotation, Fault, RawMessage, escape
-from .view import SceneState, scene_schema, scene_update
+from edge import messages
+from edge.messages import skeleton_cdr
+from edge.runtime.threads import name_this_thread
+from edge.config import CellConfig, RecordingSection
+from edge.io.axes import CellRotation
+from edge.types import Fault, RawMessage, escape
+from edge.io.view import SceneState, scene_schema, scene_update
 
 log = logging.getLogger(__name__)
 
@@ -315,7 +316,7 @@ class Recorder:
 def open_recorder(cfg: CellConfig, ckpt, model_id: str) -> Recorder:
     """The session's recorder, started, its metadata saying what made it (version, model, configuration);
     a folder that cannot be created or written is a configuration error."""
-    from . import __version__
+    from edge import __version__
 
     metadata = {"version": __version__, "model": model_id, "config": json.dumps(dataclasses.asdict(cfg)),
                 "model_joints": json.dumps(list(ckpt.skeleton.joint_names)), "model_rate": repr(ckpt.rate),
@@ -325,7 +326,7 @@ def open_recorder(cfg: CellConfig, ckpt, model_id: str) -> Recorder:
     try:
         return Recorder(folder, cfg.recording, name, metadata).start()
     except OSError as exc:
-        from .typedconfig import ConfigError
+        from edge.typedconfig import ConfigError
 
         raise ConfigError(cfg.source_file, "recording.folder",
                           f"cannot record to {folder}: {exc.strerror or exc}") from None
