@@ -15,7 +15,7 @@ validation session and on the shipped teacher's CMU validation clips (which no f
 distillation samples); the one within ``--cmu-tolerance`` on CMU with the best ADE on the cell's
 validation session goes on to the test comparisons and the swap.
 
-    .venv/bin/python bench/adaptation.py --cmu ../shared/data/cmu/clips.npz --work runs/adaptation
+    .venv/bin/python -m bench.adaptation --cmu ../shared/data/cmu/clips.npz --work runs/adaptation
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port
+
 PY = sys.executable
 # The student the adaptation starts from and is gated against: the leave-subjects-out one (fold 0), whose
 # teacher held out the CMU people the gate's CMU part is scored on (the shipped default trained on them).
@@ -94,10 +94,9 @@ predictor: {{checkpoint: {SHIPPED}, hypotheses: 20}}
 recording: {{folder: {folder}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([PY, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.STDOUT)
+    edge = edge_predict(cfg, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     time.sleep(6)
-    sh(PY, "-m", "edge.recording.replay", session, "--subject", subject, "--rate", "120", "--drop-joints", "0.03",
+    sh(*EDGE_REPLAY, session, "--subject", subject, "--rate", "120", "--drop-joints", "0.03",
        "--noise", "0.003", "--connect", f"tcp/127.0.0.1:{port}", "--seed", "1")
     time.sleep(1.0)
     edge.send_signal(signal.SIGTERM)
@@ -126,8 +125,7 @@ predictor: {{checkpoint: {model}, hypotheses: 50, rate_hz: 10}}
 recording: {{folder: {folder}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([PY, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    edge = edge_predict(cfg, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     for line in edge.stdout:
         lines.append(line)
@@ -140,7 +138,7 @@ log: {{status_line: false}}
                 (time.time(), messages.decode(s.payload.to_bytes(), messages.PREDICTION).model))),
             session.declare_subscriber("hrc/cell1/predictor/status", lambda s: statuses.append(
                 messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS)))]
-    replay = subprocess.Popen([PY, "-m", "edge.recording.replay", str(work / "session-heldout.npz"), "--subject", "S05",
+    replay = subprocess.Popen([*EDGE_REPLAY, str(work / "session-heldout.npz"), "--subject", "S05",
                                "--rate", "120", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(6.0)
@@ -264,7 +262,6 @@ def main(argv=None) -> int:
     p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     p.add_argument("--fresh", action="store_true")
     args = p.parse_args(argv)
-    from tests.zenoh_util import free_port
 
     work = (ROOT / args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)

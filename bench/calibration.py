@@ -1,6 +1,6 @@
 """Online recalibration and live self-scoring, through the real pipeline, from a deliberately wrong start.
 
-    .venv/bin/python bench/calibration.py [--data ../shared/data/cmu/clips.npz] [--scales 0.5 2] [--tracks 2]
+    .venv/bin/python -m bench.calibration [--data ../shared/data/cmu/clips.npz] [--scales 0.5 2] [--tracks 2]
 
 For each start scale: ``edge-predict`` (a subprocess: Zenoh on loopback, the shipped model, 50
 hypotheses at 10/s per track, recording on) with ``predictor.envelope_scale`` set to it, and this
@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.cells import ROOT, edge_predict, free_port, open_client, wait_alive
 
 
 def stream(session, base: str, joints: list[str], playlists: list[list[np.ndarray]], rate: float,
@@ -58,8 +57,6 @@ def stream(session, base: str, joints: list[str], playlists: list[list[np.ndarra
 
 
 def run_case(args, scale: float, clips: list[np.ndarray], joints: list[str], rate: float) -> dict:
-    from tests.zenoh_util import free_port, open_client
-
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-calibration-"))
     cfg = tmp / "cell.yaml"
@@ -71,16 +68,13 @@ predictor: {{checkpoint: {Path(args.checkpoint).resolve()}, hypotheses: {args.hy
 recording: {{folder: {tmp / 'rec'}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    edge = edge_predict(cfg, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()
     session = open_client(port)
-    deadline = time.time() + 120
-    while not any(r.ok for r in session.liveliness().get("hrc/calib/alive/predictor", timeout=0.5)):
-        if time.time() > deadline:
-            edge.kill()
-            raise RuntimeError("edge-predict did not start:\n" + "".join(log_lines)[-3000:])
+    if not wait_alive(session, "hrc/calib/alive/predictor"):
+        edge.kill()
+        raise RuntimeError("edge-predict did not start:\n" + "".join(log_lines)[-3000:])
     playlists = [clips[k::args.tracks] for k in range(args.tracks)]
     stop = threading.Event()
     source = threading.Thread(target=stream, args=(session, "hrc/calib", joints, playlists, rate, stop))

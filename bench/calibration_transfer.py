@@ -1,7 +1,7 @@
 """Does a calibration fitted on some people hold on others? The choice of the envelope's motion term and of
 how the calibration people are weighed.
 
-    .venv/bin/python bench/calibration_transfer.py [--checkpoint edge/assets/crossfit/fold0-student-2block.safetensors]
+    .venv/bin/python -m bench.calibration_transfer [--checkpoint edge/assets/crossfit/fold0-student-2block.safetensors]
         [--cross-fit runs/fold1/student-shallow/model.safetensors ...] [--data ../shared/data/cmu/clips.npz]
         [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--leave-one-out] [--json out.json]
 
@@ -28,16 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from edge.model.calibration import FLOOR_M, Calibration
+from trainer.calibrate import held_out
 
-from edge.model.calibration import FLOOR_M, Calibration  # noqa: E402
-from trainer.calibrate import held_out  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 AT = (0.5, 1.0, 1.5, 2.0)
 

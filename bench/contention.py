@@ -1,13 +1,13 @@
 """The model's calls with another load on the cores: one process with torch's thread count fixed vs adapted
 (``predictor.adapt_threads``, edge.runtime.threads.ThreadTuner), and one process of one thread per core sharing each
-call (``predictor.workers``, edge.runtime.worker.ModelPool, the default).
+call (``predictor.workers``, edge.runtime.pool.ModelPool, the default).
 
-    .venv/bin/python bench/contention.py [--seconds 8] [--tracks 1 4] [--hypotheses 50]
+    .venv/bin/python -m bench.contention [--seconds 8] [--tracks 1 4] [--hypotheses 50]
 
 For each batch (tracks x hypotheses of the shipped model), in one run and alternating: the model called back
 to back in its processes, quiet and with a busy loop in another process (the cell PC's other software): one
 process with ``predictor.threads`` = the cores this process may use, fixed; the same, adapted; and the pool of
-one single-thread process per core (``edge.runtime.worker.ModelPool``). Prints per row the call's p50/p99, the share
+one single-thread process per core (``edge.runtime.pool.ModelPool``). Prints per row the call's p50/p99, the share
 of calls made at one thread (a process's ThreadTuner) or by one process (the pool's, the same rule), and the p50 as a ratio of the quiet fixed
 row's: a ratio, because this machine's speed moves between runs.
 """
@@ -17,14 +17,12 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def _busy(stop) -> None:
@@ -59,7 +57,8 @@ def main() -> None:
 
     from edge.model.checkpoint import load_checkpoint
     from edge.model.predictor import SamplingConfig
-    from edge.runtime.worker import ModelPool, ModelSpec
+    from edge.runtime.model_spec import ModelSpec
+    from edge.runtime.pool import ModelPool
 
     cores = len(os.sched_getaffinity(0))
     ckpt = load_checkpoint(args.checkpoint)

@@ -1,6 +1,6 @@
 """Per-frame cost of the ingest path for one 17-joint person: CDR decode + checks, Kalman filter, history.
 
-    .venv/bin/python bench/filter.py [--frames 5000]
+    .venv/bin/python -m bench.filter [--frames 5000]
 
 Prints mean and p99 microseconds per frame for each step and for the whole, for the constant-velocity
 and constant-acceleration models, plus the share of a 120 Hz frame budget (8.3 ms) the whole uses.
@@ -11,12 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def main(argv=None) -> int:

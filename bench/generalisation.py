@@ -4,7 +4,7 @@ leave-subjects-out: whole training subjects held out (``data.validation_subjects
 subjects. Each run is scored by ``trainer eval --subjects validation`` on those subjects; the table gives
 each variant's metrics and their ratio to the baseline run of the same length in the same invocation.
 
-    .venv/bin/python bench/generalisation.py --data ../shared/data/cmu/clips.npz --iterations 3000 \
+    .venv/bin/python -m bench.generalisation --data ../shared/data/cmu/clips.npz --iterations 3000 \
         --json runs/generalisation.json
 
 Runs are kept under ``--work`` and skipped when their checkpoint exists (``--fresh`` redoes them).

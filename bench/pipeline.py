@@ -1,6 +1,6 @@
 """The whole edge pipeline under 120 Hz input per person from an independent publisher process.
 
-    .venv/bin/python bench/pipeline.py [--seconds 20] [--tracks 1 2 4 8] [--hypotheses 50] [--rate 10]
+    .venv/bin/python -m bench.pipeline [--seconds 20] [--tracks 1 2 4 8] [--hypotheses 50] [--rate 10]
 
 For each track count, in one run: starts ``edge-predict`` (Zenoh source, the shipped model) and
 ``edge-replay`` (the shipped clips at 120 Hz, N people) as separate processes, and subscribes from this
@@ -43,100 +43,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def children(pid: int) -> list[int]:
-    """edge-predict's model process: its children started by multiprocessing's spawn (not the resource
-    tracker that multiprocessing may start beside it)."""
-    out = []
-    try:
-        tasks = list(Path(f"/proc/{pid}/task").iterdir())
-    except OSError:
-        return out
-    for task in tasks:
-        try:
-            for child in (task / "children").read_text().split():
-                if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
-                    out.append(int(child))
-        except OSError:  # a thread or a child that ended meanwhile
-            continue
-    return out
-
-
-def thread_cpu(pid: int, group: str | None = None) -> dict[int, tuple[str, float]]:
-    """tid -> (OS thread name, CPU seconds so far) of every thread of ``pid`` and of its child processes
-    (whose threads are grouped as ``model process``: it runs nothing else)."""
-    out = {}
-    for child in children(pid):
-        out |= thread_cpu(child, "model process")
-    try:
-        tasks = list(Path(f"/proc/{pid}/task").iterdir())
-    except OSError:  # the process ended
-        return out
-    for task in tasks:
-        try:
-            stat = (task / "stat").read_text()
-        except OSError:  # the thread ended
-            continue
-        name = group or stat[stat.index("(") + 1: stat.rindex(")")]
-        out[int(task.name)] = (name, stat_cpu(stat))
-    return out
-
-
-def cpu_by_thread(before: dict, after: dict, seconds: float) -> dict[str, float]:
-    """% of one core per thread group over ``seconds`` (torch's workers are named after the thread that
-    made them, edge-predict; Zenoh's runtime threads are grouped as zenoh)."""
-    groups: dict[str, float] = collections.defaultdict(float)
-    for tid, (name, cpu) in after.items():
-        used = cpu - before.get(tid, (name, 0.0))[1]
-        group = name if name.startswith("edge-") or name == "model process" else \
-            "zenoh" if name.split("-")[0] in ("rx", "tx", "app", "net", "acc", "zenoh") else "other"
-        groups[group] += used
-    total = sum(groups.values())
-    return {k: 100 * v / seconds for k, v in sorted(groups.items(), key=lambda kv: -kv[1])} | \
-        {"total": 100 * total / seconds}
-
-
-def stat_cpu(stat: str) -> float:
-    """User plus system CPU seconds from a /proc ``stat`` line (a process's or a thread's)."""
-    fields = stat[stat.rindex(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
-
-
-def process_cpu(pid: int) -> float:
-    """CPU seconds so far of the process ``pid`` (all its threads; NaN once it ended)."""
-    try:
-        return stat_cpu(Path(f"/proc/{pid}/stat").read_text())
-    except OSError:
-        return float("nan")
-
-
-def machine_cpu() -> tuple[float, float, float]:
-    """(busy, stolen, total) CPU seconds of the whole machine so far, from /proc/stat's first eight fields
-    (user nice system idle iowait irq softirq steal; guest time is already in user): busy is neither idle,
-    iowait nor steal (the hypervisor's other guests)."""
-    ticks = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
-    return (sum(ticks) - ticks[3] - ticks[4] - ticks[7]) / TICK, ticks[7] / TICK, sum(ticks) / TICK
-
-
-def memory_mb(pid: int) -> tuple[float, float]:
-    """Resident memory and its peak, MB, of ``pid`` and its child processes together."""
-    fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
-    rss, peak = int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
-    for child in children(pid):
-        more = memory_mb(child)
-        rss, peak = rss + more[0], peak + more[1]
-    return rss, peak
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, wait_alive
+from bench.procs import cpu_by_thread, machine_cpu, machine_shares, memory_mb, process_cpu, thread_cpu
 
 
 def run_once(args, tracks: int) -> dict:
     from edge import messages
     from edge.io.zenoh_session import open_peer
-    from tests.zenoh_util import free_port
 
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
@@ -149,8 +62,7 @@ predictor: {{checkpoint: {args.checkpoint}, hypotheses: {args.hypotheses}, rate_
 recording: {{folder: {tmp / 'rec'}, enabled: {'false' if args.no_recording else 'true'}}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    edge = edge_predict(cfg, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     session = open_peer([f"tcp/127.0.0.1:{port}"])
     lock = threading.Lock()
     preds, status = [], []
@@ -167,14 +79,10 @@ log: {{status_line: false}}
 
     subs = [session.declare_subscriber("hrc/bench/prediction/*", on_pred),
             session.declare_subscriber("hrc/bench/predictor/status", on_status)]
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        if any(r.ok for r in session.liveliness().get("hrc/bench/alive/predictor", timeout=0.5)):
-            break
-    else:
+    if not wait_alive(session, "hrc/bench/alive/predictor"):
         edge.kill()
         raise RuntimeError(edge.stdout.read())
-    replay = subprocess.Popen([sys.executable, "-m", "edge.recording.replay", str(ROOT / "edge/assets/demo_clips.npz"),
+    replay = subprocess.Popen([*EDGE_REPLAY, str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--connect", f"tcp/127.0.0.1:{port}", "--cell", "bench",
                                "--rate", str(args.input_rate), "--loop", "--tracks", str(tracks),
                                "--duration", str(args.seconds + args.warmup + 1)],
@@ -191,17 +99,17 @@ log: {{status_line: false}}
     time.sleep(1.5)
     edge.send_signal(signal.SIGINT)
     edge_out, _ = edge.communicate(timeout=60)
-    # backend auto: what each model process measured and chose (edge.runtime.worker logs each choice)
+    # backend auto: what each model process measured and chose (edge.runtime.host logs each choice)
     backends = [line.split("runs its network on ", 1)[1] for line in edge_out.splitlines()
                 if "runs its network on " in line]
-    # the pool's process count (edge.runtime.worker.PooledModel logs each count's first time) and torch's threads
+    # the pool's process count (edge.runtime.pool.PooledModel logs each count's first time) and torch's threads
     adapted = [line.split("] ", 1)[-1] for line in edge_out.splitlines() if "from now" in line]
     for s in subs:
         s.undeclare()
     session.close()
 
     snap = json.loads(health[0]) if health else {}
-    machine0, machine = beside0[2], beside1[2]
+    machine_busy, machine_steal = machine_shares(beside0[2], beside1[2])
     by_track: dict[str, list[float]] = collections.defaultdict(list)
     lat, at_send, paused = [], [], []
     inputs = None if args.no_recording else input_stamps(tmp / "rec")
@@ -243,8 +151,7 @@ log: {{status_line: false}}
         "cpu_beside_percent": {
             "replay": 100 * (beside1[0] - beside0[0]) / (t1 - t0),
             "subscriber": 100 * (beside1[1] - beside0[1]) / (t1 - t0),
-            "machine_busy_of_all": 100 * (machine[0] - machine0[0]) / max(1e-9, machine[2] - machine0[2]),
-            "machine_steal_of_all": 100 * (machine[1] - machine0[1]) / max(1e-9, machine[2] - machine0[2])},
+            "machine_busy_of_all": machine_busy, "machine_steal_of_all": machine_steal},
         "frames_published": published, "frames_accepted": accepted, "valid_frames_lost": published - accepted,
         "faults": dict(zip(list(last.fault_kinds), [int(c) for c in last.fault_counts])) if last else {},
         "network_backends": backends,
@@ -298,7 +205,7 @@ def isolated(args, rows: list[dict], repeats: int = 60) -> list[dict[str, float]
     from edge.config import load_config
     from edge.model.backend import FasterNetwork
     from edge.pipeline.predict_stage import PredictionJob, PredictStage
-    from edge.recording.replay import load_npz_clips
+    from edge.recording.loaders import load_npz_clips
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg_file = Path(tmp) / "cell.yaml"

@@ -5,7 +5,7 @@ predictions at the cell's rate) for ``--seconds``, once with the recording setti
 (default: ``configs/cell.yaml``) and once with ``full_predictions: true`` (every prediction as published),
 and prints MB per hour per person, split by channel kind, from the MCAP files each run wrote.
 
-    .venv/bin/python bench/recording.py --seconds 60 --json runs/recording.json
+    .venv/bin/python -m bench.recording --seconds 60 --json runs/recording.json
 """
 
 from __future__ import annotations
@@ -18,8 +18,7 @@ import tempfile
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.cells import EDGE_PREDICT, ROOT, free_port
 
 
 def kind(topic: str) -> str:
@@ -49,12 +48,10 @@ def run(config: Path, seconds: float, tracks: int, name: str, tmp: Path) -> dict
     data["recording"] |= VARIANTS[name]
     data["view"] = {"backend": "none"}
     data["log"] = {"status_line": False}
-    from tests.zenoh_util import free_port
-
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     overrides = tmp / f"{rec.name}.yaml"
     overrides.write_text(yaml.safe_dump(data))
-    subprocess.run([sys.executable, "-m", "edge.runtime.cli", "--config", str(overrides), "--duration", str(seconds),
+    subprocess.run([*EDGE_PREDICT, "--config", str(overrides), "--duration", str(seconds),
                     "--recordings", str(rec)], cwd=ROOT, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
     files = sorted(rec.glob("*.mcap"))

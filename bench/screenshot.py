@@ -6,7 +6,7 @@ Chromium (Debian's ``chromium``; software WebGL through SwiftShader) and capture
 DevTools protocol (``websockets``, no other dependency).
 
     .venv/bin/pip install -e '.[rerun,test]' && apt-get install -y chromium
-    .venv/bin/python bench/screenshot.py --out bench/figures/live_view.png
+    .venv/bin/python -m bench.screenshot --out bench/figures/live_view.png
 
 Prints how long the viewer took to show data. Nothing here is timed as a benchmark.
 """
@@ -25,7 +25,8 @@ import time
 import urllib.request
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench.cells import ROOT, edge_predict
+
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--no-first-run", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--use-angle=swiftshader",
                   "--enable-unsafe-swiftshader", "--use-gl=angle", "--ignore-gpu-blocklist"]
@@ -86,8 +87,8 @@ def main(argv=None) -> int:
     except ImportError:
         sys.exit("needs the rerun extra: pip install -e '.[rerun]'")
     tmp = Path(tempfile.mkdtemp(prefix="screenshot-"))
-    demo = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", args.config, "--recordings",
-                             str(tmp / "rec")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    demo = edge_predict(args.config, "--recordings", str(tmp / "rec"), stdout=subprocess.PIPE,
+                        stderr=subprocess.STDOUT, text=True)
     browser, status = None, []
     try:
         viewer_url = None

@@ -1,6 +1,6 @@
 """Soak: a long session with people coming and going, faults and attacks, watched for leaks and loss.
 
-    .venv/bin/python bench/soak.py [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60]
+    .venv/bin/python -m bench.soak [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60]
 
 Separate processes, as in a cell: ``edge-predict`` (Zenoh source, the shipped model, 50 hypotheses at
 10/s per track, recording on), ``edge-replay`` (the shipped clips at 120 Hz, ``--tracks`` people who
@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, open_client, wait_alive
+from bench.procs import rss_mb
 
 ATTACKER = r"""
 import json, struct, sys, time, numpy as np, zenoh
 from edge import messages
-from tests.zenoh_util import open_client
+from bench.cells import open_client
 port, base, joints = int(sys.argv[1]), sys.argv[2], sys.argv[3].split(",")
 s = open_client(port)
 pose = np.zeros((len(joints), 3), np.float32)
@@ -71,23 +71,10 @@ print(json.dumps(sent), flush=True)
 """
 
 
-def rss_mb(pid: int) -> float:
-    """Resident MB of ``pid`` and its model process (bench/pipeline.py's ``children``) together."""
-    from pipeline import children
-
-    total = float("nan")
-    for one in [pid, *children(pid)]:
-        for line in Path(f"/proc/{one}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                total = (0.0 if total != total else total) + int(line.split()[1]) / 1024
-    return total
-
-
 def main(argv=None) -> int:
     from mcap.reader import make_reader
 
     from edge import messages
-    from tests.zenoh_util import free_port, open_client
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--minutes", type=float, default=10.0)
@@ -111,8 +98,7 @@ predictor: {{checkpoint: {ROOT / 'edge/assets/transfusion-cmu.safetensors'}, hyp
 recording: {{folder: {tmp / 'rec'}, prediction_every: 50}}
 log: {{status_line: false}}
 """)
-    edge = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(cfg)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    edge = edge_predict(cfg, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log_lines: list[str] = []
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()
     print(f"predictor's recording and log: {tmp}", flush=True)
@@ -138,17 +124,15 @@ log: {{status_line: false}}
 
     subs = [session.declare_subscriber("hrc/soak/skeleton/*", on_frame),
             session.declare_subscriber("hrc/soak/prediction/*", on_pred)]
-    deadline = time.time() + 120
-    while not any(r.ok for r in session.liveliness().get("hrc/soak/alive/predictor", timeout=0.5)):
-        if time.time() > deadline:
-            edge.kill()
-            print("".join(log_lines)[-3000:], file=sys.stderr)
-            return 1
+    if not wait_alive(session, "hrc/soak/alive/predictor"):
+        edge.kill()
+        print("".join(log_lines)[-3000:], file=sys.stderr)
+        return 1
     joints = json.loads((ROOT / "edge/assets/demo_clips.meta.json").read_text())["joint_names"]
     replay_conf = tmp / "replay.json5"
     replay_conf.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": []}, "scouting": {"multicast": {
         "enabled": False}}, "connect": {"endpoints": [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{robot_port}"]}}))
-    replay = subprocess.Popen([sys.executable, "-m", "edge.recording.replay", str(ROOT / "edge/assets/demo_clips.npz"),
+    replay = subprocess.Popen([*EDGE_REPLAY, str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--zenoh-config", str(replay_conf), "--cell", "soak",
                                "--rate", "120", "--loop", "--tracks", str(args.tracks),
                                "--track-period", str(args.track_period), "--drop-joints", "0.05",

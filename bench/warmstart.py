@@ -1,6 +1,6 @@
 """The streaming warm start: accuracy and consistency of consecutive predictions, against starting afresh.
 
-    .venv/bin/python bench/warmstart.py --data ../shared/data/cmu/clips.npz [--every 5] [--clips 12]
+    .venv/bin/python -m bench.warmstart --data ../shared/data/cmu/clips.npz [--every 5] [--clips 12]
 
 In a live stream consecutive windows overlap almost entirely. Each test clip is streamed: a window
 every ``--every`` frames (5 frames = 10 predictions/s at 50 Hz), each predicted either afresh or from
@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def stream(predictor, clips, every: int, samples: int, warm: bool, seed: int = 0):

@@ -166,16 +166,16 @@ class PredictorSection(SamplingOverrides):
     # the model process calls with one thread while another load holds a core and its calls are faster so
     # (edge/runtime/threads.py ThreadTuner); false: always `threads`
     adapt_threads: bool = True
-    # the model in a process of its own (edge/runtime/worker.py): its own GIL, so the ingest thread's Python never
+    # the model in a process of its own (edge/runtime/host.py): its own GIL, so the ingest thread's Python never
     # slows a model call; false: in edge-predict's process
     process: bool = True
-    # model processes that share each call, `threads` // workers torch threads each (edge/runtime/worker.py ModelPool):
+    # model processes that share each call, `threads` // workers torch threads each (edge/runtime/pool.py ModelPool):
     # the hypotheses (or tracks) of a call are cut between them. null: min(threads, 2). In the pipeline two processes
     # of one thread answered one person sooner than one of two threads (bench/pipeline.py); beside software that
     # holds a core for long, 1 is better (bench/contention.py)
     workers: int | None = None
     # tracks per model call when the model is behind (while it keeps up, one per call): a call of 4 tracks
-    # costs about what 4 calls of one cost in the network (bench/predict.py), and saves their Python overhead
+    # costs about what 4 calls of one cost in the network (bench/model_call.py), and saves their Python overhead
     max_batch_tracks: int = 8
     swap_gate: SwapGateSection = field(default_factory=SwapGateSection)
     seed: int | None = None

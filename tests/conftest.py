@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -28,9 +27,21 @@ def sample_dataset():
     return load_dataset(SAMPLE)
 
 
+TRAINS = ("tiny_checkpoint",)  # fixtures that train a model: a test using one is marked e2e
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects
+def pytest_collection_modifyitems(items) -> None:
+    """Marks ``e2e`` every test that uses a fixture in ``TRAINS`` (its first use trains for half a minute)."""
+    for item in items:
+        if any(name in TRAINS for name in getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.e2e)
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """A small real model, trained briefly on the shipped sample (global coordinates, x0-prediction)."""
+    """A small real model, trained briefly on the shipped sample (global coordinates, x0-prediction); a test
+    that uses it is marked ``e2e`` (``TRAINS``)."""
     from edge.typedconfig import from_dict
     from trainer.config import TrainConfig
     from trainer.train import train
@@ -54,10 +65,6 @@ def make_frames(n: int = 200, joints: int = 17, rate: float = 50.0, seed: int = 
     base = rng.normal(0, 0.3, (1, joints, 3))
     freq = rng.uniform(0.2, 1.0, (1, joints, 3))
     return (base + 0.1 * np.sin(2 * np.pi * freq * t)).astype(np.float32)
-
-
-def meta_of(npz: Path) -> dict:
-    return json.loads(npz.with_name(npz.stem + ".meta.json").read_text())
 
 
 torch.set_num_threads(int(os.environ.get("TEST_TORCH_THREADS", "2")))

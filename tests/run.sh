@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up a virtual environment with the project and its test dependencies, then run the tests.
-# Usage: bash tests/run.sh [pytest args]
+# Usage: bash tests/run.sh [pytest args]    (the unit tests alone, under a minute: -m "not e2e"; on a machine
+# busy with other work, TEST_TORCH_THREADS=1 spares the tests waiting on torch's second thread)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv

@@ -10,6 +10,8 @@ import os
 import shutil
 import time
 
+import pytest
+
 from edge.runtime.app import EdgeApp
 from edge.config import CellConfig
 from edge.model.checkpoint import load_checkpoint
@@ -18,6 +20,8 @@ from edge.typedconfig import from_dict
 from tests.conftest import SAMPLE, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
 from trainer.cli import main as trainer
+
+pytestmark = pytest.mark.e2e
 
 
 def _record(folder, checkpoint, clips: dict, seconds: float) -> None:

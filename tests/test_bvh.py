@@ -1,4 +1,4 @@
-"""BVH import (trainer/data/bvh.py) against real CMU files and the shared dataset's conversion.
+"""BVH import (trainer/data/bvh/) against real CMU files and the shared dataset's conversion.
 
 Test data (tests/data/, CMU Graphics Lab Motion Capture Database, mocap.cs.cmu.edu; redistribution in
 products allowed, see shared/data/README.md):
@@ -26,34 +26,39 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.data import bvh as B
+from trainer.data.bvh.convert import convert_bvh, fast_frames, good_runs
+from trainer.data.bvh.folder import import_bvh_folder
+from trainer.data.bvh.kinematics import forward_kinematics, local_motion, quat_to_matrix, rest_positions, slerp
+from trainer.data.bvh.parse import BvhError, parse_bvh
+from trainer.data.bvh.scale import CMU_UNIT_M, detect_scale
+from trainer.data.bvh.styles import JOINT_NAMES, PARENTS, detect_style, repair_offsets
 
 DATA = Path(__file__).parent / "data"
 MB = DATA / "02_03.bvh"
 MAX = DATA / "131_01_first140.bvh"
 TOL_M = 1e-4
 # bones whose length must not change: all but Hip->Spine and Thorax->Neck, which span several BVH joints
-RIGID = [j for j in range(1, 17) if B.JOINT_NAMES[j] not in ("Spine", "Neck")]
+RIGID = [j for j in range(1, 17) if JOINT_NAMES[j] not in ("Spine", "Neck")]
 
 
 def bone_lengths(x: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(x[:, 1:] - x[:, list(B.PARENTS[1:])], axis=-1)
+    return np.linalg.norm(x[:, 1:] - x[:, list(PARENTS[1:])], axis=-1)
 
 
 @pytest.fixture(scope="module")
 def mb():
-    return B.convert_bvh(MB)
+    return convert_bvh(MB)
 
 
 @pytest.fixture(scope="module")
 def mx():
-    return B.convert_bvh(MAX)
+    return convert_bvh(MAX)
 
 
 # ---------------------------------------------------------------------------------------------- parsing
 
 def test_parse_real_file():
-    bvh = B.parse_bvh(MB)
+    bvh = parse_bvh(MB)
     assert bvh.frames == 174 and bvh.fps == 120.0
     assert bvh.names[0] == "Hips" and bvh.channels[0][:3] == ("xposition", "yposition", "zposition")
     assert "Head_End" in bvh.names and bvh.end_site[bvh.index("Head_End")]
@@ -96,10 +101,10 @@ Frame Time: 0.02
 """
     path = tmp_path / "t.bvh"
     path.write_text(text)
-    bvh = B.parse_bvh(path)
+    bvh = parse_bvh(path)
     assert bvh.names == ["root", "a", "a_End"] and bvh.parents == [-1, 0, 1] and bvh.fps == 50.0
-    q, t = B.local_motion(bvh)
-    pos = B.forward_kinematics(B.quat_to_matrix(q), bvh.offsets[None] + t, bvh.parents)
+    q, t = local_motion(bvh)
+    pos = forward_kinematics(quat_to_matrix(q), bvh.offsets[None] + t, bvh.parents)
     r0 = _rot("X", 10) @ _rot("Z", 20) @ _rot("Y", 30)
     r1 = _rot("Y", 40) @ _rot("X", 50) @ _rot("Z", 60)
     root = np.array([1.0, 2.0, 3.0])  # Xposition 1, Yposition 2, Zposition 3
@@ -112,18 +117,18 @@ Frame Time: 0.02
 def test_slerp_endpoints_and_midpoint():
     q0 = np.array([1.0, 0, 0, 0])
     q1 = -np.array([np.cos(0.5), np.sin(0.5), 0, 0])  # 1 rad about x, in the far hemisphere
-    mid = B.slerp(q0, q1, np.array(0.5))
+    mid = slerp(q0, q1, np.array(0.5))
     np.testing.assert_allclose(np.abs(mid), [np.cos(0.25), np.sin(0.25), 0, 0], atol=1e-12)
-    np.testing.assert_allclose(B.slerp(q0, q1, np.array(0.0)), q0, atol=1e-12)
+    np.testing.assert_allclose(slerp(q0, q1, np.array(0.0)), q0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------- mapping
 
 def test_styles_detected_from_names():
-    assert B.detect_style(B.parse_bvh(MB).names).name == "mb"
-    assert B.detect_style(B.parse_bvh(MAX).names).name == "max"
-    with pytest.raises(B.BvhError, match="unknown BVH skeleton"):
-        B.detect_style(["Hips", "Spine"], "x.bvh")
+    assert detect_style(parse_bvh(MB).names).name == "mb"
+    assert detect_style(parse_bvh(MAX).names).name == "max"
+    with pytest.raises(BvhError, match="unknown BVH skeleton"):
+        detect_style(["Hips", "Spine"], "x.bvh")
 
 
 def test_repairs_and_scale(mb, mx):
@@ -131,16 +136,16 @@ def test_repairs_and_scale(mb, mx):
                                    "RightFingerBase", "RThumb"]
     assert mx.repaired_offsets == ["LeftWrist*1.50", "RightWrist*1.50", "lowerneck", "LeftCollar", "RightCollar"]
     assert mb.scale_to_m == mx.scale_to_m == pytest.approx(0.0254 / 0.45) and mb.unit == "cmu"
-    bvh = B.parse_bvh(MB)
-    off, _ = B.repair_offsets(bvh, B.detect_style(bvh.names))
+    bvh = parse_bvh(MB)
+    off, _ = repair_offsets(bvh, detect_style(bvh.names))
     np.testing.assert_array_equal(off[bvh.index("Neck")], bvh.offsets[bvh.index("Spine1")])
     np.testing.assert_array_equal(off[bvh.index("LeftFingerBase")], 0.5 * bvh.offsets[bvh.index("LeftHand")])
     # the same skeleton written in metres or centimetres is detected as such
-    style = B.detect_style(bvh.names)
-    assert B.detect_scale(off * B.CMU_UNIT_M, bvh, style) == (1.0, "m")
-    assert B.detect_scale(off * B.CMU_UNIT_M * 100, bvh, style) == (0.01, "cm")
-    with pytest.raises(B.BvhError, match="cannot detect the length unit"):
-        B.detect_scale(off * 0.3, bvh, style)  # a 4.5 unit leg: 25 cm or 4.5 m, no human
+    style = detect_style(bvh.names)
+    assert detect_scale(off * CMU_UNIT_M, bvh, style) == (1.0, "m")
+    assert detect_scale(off * CMU_UNIT_M * 100, bvh, style) == (0.01, "cm")
+    with pytest.raises(BvhError, match="cannot detect the length unit"):
+        detect_scale(off * 0.3, bvh, style)  # a 4.5 unit leg: 25 cm or 4.5 m, no human
 
 
 # ---------------------------------------------------------------------------------------------- conversion
@@ -153,7 +158,7 @@ def test_mb_shapes_rate_cleaning(mb):
     assert piece.positions.shape == (72, 17, 3) and piece.positions.dtype == np.float32  # 171/120 s at 50 Hz
     assert piece.positions[0, 0, 0] == 0 and piece.positions[0, 0, 2] == 0
     assert piece.floor_shift_m == pytest.approx(-0.0003, abs=5e-5)  # clips.npz meta: -0.0003
-    assert len(B.convert_bvh(MB, rate=30).pieces[0].positions) == 43
+    assert len(convert_bvh(MB, rate=30).pieces[0].positions) == 43
 
 
 def test_mb_matches_reference(mb):
@@ -177,18 +182,18 @@ def test_max_matches_reference(mx):
 
 def test_bones_rigid_after_resampling():
     """At a rate that is no divisor of 120 Hz, limb and head bones keep their rest-pose length exactly."""
-    bvh = B.parse_bvh(MB)
-    style = B.detect_style(bvh.names)
-    off, _ = B.repair_offsets(bvh, style)
-    rest = B.rest_positions(off * B.CMU_UNIT_M, bvh.parents)[[bvh.index(style.joints[n]) for n in B.JOINT_NAMES]]
+    bvh = parse_bvh(MB)
+    style = detect_style(bvh.names)
+    off, _ = repair_offsets(bvh, style)
+    rest = rest_positions(off * CMU_UNIT_M, bvh.parents)[[bvh.index(style.joints[n]) for n in JOINT_NAMES]]
     rest_len = bone_lengths(rest[None])[0]
-    x = B.convert_bvh(MB, rate=37).pieces[0].positions
+    x = convert_bvh(MB, rate=37).pieces[0].positions
     assert len(x) == 53
     dev = np.abs(bone_lengths(x) - rest_len)[:, [j - 1 for j in RIGID]]
     assert dev.max() < 1e-5, f"bone length changes by {dev.max() * 1e3:.4f} mm"
     # the check has teeth: linear interpolation of positions (not rotations) shortens bones measurably
     from trainer.data.dataset import resample
-    lin = resample(B.convert_bvh(MB, rate=120).pieces[0].positions, 120, 37)
+    lin = resample(convert_bvh(MB, rate=120).pieces[0].positions, 120, 37)
     assert (np.abs(bone_lengths(lin) - rest_len)[:, [j - 1 for j in RIGID]]).max() > 1e-4
 
 
@@ -200,21 +205,21 @@ def test_glitch_splits_take(tmp_path):
     lines[first + 90] = " ".join(row)
     path = tmp_path / "02_03.bvh"
     path.write_text("\n".join(lines) + "\n")
-    conv = B.convert_bvh(path, min_seconds=0.5)
+    conv = convert_bvh(path, min_seconds=0.5)
     assert [p.kept for p in conv.pieces] == [(2, 89), (92, 174)] and conv.dropped_fast_frames == 5
     assert [p.name for p in conv.pieces] == ["02_03_p1", "02_03_p2"]
     assert all(p.positions[0, 0, 0] == 0 and p.positions[0, 0, 2] == 0 for p in conv.pieces)
-    assert B.convert_bvh(path).pieces == []  # with 1 s minimum both pieces (0.72 s, 0.68 s) are dropped
+    assert convert_bvh(path).pieces == []  # with 1 s minimum both pieces (0.72 s, 0.68 s) are dropped
 
 
 def test_cleaning_rules():
     pos = np.zeros((10, 17, 3))
     pos[5:, 3, 0] = 1.0  # one 1 m step between frames 4 and 5 at 10 Hz: 10 m/s
-    assert not B.fast_frames(pos, 10.0, 12.0).any()
-    bad = B.fast_frames(pos, 20.0, 12.0)
+    assert not fast_frames(pos, 10.0, 12.0).any()
+    bad = fast_frames(pos, 20.0, 12.0)
     assert bad.tolist() == [False] * 4 + [True, True] + [False] * 4
-    assert B.good_runs(bad, 20.0, 0.15) == [(0, 4), (6, 10)]
-    assert B.good_runs(bad, 20.0, 0.16) == []
+    assert good_runs(bad, 20.0, 0.15) == [(0, 4), (6, 10)]
+    assert good_runs(bad, 20.0, 0.16) == []
 
 
 # ---------------------------------------------------------------------------------------------- errors
@@ -232,8 +237,8 @@ def test_cleaning_rules():
 def test_malformed_file_names_the_file(tmp_path, edit, message):
     path = tmp_path / "broken_01.bvh"
     path.write_text(edit(MB.read_text()))
-    with pytest.raises(B.BvhError, match=message) as info:
-        B.convert_bvh(path)
+    with pytest.raises(BvhError, match=message) as info:
+        convert_bvh(path)
     assert str(path) in str(info.value)
 
 
@@ -252,7 +257,7 @@ def test_cli_end_to_end(tmp_path, caplog):
     assert main(["import-bvh", str(src), "--out", str(out)]) == 0
 
     meta = json.loads((out.parent / "meta.json").read_text())
-    assert meta["joint_names"] == list(B.JOINT_NAMES) and meta["parents"] == list(B.PARENTS)
+    assert meta["joint_names"] == list(JOINT_NAMES) and meta["parents"] == list(PARENTS)
     assert meta["fps"] == 50.0 and meta["up_axis"] == "y" and meta["units"] == "meters"
     assert meta["split"]["train"] == ["S02", "S131"] and meta["split"]["test"] == []
     clip = meta["clips"]["S02"]["02_03"]
@@ -262,7 +267,7 @@ def test_cli_end_to_end(tmp_path, caplog):
     assert sorted(p.name for p in out.parent.iterdir()) == ["meta.json", "x.npz"]  # no temp files left
 
     ds = load_dataset(out)
-    assert ds.rate == 50.0 and ds.skeleton.joint_names == B.JOINT_NAMES
+    assert ds.rate == 50.0 and ds.skeleton.joint_names == JOINT_NAMES
     assert sorted(ds.clips) == ["S02", "S131"] and ds.clips["S02"]["02_03"].shape == (72, 17, 3)
     assert ds.clips["S131"]["131_01"].shape == (58, 17, 3)
     np.testing.assert_allclose(ds.clips["S02"]["02_03"][:50], np.load(DATA / "S02_02_03_ref50.npy"), atol=TOL_M)
@@ -282,12 +287,12 @@ def test_cli_end_to_end(tmp_path, caplog):
 
 
 def test_folder_errors(tmp_path):
-    with pytest.raises(B.BvhError, match="no .bvh files"):
-        B.import_bvh_folder(tmp_path, tmp_path / "x.npz")
+    with pytest.raises(BvhError, match="no .bvh files"):
+        import_bvh_folder(tmp_path, tmp_path / "x.npz")
     shutil.copy(MB, tmp_path / "walk.bvh")
-    with pytest.raises(B.BvhError, match="pass --subject"):
-        B.import_bvh_folder(tmp_path, tmp_path / "x.npz")
+    with pytest.raises(BvhError, match="pass --subject"):
+        import_bvh_folder(tmp_path, tmp_path / "x.npz")
     (tmp_path / "x.meta.json").write_text("{}")  # stale metadata that load_dataset would prefer
-    meta = B.import_bvh_folder(tmp_path, tmp_path / "x.npz", subject="S99")
+    meta = import_bvh_folder(tmp_path, tmp_path / "x.npz", subject="S99")
     assert list(meta["clips"]["S99"]) == ["walk"]
     assert json.loads((tmp_path / "x.meta.json").read_text()) == json.loads((tmp_path / "meta.json").read_text())

@@ -304,6 +304,7 @@ def two_folds(tmp_path_factory):
     return out
 
 
+@pytest.mark.e2e
 def test_trainer_calibrate_cross_fits_on_every_folds_held_out_people(two_folds, tmp_path):
     a, b = two_folds["S07"], two_folds["S01"]
     alone, both, even = (tmp_path / f"{n}.safetensors" for n in ("alone", "both", "even"))
@@ -329,6 +330,7 @@ def test_trainer_calibrate_cross_fits_on_every_folds_held_out_people(two_folds, 
     assert not (tmp_path / "twice.safetensors").exists()
 
 
+@pytest.mark.e2e
 def test_a_final_model_that_held_nobody_out_is_calibrated_by_its_folds_alone(two_folds, tmp_path, caplog):
     final, other = two_folds["all"], two_folds["all-1"]
     assert not load_checkpoint(final).info["validation_clips"]

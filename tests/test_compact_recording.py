@@ -15,8 +15,10 @@ from mcap.reader import make_reader
 from edge import messages
 from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, RecordingSection
-from edge.recording.recorder import Record, Recorder, compact_prediction
-from edge.recording.replay import RecordingReplayer, load_mcap_frames
+from edge.recording.loaders import load_mcap_frames
+from edge.recording.recorder import Record, Recorder
+from edge.recording.replayers import RecordingReplayer
+from edge.recording.tap import compact_prediction
 from edge.typedconfig import from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Streamer, open_client, wait_connected
@@ -92,6 +94,7 @@ def _predictions(files):
     return out
 
 
+@pytest.mark.e2e
 def test_a_compact_recording_imports_to_the_same_dataset_as_a_full_one(tmp_path):
     """Two people recorded with every prediction as published; that recording replayed (restamped, as
     recorded) into a predictor with the compact defaults; both imported: the same clips."""

@@ -16,6 +16,8 @@ from edge import messages
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, open_client, wait_connected
 
+pytestmark = pytest.mark.e2e
+
 
 @pytest.mark.timeout(180)
 def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, port):

@@ -5,11 +5,11 @@ import torch
 
 from edge.model.codec import MotionCodec
 from edge.model.diffusion import (
-    DDIMSampler,
-    DPMSolverSampler,
     Guidance,
     NoiseSchedule,
+    denoise,
     diffusion_loss,
+    make_scheduler,
     sampling_steps,
     split_prediction,
     training_target,
@@ -62,12 +62,14 @@ def _setup(prediction="eps", dct_rows=12):
     return cfg, net, codec, obs, codec.condition(obs)
 
 
-@pytest.mark.parametrize("sampler_cls", [DDIMSampler, DPMSolverSampler])
-def test_sampler_shapes_and_determinism(sampler_cls):
+@pytest.mark.parametrize("name", ["ddim", "dpmsolver"])
+def test_sampler_shapes_and_determinism(name):
+    # the same scheduler twice: set_timesteps resets its state (DPM-Solver++'s previous step)
     cfg, net, codec, obs, obs_dct = _setup()
-    sampler = sampler_cls(NoiseSchedule(), cfg.prediction, 5, Guidance(codec, cfg.observed))
-    a = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
-    b = sampler.sample(net, obs_dct, 7, generator=torch.Generator().manual_seed(1))
+    scheduler = make_scheduler(name, NoiseSchedule(), cfg.prediction)
+    guidance = Guidance(codec, cfg.observed)
+    a = denoise(net, scheduler, obs_dct, 7, 5, torch.Generator().manual_seed(1), guidance=guidance)
+    b = denoise(net, scheduler, obs_dct, 7, 5, torch.Generator().manual_seed(1), guidance=guidance)
     assert a.shape == (2, 7, cfg.dct_rows, cfg.features)
     assert torch.equal(a, b)
     assert torch.isfinite(a).all()
@@ -98,10 +100,10 @@ def test_observed_frames_are_replaced_in_dct_space_as_in_the_time_domain(per_coe
 def test_observation_guidance_pins_the_observed_frames():
     """With a full DCT basis the replacement is exact: guided samples reproduce the observation, unguided do not."""
     cfg, net, codec, obs, obs_dct = _setup("x0", dct_rows=40)
-    guided = DDIMSampler(NoiseSchedule(), "x0", 10, Guidance(codec, cfg.observed))
-    free = DDIMSampler(NoiseSchedule(), "x0", 10, None)
-    g = codec.decode(guided.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)))[:, :, : cfg.observed]
-    f = codec.decode(free.sample(net, obs_dct, 5, torch.Generator().manual_seed(0)))[:, :, : cfg.observed]
+    ddim = make_scheduler("ddim", NoiseSchedule(), "x0")
+    run = lambda guidance: denoise(net, ddim, obs_dct, 5, 10, torch.Generator().manual_seed(0), guidance=guidance)
+    g = codec.decode(run(Guidance(codec, cfg.observed)))[:, :, : cfg.observed]
+    f = codec.decode(run(None))[:, :, : cfg.observed]
     target = obs[:, None]
     assert (g - target).abs().max().item() < 1e-4
     assert (f - target).abs().max().item() > 0.1
@@ -120,8 +122,8 @@ def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_check
     for guidance in (True, False):
         p = MotionPredictor(ckpt, SamplingConfig(ddim_steps=10, guidance=guidance))
         feats, anchor = p._window_features(torch.as_tensor(clip))
-        x = p.sampler.sample(p.net, p.codec.condition(feats[:, :25]), 8, torch.Generator().manual_seed(0),
-                             known=p.codec.known(feats[:, :25]))
+        x = p.denoise(p.codec.condition(feats[:, :25]), 8, torch.Generator().manual_seed(0),
+                      known=p.codec.known(feats[:, :25]))
         frames = p.codec.decode_window(x, feats[:, :25])[:, :, :25]
         truth = feats[:, None, :25]
         errors[guidance] = (frames - truth).reshape(1, 8, 25, -1, 3).norm(dim=-1).mean().item()
@@ -131,10 +133,9 @@ def test_observation_guidance_with_truncated_basis_on_a_trained_model(tiny_check
 
 def test_classifier_free_guidance_scale_changes_samples():
     cfg, net, codec, obs, obs_dct = _setup()
-    one = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=1.0)
-    two = DDIMSampler(NoiseSchedule(), "eps", 4, None, guidance_scale=2.0)
-    a = one.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
-    b = two.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    ddim = make_scheduler("ddim", NoiseSchedule(), "eps")
+    a = denoise(net, ddim, obs_dct, 3, 4, torch.Generator().manual_seed(0), guidance_scale=1.0)
+    b = denoise(net, ddim, obs_dct, 3, 4, torch.Generator().manual_seed(0), guidance_scale=2.0)
     assert not torch.allclose(a, b)
 
 
@@ -145,10 +146,11 @@ def test_warm_start_starts_from_the_given_sample():
     torch.nn.init.zeros_(net.motion_out.weight)
     torch.nn.init.zeros_(net.motion_out.bias)
     schedule = NoiseSchedule()
-    sampler = DDIMSampler(schedule, "eps", 2, None)
-    assert sampler.timesteps(start_step=199) == [199, 99]
+    ddim = make_scheduler("ddim", schedule, "eps")
+    ddim.set_timesteps(2, start_step=199)
+    assert ddim.timesteps == [199, 99]
     init = torch.randn(2, 3, cfg.dct_rows, cfg.features, generator=torch.Generator().manual_seed(5))
-    out = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=init, start_step=199)
+    out = denoise(net, ddim, obs_dct, 3, 2, torch.Generator().manual_seed(0), init=init, start_step=199)
     noise = torch.randn((6, cfg.dct_rows, cfg.features), generator=torch.Generator().manual_seed(0))
     a = schedule.level(199)
     torch.testing.assert_close(out, init + ((1 - a) / a).sqrt() * noise.view_as(init))
@@ -156,14 +158,16 @@ def test_warm_start_starts_from_the_given_sample():
 
     # any network: the same given sample and noise give the same output, another given sample another one
     cfg, net, codec, obs, obs_dct = _setup("x0")
-    sampler = DDIMSampler(NoiseSchedule(), "x0", 2, Guidance(codec, cfg.observed))
-    run = lambda start: sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0), init=start, start_step=199)
+    ddim, guidance = make_scheduler("ddim", NoiseSchedule(), "x0"), Guidance(codec, cfg.observed)
+    run = lambda start: denoise(net, ddim, obs_dct, 3, 2, torch.Generator().manual_seed(0), init=start,
+                                start_step=None if start is None else 199, guidance=guidance)
     assert torch.equal(run(init), run(init))
     assert (run(init) - run(init + 1.0)).abs().max() > 0.1
-    cold = sampler.sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
+    cold = run(None)
     assert (run(init) - cold).abs().max() > 0.1  # not ignored in favour of a fresh start
 
 
+@pytest.mark.e2e
 def test_loss_and_samplers_make_every_tensor_on_the_data_device():
     """Network and data on the meta device: a tensor made on the CPU beside them (what made the first CUDA step
     fail) raises 'not on the expected device'."""
@@ -176,19 +180,20 @@ def test_loss_and_samplers_make_every_tensor_on_the_data_device():
     assert loss.device.type == "meta" and loss.dim() == 0
     codec = MotionCodec(cfg, Normalisation.identity(cfg.features)).to("meta")
     init = torch.zeros(4, 5, cfg.dct_rows, cfg.features, device="meta")
-    for sampler in (DDIMSampler(NoiseSchedule(), "eps", 3, Guidance(codec, cfg.observed), guidance_scale=2.0, eta=0.5),
-                    DPMSolverSampler(NoiseSchedule(), "eps", 3, Guidance(codec, cfg.observed), guidance_scale=2.0)):
+    guided = {"guidance": Guidance(codec, cfg.observed), "guidance_scale": 2.0}
+    for scheduler in (make_scheduler("ddim", NoiseSchedule(), "eps", eta=0.5),
+                      make_scheduler("dpmsolver", NoiseSchedule(), "eps")):
         for generator in (None, torch.Generator().manual_seed(0)):  # a CPU generator draws there, then moves
-            out = sampler.sample(net, obs_dct, 5, generator)
+            out = denoise(net, scheduler, obs_dct, 5, 3, generator, **guided)
             assert out.device.type == "meta" and out.shape == (4, 5, cfg.dct_rows, cfg.features)
-        assert sampler.sample(net, obs_dct, 5, init=init, start_step=300).device.type == "meta"
+        assert denoise(net, scheduler, obs_dct, 5, 3, init=init, start_step=300, **guided).device.type == "meta"
 
 
 def test_sampler_names_agree_with_the_settings():
-    from edge.model.diffusion import SAMPLERS
-    from edge.model.sampling import SAMPLERS as NAMES
+    from edge.model.diffusion import SCHEDULERS
+    from edge.model.sampling import SAMPLERS
 
-    assert sorted(SAMPLERS) == sorted(NAMES)
+    assert sorted(SCHEDULERS) == sorted(SAMPLERS)
 
 
 def test_temperature_scales_the_initial_noise():
@@ -196,8 +201,27 @@ def test_temperature_scales_the_initial_noise():
     cfg, net, codec, obs, obs_dct = _setup()
     torch.nn.init.zeros_(net.motion_out.weight)
     torch.nn.init.zeros_(net.motion_out.bias)
-    full = DDIMSampler(NoiseSchedule(), "eps", 4, None).sample(net, obs_dct, 3, torch.Generator().manual_seed(0))
-    cool = DDIMSampler(NoiseSchedule(), "eps", 4, None, temperature=0.5).sample(net, obs_dct, 3,
-                                                                                torch.Generator().manual_seed(0))
+    ddim = make_scheduler("ddim", NoiseSchedule(), "eps")
+    full = denoise(net, ddim, obs_dct, 3, 4, torch.Generator().manual_seed(0))
+    cool = denoise(net, ddim, obs_dct, 3, 4, torch.Generator().manual_seed(0), temperature=0.5)
     assert full.abs().max() > 1.0
     torch.testing.assert_close(cool, 0.5 * full)
+
+
+@pytest.mark.parametrize("name", ["ddim", "dpmsolver"])
+def test_a_scheduler_stepped_by_hand_is_the_loop_without_guidance(name):
+    """``set_timesteps`` then ``step`` on the network's raw output, as diffusers' schedulers are used: the same
+    sample as :func:`denoise` from the same noise; each step goes to ``prev_timestep``, the last to clean data."""
+    cfg, net, _, _, obs_dct = _setup("v")
+    scheduler = make_scheduler(name, NoiseSchedule(), "v")
+    noise = torch.randn(2 * 3, cfg.dct_rows, cfg.features, generator=torch.Generator().manual_seed(2))
+    expected = denoise(net, scheduler, obs_dct, 3, 4, noise=noise)
+    scheduler.set_timesteps(4)
+    assert scheduler.timesteps == [999, 749, 499, 249] and scheduler.prev_timestep == 749
+    cond = net.embed_observation(obs_dct).repeat_interleave(3, dim=0)
+    x = noise
+    with torch.no_grad():
+        for t in scheduler.timesteps:
+            x = scheduler.step(net(x, torch.tensor([t]), cond), t, x)
+    assert scheduler.prev_timestep == -1
+    assert torch.equal(x.view(2, 3, cfg.dct_rows, cfg.features), expected)

@@ -58,7 +58,7 @@ def test_distill_makes_a_one_step_student_that_follows_its_teacher(tiny_checkpoi
     def no_teacher(*args, **kwargs):
         raise AssertionError("the teacher was sampled again")
 
-    monkeypatch.setattr(trainer.distill, "make_sampler", no_teacher)
+    monkeypatch.setattr(trainer.distill, "make_scheduler", no_teacher)
     caplog.set_level(logging.INFO, logger="trainer.distill")
     assert main(["distill", "--config", str(_config(tmp_path, tiny_checkpoint, out, iterations=1))]) == 0
     assert _fingerprint(pairs) == made and "reusing 192 teacher pairs" in caplog.text
@@ -120,3 +120,10 @@ def test_extra_data_adds_its_training_subjects_to_the_pairs(tiny_checkpoint, tmp
     cfg.write_text(cfg.read_text().replace(str(cell), str(clash)))
     assert main(["distill", "--config", str(cfg)]) == 2
     assert "'extra_data[0]'" in caplog.text
+
+
+def test_a_student_deeper_than_its_start_is_a_config_error(tiny_checkpoint, tmp_path, caplog):
+    cfg = _config(tmp_path, tiny_checkpoint, tmp_path / "student", iterations=1)
+    cfg.write_text(cfg.read_text() + "student_depth: 5\n")
+    assert main(["distill", "--config", str(cfg)]) == 2
+    assert "distill.yaml: key 'student_depth': student_depth 5 is deeper than the 3 blocks" in caplog.text

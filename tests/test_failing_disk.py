@@ -59,12 +59,16 @@ def tmpfs(tmp_path):
     """A 6 MB tmpfs, or a skip where this machine does not let the tests mount one."""
     mnt = tmp_path / "small"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)], capture_output=True).returncode:
-        pytest.skip("mounting a tmpfs is not permitted here")
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if mount.returncode:
+        said = (mount.stderr.strip().splitlines() or [f"mount exited {mount.returncode}"])[0]
+        pytest.skip(f"needs to mount a 6 MB tmpfs (root, or CAP_SYS_ADMIN in a container), refused here ({said}): "
+                    "an unprivileged CI runner never runs the full and read-only disk tests")
     yield mnt
     subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
+@pytest.mark.e2e
 def test_a_listen_port_in_use_is_a_config_error(tmp_path, port):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", port))
@@ -74,11 +78,13 @@ def test_a_listen_port_in_use_is_a_config_error(tmp_path, port):
     assert not list((tmp_path / "rec").glob("*.mcap"))  # nothing half-started is left behind
 
 
+@pytest.mark.e2e
 def test_an_unresolvable_endpoint_is_a_config_error(tmp_path):
     config = _config(tmp_path, "tcp/no-such-host.invalid:7447", tmp_path / "rec")
     _assert_config_error(_run(config), config, "zenoh.listen")
 
 
+@pytest.mark.e2e
 def test_a_recording_folder_that_cannot_be_created_is_a_config_error(tmp_path, port):
     (tmp_path / "in-the-way").write_text("a file where the folder should be")
     config = _config(tmp_path, f"tcp/127.0.0.1:{port}", tmp_path / "in-the-way" / "rec")
@@ -86,6 +92,7 @@ def test_a_recording_folder_that_cannot_be_created_is_a_config_error(tmp_path, p
     assert "in-the-way" in line
 
 
+@pytest.mark.e2e
 def test_a_read_only_recording_folder_is_a_config_error(tmp_path, tmpfs, port):
     subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)
     config = _config(tmp_path, f"tcp/127.0.0.1:{port}", tmpfs)
@@ -119,6 +126,7 @@ def test_a_record_mcap_cannot_hold_is_counted_and_skipped(tmp_path):
         assert [m.log_time for _, _, m in reader.iter_messages()] == [20, 30]
 
 
+@pytest.mark.e2e
 def test_a_full_disk_is_reported_and_shutdown_still_clean(tmp_path, tmpfs, port):
     config = _config(tmp_path, f"tcp/127.0.0.1:{port}", tmpfs, hypotheses=50)  # ~1 MB per recorded prediction
     proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(config)], cwd=ROOT,

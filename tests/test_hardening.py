@@ -167,6 +167,7 @@ def _recording(run):
     return topics, rejected, raw
 
 
+@pytest.mark.e2e
 def test_a_track_id_with_a_final_newline_is_refused(attacked):
     keys = {k for k, *_ in attacked["preds"]}
     assert not any("evil" in k for k in keys), keys
@@ -174,6 +175,7 @@ def test_a_track_id_with_a_final_newline_is_refused(attacked):
     assert faults.get("unknown_key", 0) >= 100
 
 
+@pytest.mark.e2e
 def test_a_negative_attachment_timestamp_does_not_stop_the_recording(attacked):
     topics, rejected, raw = _recording(attacked)
     good_sent = [p for k, p, _ in attacked["sent"] if k == f"{BASE}/skeleton/good"]
@@ -186,6 +188,7 @@ def test_a_negative_attachment_timestamp_does_not_stop_the_recording(attacked):
     assert health["recording"]["state"] == "ok" and health["recording"]["dropped"] == 0
 
 
+@pytest.mark.e2e
 def test_a_flood_on_other_keys_costs_only_its_own_frames(attacked):
     _, rejected, _ = _recording(attacked)
     refused = [(r.reason, r.detail) for r in rejected if r.key == f"{BASE}/skeleton/good"
@@ -206,6 +209,7 @@ def test_a_flood_on_other_keys_costs_only_its_own_frames(attacked):
     assert counted >= 5_000 and faults.get("unknown_track", 0) + faults.get("backlog", 0) >= 5_000, faults
 
 
+@pytest.mark.e2e
 def test_an_oversized_payload_is_refused_before_decoding(attacked):
     _, rejected, _ = _recording(attacked)
     huge = [r for r in rejected if r.key == f"{BASE}/skeleton/huge"]
@@ -213,6 +217,7 @@ def test_an_oversized_payload_is_refused_before_decoding(attacked):
     assert len(huge[0].payload) <= 4096 and "20000" in huge[0].detail
 
 
+@pytest.mark.e2e
 def test_the_health_reply_is_strict_json_with_its_encoding(attacked):
     early = attacked["early_health"]
     body = _strict_json(early.payload.to_string())  # before any prediction: no NaN in it
@@ -222,6 +227,7 @@ def test_the_health_reply_is_strict_json_with_its_encoding(attacked):
     assert late["latency_p99_ms"] > 0
 
 
+@pytest.mark.e2e
 def test_untrusted_strings_are_logged_escaped_and_faults_sparingly(attacked):
     lines = [r.getMessage() for r in attacked["records"]]
     assert not [m for m in lines if "\n" in m or "\x00" in m]
@@ -230,6 +236,7 @@ def test_untrusted_strings_are_logged_escaped_and_faults_sparingly(attacked):
     assert len(warnings) <= 20, [w.getMessage()[:120] for w in warnings]  # once per kind (per minute), not per key
 
 
+@pytest.mark.e2e
 def test_expired_tracks_release_their_publishers_and_channels_stay_bounded(attacked):
     seen = dict(attacked["publishers_seen"])
     # shortlived was predicted (a publisher of its own) and expired one second after its last frame (i = 200)

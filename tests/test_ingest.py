@@ -110,7 +110,7 @@ def test_inbox_counts_a_flood():
     box = Inbox(capacity=3)
     assert all(box.put(raw(b"x")) is None for _ in range(3))
     extra = raw(b"y")
-    assert box.put(extra) is extra and box.overflow == 1
+    assert box.put(extra) is extra and sum(box.drops.values()) == 1
     assert len(box.drain()) == 3
 
 
@@ -119,7 +119,7 @@ def test_inbox_serves_known_tracks_first_and_bounds_everyone_else():
     box.trust(f"{BASE}/skeleton/good")
     for i in range(5000):  # a flood on 100 other keys, most of it refused at the door
         box.put(raw(b"f", track=f"flood{i % 100}"))
-    assert box.overflow == 4000
+    assert sum(box.drops.values()) == 4000
     box.put(raw(b"g1", track="good"))
     box.put(raw(b"g2", track="good"))
     batch = box.get_batch(0)
@@ -127,8 +127,8 @@ def test_inbox_serves_known_tracks_first_and_bounds_everyone_else():
     assert len({m.key for m in batch[2:]}) == 4  # the others share a bounded part of each round, a key each
     for i in range(60):
         box.put(raw(bytes([i]), track="good"))
-    assert box.overflow == 4010  # a known key floods only its own queue
-    assert sum(box.drops.values()) == box.overflow and box.drops["track_queue_full"] == 10  # counted by why
+    assert sum(box.drops.values()) == 4010  # a known key floods only its own queue
+    assert box.drops["track_queue_full"] == 10  # counted by why
     box.distrust(f"{BASE}/skeleton/good")
     rest = box.drain()
     good = [m.payload for m in rest if m.key.endswith("/good")]
@@ -219,6 +219,8 @@ def _frame(t, track="p1", pos=None, now=None):
 def test_track_timing_rules():
     cfg = FilterSection(max_gap_s=0.5, future_tolerance_s=1.0, max_age_s=10.0, max_tracks=2, track_timeout_s=3.0)
     table = TrackTable(4, observed=5, rate=50.0, cfg=cfg)
+    events = []
+    table.listen(lambda event, track_id: events.append((event, track_id)))
     now = 1000.0
     out, faults = table.accept(_frame(now), now)
     assert out is not None and not faults
@@ -230,7 +232,7 @@ def test_track_timing_rules():
     assert kinds(table.accept(_frame(now + 0.0001), now)) == ["flood"]
     assert table.accept(_frame(now + 0.01), now)[0] is not None
     assert table.accept(_frame(now + 0.9), now)[0] is not None  # 0.89 s gap: the track is reset
-    assert table.tracks["p1"].resets == 1 and table.tracks["p1"].history.n == 1
+    assert events.count(("reset", "p1")) == 1 and table.tracks["p1"].history.n == 1
     for k in range(1, 6):  # both tracks fill a window (5 frames at 50 Hz)
         table.accept(_frame(now + 0.9 + 0.02 * k), now)
         table.accept(_frame(now + 0.02 * (k - 1), track="p2"), now)

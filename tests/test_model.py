@@ -124,6 +124,7 @@ def test_mismatched_checkpoint_fails_clearly(tmp_path):
         load_checkpoint(tmp_path / "b.safetensors")
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("target", ["window", "residual"])
 def test_tiny_model_overfits_one_clip(sample_dataset, target):
     """A tiny TransFusion learns one real window: loss falls by 10x and its sample follows the truth."""
@@ -243,6 +244,7 @@ class _Slowed(torch.nn.Module):
         return self.net(x_t, t, condition)
 
 
+@pytest.mark.e2e
 def test_backend_auto_serves_the_one_measured_faster_and_follows_the_machine_when_that_changes():
     """``backend: auto`` (edge.model.backend.FasterNetwork): the first calls are pairs on the two backends (of
     the same number of samples each), the faster serves, nothing is timed against it until a probe
@@ -283,8 +285,9 @@ def test_backend_auto_serves_the_one_measured_faster_and_follows_the_machine_whe
         assert a.calls == calls
 
 
+@pytest.mark.e2e
 def test_backend_auto_told_where_to_start_serves_there_until_its_first_probe():
-    """A swap's model (edge.runtime.worker.ModelHost.load) starts on the backend its process chose before: no pairs of
+    """A swap's model (edge.runtime.host.ModelHost.load) starts on the backend its process chose before: no pairs of
     calls until ``PROBE_S`` has passed, then the probe measures both and may hand the calls over."""
     from edge.model.backend import FasterNetwork
 
@@ -324,12 +327,14 @@ def test_backend_auto_whose_onnx_runtime_session_fails_runs_torch_and_onnxruntim
     """``auto`` is the edge's default, so an ONNX Runtime that cannot open the export (here a real one, handed
     bytes that are no ONNX model) costs the faster backend, not the predictor: torch, with the reason logged;
     the explicit ``onnxruntime`` is an error."""
+    from onnxruntime.capi.onnxruntime_pybind11_state import InvalidProtobuf
+
     ckpt = load_checkpoint(tiny_checkpoint)
     with caplog.at_level(logging.WARNING, logger="edge.model.predictor"):
         auto = MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="auto"), onnx=b"not an onnx model")
     assert isinstance(auto.net.net, TransFusion) and auto.backend_in_use == "torch"
-    assert "ONNX Runtime failed" in caplog.text
-    with pytest.raises(Exception):
+    assert "ONNX Runtime failed (InvalidProtobuf" in caplog.text
+    with pytest.raises(InvalidProtobuf, match="INVALID_PROTOBUF"):  # ONNX Runtime's own error, raised as it came
         MotionPredictor(ckpt, SamplingConfig.for_checkpoint(ckpt, backend="onnxruntime"), onnx=b"not an onnx model")
 
 

@@ -18,6 +18,8 @@ from edge import messages
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT
 from tests.zenoh_util import Collector, Streamer, start_cell
 
+pytestmark = pytest.mark.e2e
+
 BASE = "hrc/testcell"
 K = 8
 LOST = [13, 16]  # LWrist, RWrist of person3 disappear after one second

@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from edge import messages
@@ -50,6 +51,7 @@ def _raw_messages(path):
         return [m.data for s, c, m in make_reader(f).iter_messages() if "/skeleton/" in c.topic]
 
 
+@pytest.mark.e2e
 def test_sigkill_then_recover(tmp_path, port):
     proc, client = _start(tmp_path, port)
     s = Streamer(client, "hrc/killcell", JOINTS)
@@ -73,6 +75,7 @@ def test_sigkill_then_recover(tmp_path, port):
     client.close()
 
 
+@pytest.mark.e2e
 def test_sigterm_finalises_the_recording(tmp_path, port):
     proc, client = _start(tmp_path, port)
     s = Streamer(client, "hrc/killcell", JOINTS)

@@ -13,7 +13,10 @@ from edge import messages
 from edge.config import RecordingSection, load_config
 from edge.recording.recorder import Record, Recorder
 from edge.io.zenoh_session import open_peer
-from edge.recording.replay import RecordingReplayer, Replayer, ReplayOptions, ReplaySource, load_mcap_frames, load_npz_clips
+from edge.recording.loaders import load_mcap_frames, load_npz_clips
+from edge.recording.options import ReplayOptions
+from edge.recording.replayers import RecordingReplayer, Replayer
+from edge.recording.source import ReplaySource
 from edge.typedconfig import ConfigError
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, open_client
@@ -47,6 +50,7 @@ def _ns(t) -> int:
     return t.sec * 1_000_000_000 + t.nanosec
 
 
+@pytest.mark.e2e
 def test_replay_at_120hz_with_faults_on_two_tracks(zpair):
     rx, tx, opened = zpair
     got = _collect(rx, opened, "hrc/r/skeleton/*")
@@ -76,6 +80,7 @@ def test_replay_at_120hz_with_faults_on_two_tracks(zpair):
     assert abs(mean_x["person2"] - mean_x["person1"] - 1.5) < 0.05  # the same pass, 1.5 m to the side
 
 
+@pytest.mark.e2e
 def test_tracks_come_and_go_under_new_ids(zpair):
     rx, tx, opened = zpair
     got = _collect(rx, opened, "hrc/r/skeleton/*")
@@ -103,6 +108,7 @@ def test_tracks_come_and_go_under_new_ids(zpair):
     assert set(seen) <= {f"person{k}" + s for k in (1, 2) for s in ["", "-r1", "-r2", "-r3", "-r4"]}
 
 
+@pytest.mark.e2e
 def test_source_lifecycle_is_idempotent(zpair):
     rx, tx, opened = zpair
     got = _collect(rx, opened, "hrc/r/skeleton/*")
@@ -179,6 +185,7 @@ def _check_restamped(got, stamps, bad, key_prefix):
     return good
 
 
+@pytest.mark.e2e
 def test_edge_replay_cli_restamps_a_recording_at_send_time(tmp_path, port):
     """``edge-replay REC.mcap`` in its own process (a cold typestore, as in the field: issue 7, item 8)."""
     path, stamps, bad, _ = _write_recording(tmp_path)
@@ -197,6 +204,7 @@ def test_edge_replay_cli_restamps_a_recording_at_send_time(tmp_path, port):
         rx.close()
 
 
+@pytest.mark.e2e
 def test_replay_source_restamps_a_recording_onto_the_cells_keys(tmp_path, zpair):
     rx, tx, opened = zpair
     path, stamps, bad, _ = _write_recording(tmp_path)
@@ -211,6 +219,7 @@ def test_replay_source_restamps_a_recording_onto_the_cells_keys(tmp_path, zpair)
     assert {k for k, _, _, _ in got.samples} == {"hrc/other/skeleton/a", "hrc/other/skeleton/b"}
 
 
+@pytest.mark.e2e
 def test_replay_a_recording_unchanged(tmp_path, zpair):
     rx, tx, opened = zpair
     path, stamps, bad, rows = _write_recording(tmp_path, seconds=0.5)
@@ -226,6 +235,7 @@ def test_replay_a_recording_unchanged(tmp_path, zpair):
     assert np.abs((arrival - arrival[0]) - (recorded - recorded[0])).max() < 0.030  # the recorded arrival spacing
 
 
+@pytest.mark.e2e
 def test_replay_a_recording_at_double_speed(tmp_path, zpair):
     rx, tx, opened = zpair
     path, stamps, bad, _ = _write_recording(tmp_path, seconds=1.0)
@@ -274,6 +284,7 @@ def test_shipped_cell_replay_options():
     assert ReplayOptions.from_section(type(cfg.source.replay)()).loop is True  # an npz loops unless told
 
 
+@pytest.mark.e2e
 def test_from_config_refuses_a_missing_subject_naming_the_key(tmp_path, port):
     cfg = load_config(_cell(tmp_path, f"    path: {DEMO}\n    subject: S99\n"))
     session = open_peer([], [f"tcp/127.0.0.1:{port}"])
@@ -282,6 +293,7 @@ def test_from_config_refuses_a_missing_subject_naming_the_key(tmp_path, port):
     assert session.is_closed()  # the source owned it
 
 
+@pytest.mark.e2e
 def test_cli_refuses_options_a_recording_does_not_use(tmp_path):
     path, *_ = _write_recording(tmp_path, seconds=0.1)
     for flag in (["--tracks", "2"], ["--loop"], ["--drop-frames", "0.1"], ["--track-period", "5"]):

@@ -220,6 +220,7 @@ def ros_run(tmp_path_factory):
     client.close()
 
 
+@pytest.mark.e2e
 def test_node_publishers_and_subscription_are_announced_as_rmw_zenoh_does(ros_run):
     zid = r"[0-9a-f]{1,32}"  # Zenoh's id as it prints it (rmw_zenoh's too): hex, leading zeros dropped
     head = rf"@ros2_lv/{DOMAIN}/({zid})/0/(\d+)/"
@@ -242,6 +243,7 @@ def test_node_publishers_and_subscription_are_announced_as_rmw_zenoh_does(ros_ru
     assert not [t for t in ros_run["tokens_down"] if t in ours]  # stopping takes the node off the graph
 
 
+@pytest.mark.e2e
 def test_one_predictions_topic_carries_every_track_with_rmw_zenoh_attachments(ros_run):
     preds = ros_run["preds"]
     tracks = {messages.decode(p, messages.PREDICTION).track_id for _, p, _, _ in preds}
@@ -259,6 +261,7 @@ def test_one_predictions_topic_carries_every_track_with_rmw_zenoh_attachments(ro
     assert not ros_run["per_track"]  # ros2.per_track_keys: false
 
 
+@pytest.mark.e2e
 def test_ros_topic_input_is_checked_as_untrusted(ros_run):
     faults = ros_run["snapshot"]["faults"]
     assert faults.get("type_hash") == 1  # a SkeletonFrame of another definition: refused, not misread
@@ -266,8 +269,10 @@ def test_ros_topic_input_is_checked_as_untrusted(ros_run):
     assert ros_run["snapshot"]["frames_accepted"] >= 2 * 3 * 120 * 0.9
 
 
+@pytest.mark.e2e
 def test_a_ros_cell_recording_replays_onto_per_track_keys(ros_run):
-    from edge.recording.replay import RecordingReplayer, load_mcap_frames
+    from edge.recording.loaders import load_mcap_frames
+    from edge.recording.replayers import RecordingReplayer
 
     frames = [f for path in ros_run["files"] for f in load_mcap_frames(path)]
     assert {k for _, k, _ in frames} == {ros_run["key"]}  # recorded on the key it arrived on

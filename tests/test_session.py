@@ -12,6 +12,8 @@ from edge.io.zenoh_session import layered_config, open_session
 from tests.conftest import ROOT
 from tests.zenoh_util import Collector, free_port
 
+pytestmark = pytest.mark.e2e
+
 SHM = Path("/dev/shm")
 
 

@@ -7,6 +7,7 @@ import json
 import time
 
 import numpy as np
+import pytest
 
 from edge import messages
 from edge.io.publisher import status_message
@@ -57,6 +58,7 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
     return health, snapshot, faults, times, np.array(lat), len(s.sent)
 
 
+@pytest.mark.e2e
 def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     # 4 people x 10/s x 300 hypotheses: several times what two cores compute with the shipped model (at 100
     # hypotheses a fast moment of this machine kept up)
@@ -78,6 +80,7 @@ def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     assert np.percentile(lat, 99) < snap["compute_p99_ms_all"] / 1e3 + 0.3, (lat, snap["compute_p99_ms_all"])
 
 
+@pytest.mark.e2e
 def test_while_the_model_keeps_up_each_call_holds_one_track_per_model_process(tmp_path):
     # 3 x 5 predictions a second of 8 hypotheses: a fraction of two cores. A stall of the machine itself
     # (this one's is shared: a CI run saw calls at 3x their time) is rightly reported as not keeping up, so

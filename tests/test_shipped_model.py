@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT
 
 
@@ -15,6 +17,7 @@ def test_shipped_checkpoint_is_small_and_self_describing():
     assert ckpt.info.get("sampling", {}).get("ddim_steps", 100) <= 2  # the edge default is a few-step sampler
 
 
+@pytest.mark.e2e
 def test_shipped_model_beats_zero_velocity_on_the_shipped_test_clips():
     # the sample's test subjects (S02, S35, S39) were never seen in training; K = 50, the checkpoint's sampling
     from trainer.evaluate import evaluate

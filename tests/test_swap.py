@@ -28,6 +28,8 @@ from edge.typedconfig import from_dict
 from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
 
+pytestmark = pytest.mark.e2e
+
 BASE = "hrc/swapcell"
 RATE_HZ = 5.0
 

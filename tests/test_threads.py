@@ -7,6 +7,7 @@ import multiprocessing
 import time
 
 import numpy as np
+import pytest
 
 from edge.runtime.threads import ThreadTuner
 
@@ -92,16 +93,19 @@ def _busy(stop):
         pass
 
 
+@pytest.mark.e2e
 def test_the_model_process_goes_to_one_thread_under_a_busy_loop():
     from edge.model.checkpoint import load_checkpoint
     from tests.conftest import SHIPPED_CHECKPOINT
     from edge.model.predictor import SamplingConfig
-    from edge.runtime.worker import ModelHost, ModelSpec
+    from edge.runtime.host import ModelHost
+    from edge.runtime.model_spec import ModelSpec
     import os
 
-    if len(os.sched_getaffinity(0)) != 2:  # the effect measured here is one busy loop on two cores
-        import pytest
-        pytest.skip("needs exactly two cores")
+    cores = len(os.sched_getaffinity(0))
+    if cores != 2:  # the effect measured here is one busy loop on two cores
+        pytest.skip(f"needs exactly 2 usable cores, this process may use {cores}: the load measured is one busy "
+                    "loop beside the model on two cores (a machine with any other count never runs this)")
     ckpt = load_checkpoint(SHIPPED_CHECKPOINT)  # the real model: the tiny one hardly uses a second thread
     host = ModelHost(2)
     try:

@@ -26,6 +26,7 @@ def log_lines(out):
     return [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.e2e
 def test_train_logs_validates_saves_and_resumes(tmp_path):
     out = tmp_path / "run"
     cfg = tiny_config(tmp_path, out, 20)
@@ -96,6 +97,7 @@ def test_augmentation_scales_bodies_and_changes_speed(sample_dataset):
     np.testing.assert_array_equal(same, many[:, :frames])
 
 
+@pytest.mark.e2e
 def test_leave_subjects_out_validation(tmp_path):
     out = tmp_path / "run"
     cfg = tiny_config(tmp_path, out, 10).read_text().replace("validation_fraction: 0.2",
@@ -113,6 +115,7 @@ def test_leave_subjects_out_validation(tmp_path):
     assert main(["train", "--config", str(bad)]) == 2
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(300)
 def test_ddp_two_cpu_ranks_stay_in_step(tmp_path):
     out = tmp_path / "ddp"

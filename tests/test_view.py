@@ -20,6 +20,8 @@ from edge.typedconfig import ConfigError, from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Streamer, open_client, wait_connected
 
+pytestmark = pytest.mark.e2e
+
 BASE = "hrc/viewcell"
 
 

@@ -1,5 +1,6 @@
-"""The model's own process (edge/runtime/worker.py): the same hypotheses as in this process, a second model beside the
-first, a dead process started again with its models, settings refused as they are in this process."""
+"""The model's own process (edge/runtime/host.py, pool.py, shm.py): the same hypotheses as in this process, a
+second model beside the first, a dead process started again with its models, settings refused as they are in this
+process."""
 
 import dataclasses
 import os
@@ -11,7 +12,8 @@ import pytest
 
 from edge.model.checkpoint import load_checkpoint
 from edge.model.predictor import SamplingConfig
-from edge.runtime.worker import InProcessModel, ModelHost, ModelSpec
+from edge.runtime.host import ModelHost
+from edge.runtime.model_spec import InProcessModel, ModelSpec
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +31,9 @@ def _window(ckpt, tracks=2, seed=0):
 @pytest.mark.parametrize("buffer_bytes", [None, 4096, 0])  # shared memory; too small for these: the pipe; none
 def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_pipe(tiny_checkpoint, buffer_bytes,
                                                                                   tmp_path, monkeypatch):
-    import edge.runtime.worker
+    import edge.runtime.shm
 
-    monkeypatch.setattr(edge.runtime.worker, "SHARED_DIR", str(tmp_path))  # where this host's buffer file is made
+    monkeypatch.setattr(edge.runtime.shm, "SHARED_DIR", str(tmp_path))  # where this host's buffer file is made
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt), seed=3)
     h = ModelHost(1) if buffer_bytes is None else ModelHost(1, buffer_bytes)
@@ -49,19 +51,19 @@ def test_hypotheses_come_back_as_their_own_arrays_through_shared_memory_or_the_p
 
 
 def test_shared_space_is_reserved_before_it_is_written_and_a_full_one_means_the_pipe(tmp_path, monkeypatch):
-    import edge.runtime.worker
+    import edge.runtime.shm
 
     path = tmp_path / "buffer"
     path.write_bytes(b"")
     os.truncate(path, 1 << 20)  # sparse, as the host makes it
-    out = edge.runtime.worker._SharedOut(str(path), 1 << 20)
+    out = edge.runtime.shm.SharedOut(str(path), 1 << 20)
     assert out.fits(4096) and out.reserved == 4096 and os.stat(path).st_blocks * 512 >= 4096
     assert not out.fits((1 << 20) + 1)  # bigger than the buffer
 
     def full(fd, offset, length):  # a full /dev/shm: the one fault this test cannot cause for real
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(edge.runtime.worker.os, "posix_fallocate", full)
+    monkeypatch.setattr(edge.runtime.shm.os, "posix_fallocate", full)
     assert out.fits(4096)  # already reserved: no new reservation needed
     assert not out.fits(8192) and out.reserved == 4096  # would need more: the pipe, no SIGBUS
 
@@ -154,7 +156,7 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
     by hypotheses (each track's hypotheses drawn half in each process, the envelope taken of the joined set);
     a warm start's previous hypotheses are cut the same way; the processes draw different numbers."""
     from edge.model.calibration import spread
-    from edge.runtime.worker import ModelPool
+    from edge.runtime.pool import ModelPool
 
     ckpt = load_checkpoint(tiny_checkpoint)
     spec = ModelSpec(ckpt, SamplingConfig.for_checkpoint(ckpt, warm_start_step=50), seed=5)
@@ -189,7 +191,8 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
         finally:
             one.close()
         before = [host.shared_replies for host in pool.hosts]
-        model.tuner.adapt, model.tuner.current = False, 1  # as its tuner decides when another load holds a core: the first process alone
+        # as its tuner decides when another load holds a core: the first process alone
+        model.tuner.adapt, model.tuner.current = False, 1
         assert model(_window(ckpt, 3, 2), 6)[0].shape[:2] == (3, 6) and model.processes_in_use == 1
         assert [host.shared_replies - b for host, b in zip(pool.hosts, before)] == [1, 0]
         model.close()
@@ -200,7 +203,8 @@ def test_a_pool_cuts_each_call_between_its_processes_and_joins_what_one_process_
 
 
 def test_a_pool_of_one_is_a_host_and_a_bad_setting_loads_into_no_process(tiny_checkpoint):
-    from edge.runtime.worker import HostedModel, ModelPool
+    from edge.runtime.host import HostedModel
+    from edge.runtime.pool import ModelPool
 
     ckpt = load_checkpoint(tiny_checkpoint)
     pool = ModelPool(1, 1)

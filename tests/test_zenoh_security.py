@@ -29,7 +29,8 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-pytestmark = pytest.mark.timeout(60)  # the whole module takes ~4 s; a hang must not stall the suite
+pytestmark = [pytest.mark.e2e,
+              pytest.mark.timeout(60)]  # the whole module takes ~4 s; a hang must not stall the suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SECURE = ROOT / "configs" / "zenoh-secure"

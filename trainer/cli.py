@@ -103,7 +103,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_import_bvh(args) -> int:
-    from .data.bvh import import_bvh_folder
+    from .data.bvh.folder import import_bvh_folder
 
     import_bvh_folder(args.folder, args.out, rate=args.rate, subject=args.subject)
     return 0
@@ -133,121 +133,145 @@ def cmd_import_recordings(args) -> int:
     return 0
 
 
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer train``: the configuration and what overrides it."""
+    p.add_argument("--config", required=True)
+    p.add_argument("--out", help="output folder (overrides run.out)")
+    p.add_argument("--iterations", type=int, help="override optim.iterations")
+    p.add_argument("--minutes", type=float, help="override optim.time_budget_minutes")
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT/state.pt exists")
+
+
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer eval``: the checkpoint, the data, the sampling and what is written."""
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
+    p.add_argument("--meta", help="metadata JSON (default: meta.json beside the npz)")
+    p.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none); "
+                   "'validation': the clips the checkpoint's training held out")
+    p.add_argument("--samples", type=int, default=50, help="hypotheses K per window")
+    p.add_argument("--ddim-steps", type=int, help="default: the checkpoint's")
+    p.add_argument("--sampler", choices=["ddim", "dpmsolver"])
+    p.add_argument("--guidance", choices=["on", "off"], help="noisy-observation guidance (default: checkpoint's)")
+    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
+    p.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
+    p.add_argument("--precision", choices=PRECISIONS)
+    p.add_argument("--backend", choices=BACKENDS, help="where the network runs (default torch; auto: the faster "
+                   "here)")
+    p.add_argument("--anchor-frames", type=int, help="frames over which a hypothesis's start is pulled onto the "
+                   "current pose and velocity (0: off; default: the predictor's)")
+    p.add_argument("--keep-bones", choices=["on", "off"], help="hypotheses keep the observed bone lengths")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--multimodal-threshold", type=float, default=0.5)
+    p.add_argument("--batch-windows", type=int, default=4)
+    p.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
+    p.add_argument("--threads", type=int)
+    p.add_argument("--json", help="write every metric and the configuration used here")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures here (needs matplotlib: the 'plots' extra)")
+    p.add_argument("--plot-hypotheses", type=int, default=5, help="hypotheses drawn in the example window")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _compare_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer compare``: the two checkpoints, the data, the seeds and the promotion gate."""
+    p.add_argument("old")
+    p.add_argument("new")
+    p.add_argument("--data", nargs="+", required=True, help="datasets (each scored on its test split)")
+    p.add_argument("--subjects", nargs="+", help="instead of each dataset's test split")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per model; differences within their spread are ties")
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--require", nargs="+", help="METRIC=TOLERANCE the new model may be worse by (default "
+                   "ADE=1%% FDE=1%% ADE-M=1%% FDE-M=1%%)")
+    p.add_argument("--max-windows", type=int)
+    p.add_argument("--threads", type=int)
+    p.add_argument("--json")
+
+
+def _calibrate_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer calibrate``: the checkpoint, the held-out data and the envelope's settings."""
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
+    p.add_argument("--meta")
+    p.add_argument("--subjects", nargs="+", help="default: validation (the clips the checkpoint's training held out)")
+    p.add_argument("--out", help="write the calibrated checkpoint here (default: in place)")
+    p.add_argument("--samples", type=int, default=50, help="hypotheses per window, as the edge will publish")
+    p.add_argument("--coverage", type=float, default=0.9)
+    p.add_argument("--stride", type=int, default=5, help="a calibration window every N frames")
+    p.add_argument("--max-windows", type=int)
+    p.add_argument("--speed-weight", type=float,
+                   help="the radius's motion term: this x the observed speed x the time ahead (0: the spread "
+                        "alone; default edge.model.calibration.SPEED_WEIGHT, 1.0)")
+    p.add_argument("--joint-speed", type=float,
+                   help="the share of the motion term from each joint's own speed, 0-1 (0: the mean joint speed for "
+                        "every joint; default edge.model.calibration.JOINT_SPEED)")
+    p.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT",
+                   help="the same recipe trained with other people held out: each is scored on its own held-out "
+                        "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
+    p.add_argument("--balance", choices=["window", "person"], default="window",
+                   help="every calibration window weighs alike (default), or every person")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int)
+
+
+def _import_bvh_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer import-bvh``: the folder, the npz and the output rate."""
+    p.add_argument("folder")
+    p.add_argument("--out", required=True)
+    p.add_argument("--rate", type=float, default=50.0)
+    p.add_argument("--subject", help="subject name for every clip (default: from the file names)")
+
+
+def _import_recordings_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer import-recordings``: the recordings, the npz, the split and the cleaning."""
+    p.add_argument("paths", nargs="+", help="MCAP files or folders (searched recursively)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--validation", nargs="+", help="sessions (name patterns) for validation (default: the one "
+                   "before the last, with three or more sessions)")
+    p.add_argument("--test", nargs="+", help="sessions (name patterns) for test (default: the last, with two or more)")
+    p.add_argument("--min-seconds", type=float, default=2.5)
+    p.add_argument("--max-speed", type=float, default=12.0, help="m/s: faster implied joint motion is cut out")
+    p.add_argument("--report", help="write the data-quality report here (JSON)")
+
+
+def _subset_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer subset``: the dataset, the clips and the npz."""
+    p.add_argument("data")
+    p.add_argument("--clips", nargs="+", required=True, help="SUBJECT/CLIP or SUBJECT")
+    p.add_argument("--meta")
+    p.add_argument("--out", required=True)
+
+
+def _distill_arguments(p: argparse.ArgumentParser) -> None:
+    """``trainer distill``: the configuration and what overrides it."""
+    p.add_argument("--config", required=True)
+    p.add_argument("--teacher", help="override teacher (a path from the current directory)")
+    p.add_argument("--out", help="override out")
+    p.add_argument("--minutes", type=float,
+                   help="override time_budget_minutes (a slower machine keeps the recipe's iterations)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trainer", description=__doc__)
     p.add_argument("--log-level", default="info")
     p.add_argument("--nice", type=int, default=0,
                    help="lower this process's priority by N first (edge-predict's swap gate runs compare beside it)")
     sub = p.add_subparsers(dest="command", required=True)
-
-    t = sub.add_parser("train", help="train TransFusion from a YAML configuration")
-    t.add_argument("--config", required=True)
-    t.add_argument("--out", help="output folder (overrides run.out)")
-    t.add_argument("--iterations", type=int, help="override optim.iterations")
-    t.add_argument("--minutes", type=float, help="override optim.time_budget_minutes")
-    t.add_argument("--no-resume", action="store_true", help="start afresh even if OUT/state.pt exists")
-    t.set_defaults(func=cmd_train)
-
-    e = sub.add_parser("eval", help="evaluate a checkpoint with the paper's protocol")
-    e.add_argument("--checkpoint", required=True)
-    e.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
-    e.add_argument("--meta", help="metadata JSON (default: meta.json beside the npz)")
-    e.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none); "
-                   "'validation': the clips the checkpoint's training held out")
-    e.add_argument("--samples", type=int, default=50, help="hypotheses K per window")
-    e.add_argument("--ddim-steps", type=int, help="default: the checkpoint's")
-    e.add_argument("--sampler", choices=["ddim", "dpmsolver"])
-    e.add_argument("--guidance", choices=["on", "off"], help="noisy-observation guidance (default: checkpoint's)")
-    e.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (1.0: the paper)")
-    e.add_argument("--temperature", type=float, help="scale of the initial noise (default: checkpoint's; 1.0: the paper)")
-    e.add_argument("--precision", choices=PRECISIONS)
-    e.add_argument("--backend", choices=BACKENDS, help="where the network runs (default torch; auto: the faster "
-                   "here)")
-    e.add_argument("--anchor-frames", type=int, help="frames over which a hypothesis's start is pulled onto the "
-                   "current pose and velocity (0: off; default: the predictor's)")
-    e.add_argument("--keep-bones", choices=["on", "off"], help="hypotheses keep the observed bone lengths")
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--multimodal-threshold", type=float, default=0.5)
-    e.add_argument("--batch-windows", type=int, default=4)
-    e.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
-    e.add_argument("--threads", type=int)
-    e.add_argument("--json", help="write every metric and the configuration used here")
-    e.add_argument("--plots", metavar="DIR", help="write PNG figures here (needs matplotlib: the 'plots' extra)")
-    e.add_argument("--plot-hypotheses", type=int, default=5, help="hypotheses drawn in the example window")
-    e.add_argument("--no-progress", action="store_true")
-    e.set_defaults(func=cmd_eval)
-
-    m = sub.add_parser("compare", help="two checkpoints on the same windows and seeds, with a promotion gate")
-    m.add_argument("old")
-    m.add_argument("new")
-    m.add_argument("--data", nargs="+", required=True, help="datasets (each scored on its test split)")
-    m.add_argument("--subjects", nargs="+", help="instead of each dataset's test split")
-    m.add_argument("--seeds", type=int, default=3, help="seeds per model; differences within their spread are ties")
-    m.add_argument("--samples", type=int, default=50)
-    m.add_argument("--require", nargs="+", help="METRIC=TOLERANCE the new model may be worse by (default "
-                   "ADE=1%% FDE=1%% ADE-M=1%% FDE-M=1%%)")
-    m.add_argument("--max-windows", type=int)
-    m.add_argument("--threads", type=int)
-    m.add_argument("--json")
-    m.set_defaults(func=cmd_compare)
-
-    c = sub.add_parser("calibrate", help="fit the conformal envelope on held-out windows, store it in the checkpoint")
-    c.add_argument("--checkpoint", required=True)
-    c.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
-    c.add_argument("--meta")
-    c.add_argument("--subjects", nargs="+", help="default: validation (the clips the checkpoint's training held out)")
-    c.add_argument("--out", help="write the calibrated checkpoint here (default: in place)")
-    c.add_argument("--samples", type=int, default=50, help="hypotheses per window, as the edge will publish")
-    c.add_argument("--coverage", type=float, default=0.9)
-    c.add_argument("--stride", type=int, default=5, help="a calibration window every N frames")
-    c.add_argument("--max-windows", type=int)
-    c.add_argument("--speed-weight", type=float,
-                   help="the radius's motion term: this x the observed speed x the time ahead (0: the spread "
-                        "alone; default edge.model.calibration.SPEED_WEIGHT, 1.0)")
-    c.add_argument("--joint-speed", type=float,
-                   help="the share of the motion term from each joint's own speed, 0-1 (0: the mean joint speed for "
-                        "every joint; default edge.model.calibration.JOINT_SPEED)")
-    c.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT",
-                   help="the same recipe trained with other people held out: each is scored on its own held-out "
-                        "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
-    c.add_argument("--balance", choices=["window", "person"], default="window",
-                   help="every calibration window weighs alike (default), or every person")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--threads", type=int)
-    c.set_defaults(func=cmd_calibrate)
-
-    b = sub.add_parser("import-bvh", help="convert a folder of CMU BVH files into the npz layout")
-    b.add_argument("folder")
-    b.add_argument("--out", required=True)
-    b.add_argument("--rate", type=float, default=50.0)
-    b.add_argument("--subject", help="subject name for every clip (default: from the file names)")
-    b.set_defaults(func=cmd_import_bvh)
-
-    r = sub.add_parser("import-recordings", help="turn edge MCAP recordings into the npz layout for retraining")
-    r.add_argument("paths", nargs="+", help="MCAP files or folders (searched recursively)")
-    r.add_argument("--out", required=True)
-    r.add_argument("--validation", nargs="+", help="sessions (name patterns) for validation (default: the one "
-                   "before the last, with three or more sessions)")
-    r.add_argument("--test", nargs="+", help="sessions (name patterns) for test (default: the last, with two or more)")
-    r.add_argument("--min-seconds", type=float, default=2.5)
-    r.add_argument("--max-speed", type=float, default=12.0, help="m/s: faster implied joint motion is cut out")
-    r.add_argument("--report", help="write the data-quality report here (JSON)")
-    r.set_defaults(func=cmd_import_recordings)
-
-    s = sub.add_parser("subset", help="copy some clips of a dataset into a new npz (+ .meta.json)")
-    s.add_argument("data")
-    s.add_argument("--clips", nargs="+", required=True, help="SUBJECT/CLIP or SUBJECT")
-    s.add_argument("--meta")
-    s.add_argument("--out", required=True)
-    s.set_defaults(func=cmd_subset)
-
-    d = sub.add_parser("distill", help="distill a many-step sampler into a few-step student checkpoint")
-    d.add_argument("--config", required=True)
-    d.add_argument("--teacher", help="override teacher (a path from the current directory)")
-    d.add_argument("--out", help="override out")
-    d.add_argument("--minutes", type=float,
-                   help="override time_budget_minutes (a slower machine keeps the recipe's iterations)")
-    d.set_defaults(func=cmd_distill)
+    for name, func, arguments, about in (
+        ("train", cmd_train, _train_arguments, "train TransFusion from a YAML configuration"),
+        ("eval", cmd_eval, _eval_arguments, "evaluate a checkpoint with the paper's protocol"),
+        ("compare", cmd_compare, _compare_arguments,
+         "two checkpoints on the same windows and seeds, with a promotion gate"),
+        ("calibrate", cmd_calibrate, _calibrate_arguments,
+         "fit the conformal envelope on held-out windows, store it in the checkpoint"),
+        ("import-bvh", cmd_import_bvh, _import_bvh_arguments, "convert a folder of CMU BVH files into the npz layout"),
+        ("import-recordings", cmd_import_recordings, _import_recordings_arguments,
+         "turn edge MCAP recordings into the npz layout for retraining"),
+        ("subset", cmd_subset, _subset_arguments, "copy some clips of a dataset into a new npz (+ .meta.json)"),
+        ("distill", cmd_distill, _distill_arguments, "distill a many-step sampler into a few-step student checkpoint"),
+    ):
+        c = sub.add_parser(name, help=about)
+        arguments(c)
+        c.set_defaults(func=func)
     return p
 
 

@@ -23,13 +23,14 @@ import torch
 
 from edge.files import atomic_write
 from edge.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from edge.model.diffusion import Guidance, NoiseSchedule, make_sampler, split_prediction
+from edge.model.diffusion import Guidance, NoiseSchedule, denoise, make_scheduler, split_prediction
 from edge.model.network import TransFusion
 from edge.model.sampling import RecordedSampling
 from edge.typedconfig import ConfigError, ConfigFile, load_yaml, require
 
 from .data.dataset import MotionDataset, WindowSampler, augment, load_dataset
-from .optim import EMA, learning_rate, pick_device, set_learning_rate
+from .loop import Loop, Step
+from .optim import EMA, learning_rate, pick_device
 from .train import BatchMaker
 
 log = logging.getLogger(__name__)
@@ -137,8 +138,8 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path, key: str 
     net = teacher.build().to(device)
     ts = cfg.teacher_sampling
     guidance = Guidance(maker.codec.to(device), mcfg.observed) if ts.guidance else None
-    teacher_sampler = make_sampler(ts.sampler, NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule), mcfg.prediction,
-                                   ts.ddim_steps, guidance, ts.guidance_scale, ts.eta, temperature=ts.temperature)
+    teacher_scheduler = make_scheduler(ts.sampler, NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule), mcfg.prediction,
+                                       eta=ts.eta)
     gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: the same pairs whatever the device
     k = cfg.noises_per_window
     per_batch = max(1, cfg.generate_batch // k)
@@ -150,7 +151,9 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path, key: str 
         o = obs[start:start + per_batch].to(device)
         z = torch.randn((len(o) * k, mcfg.dct_rows, mcfg.features), generator=gen)
         # the teacher's sampler, started from our own z so that the pair is known
-        x = teacher_sampler.sample(net, o, k, gen, noise=z.to(device), known=known[start:start + per_batch].to(device))
+        x = denoise(net, teacher_scheduler, o, k, ts.ddim_steps, gen, noise=z.to(device),
+                    known=known[start:start + per_batch].to(device), guidance=guidance,
+                    guidance_scale=ts.guidance_scale, temperature=ts.temperature)
         zs.append(z)
         x0s.append(x.reshape(z.shape).cpu())
     pairs = {"obs": obs, "z": torch.cat(zs), "x0": torch.cat(x0s), "k": torch.tensor(k), "key": key}
@@ -170,10 +173,12 @@ def distill(cfg: DistillConfig) -> Path:
     pairs = generate_pairs(cfg, teacher, out, _pairs_key(cfg, teacher_path), device)
     init = load_checkpoint(cfg.resolve(cfg.student_init)) if cfg.student_init else teacher
     if init.model.width != teacher.model.width or init.model.features != teacher.model.features:
-        raise ValueError(f"student_init {cfg.student_init}: width/features differ from the teacher's")
+        raise ConfigError(cfg.source_file, "student_init",
+                          f"student_init {cfg.student_init}: width/features differ from the teacher's")
     depth = cfg.student_depth or init.model.depth
     if depth > init.model.depth:
-        raise ValueError(f"student_depth {depth} is deeper than the {init.model.depth} blocks it starts from")
+        raise ConfigError(cfg.source_file, "student_depth",
+                          f"student_depth {depth} is deeper than the {init.model.depth} blocks it starts from")
     scfg = replace(teacher.model, prediction="x0", dropout=0.0, depth=depth)
     student = TransFusion(scfg)
     student.load_state_dict(outer_blocks(init.state, init.model.depth, depth))
@@ -187,60 +192,33 @@ def distill(cfg: DistillConfig) -> Path:
     held = max(n // 50, 1)  # the last pairs are for validation
     gen = torch.Generator().manual_seed(cfg.seed)
     log_file = open(out / "distill_log.jsonl", "a")
-    t0 = time.perf_counter()
+    loop = Loop(cfg.iterations, cfg.log_every, cfg.validate_every, cfg.checkpoint_every, log, log_file,
+                budget_minutes=cfg.time_budget_minutes or None, budget_note=": the student is saved as it is")
 
-    def val_loss(net) -> float:
+    def val_loss() -> float:
         with torch.no_grad():
             idx = torch.arange(n - held, n)
-            return float(_loss(net, pairs, idx, k, t_last, schedule).item())
+            return float(_loss(ema.model, pairs, idx, k, t_last, schedule).item())
 
-    def save(it: int) -> Path:
+    def save(it: int, elapsed: float) -> None:
         info = dict(teacher.info)
         info.update({"distilled_by": "trainer distill", "teacher": str(cfg.teacher),
                      "teacher_sampling": asdict(cfg.teacher_sampling), "distill_iterations": it,
                      "distill_pairs": n, "student_init": cfg.student_init, "sampling": asdict(RecordedSampling(ddim_steps=1))})
-        path = out / "model.safetensors"
-        save_checkpoint(path, Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
-                                         teacher.normalisation, ema.model.state_dict(), info, teacher.heading,
-                                         teacher.target, teacher.condition_normalisation))
-        return path
+        save_checkpoint(out / "model.safetensors", Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
+                                                              teacher.normalisation, ema.model.state_dict(), info,
+                                                              teacher.heading, teacher.target,
+                                                              teacher.condition_normalisation))
 
     log.info("distilling %s into a one-step student: %d pairs, %d iterations", cfg.teacher, n, cfg.iterations)
-    log_file.write(json.dumps({"iteration": 0, "val_loss": val_loss(ema.model)}) + "\n")
-    running = []
-    it = 0
-    for it in range(cfg.iterations):
-        if cfg.time_budget_minutes and time.perf_counter() - t0 > cfg.time_budget_minutes * 60:
-            log.warning("time budget of %.1f min reached at iteration %d of %d: the student is saved as it is",
-                        cfg.time_budget_minutes, it, cfg.iterations)
-            break
-        lr = learning_rate(cfg.lr, it, cfg.iterations, "cosine")
-        set_learning_rate(opt, lr)
-        idx = torch.randint(0, n - held, (cfg.batch_size,), generator=gen)
-        loss = _loss(student, pairs, idx, k, t_last, schedule)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
-        opt.step()
-        ema.update(student, cfg.ema)
-        running.append(loss.item())
-        done = it + 1
-        if done % cfg.log_every == 0:
-            rec = {"iteration": done, "loss": float(np.mean(running)), "lr": lr,
-                   "minutes": (time.perf_counter() - t0) / 60}
-            if done % cfg.validate_every == 0:
-                rec["val_loss"] = val_loss(ema.model)
-            running = []
-            log.info(" ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in rec.items()))
-            log_file.write(json.dumps(rec) + "\n")
-            log_file.flush()
-        if done % cfg.checkpoint_every == 0:
-            save(done)
-    else:
-        it = cfg.iterations
-    path = save(it)
+    log_file.write(json.dumps({"iteration": 0, "val_loss": val_loss()}) + "\n")
+    batch_loss = lambda it: _loss(student, pairs, torch.randint(0, n - held, (cfg.batch_size,), generator=gen), k,
+                                  t_last, schedule)
+    step = Step(student, opt, ema, batch_loss, lambda it: learning_rate(cfg.lr, it, cfg.iterations, "cosine"),
+                lambda it: cfg.ema, 1.0)
+    loop.run(step, save, val_loss)
     log_file.close()
-    return path
+    return out / "model.safetensors"
 
 
 def outer_blocks(state: dict, depth: int, keep: int) -> dict:

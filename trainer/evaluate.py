@@ -116,6 +116,47 @@ def envelope_extras(curves: dict, rate: float) -> dict:
     return {"model": model, "baseline": base}
 
 
+class _Scores:
+    """Each window's metrics and extras of the model and of zero velocity, the ground truth's jitter and the
+    window's curves; averaged over the windows by :meth:`summary`."""
+
+    def __init__(self, parents, rate: float, calibration, observed: int):
+        self.parents, self.rate, self.calibration, self.observed = parents, rate, calibration, observed
+        self.model, self.base, self.extras_model, self.extras_base, self.gt_jitter, self.curves = [], [], [], [], [], []
+
+    def add(self, hyps: np.ndarray, hyp_pose: np.ndarray, window: np.ndarray, future: np.ndarray,
+            obs_last: np.ndarray, multimodal: np.ndarray) -> None:
+        """One window: its hypotheses (positions and pose features), the window, its future and last observed
+        pose features, and the futures of its multimodal group."""
+        parents, rate = self.parents, self.rate
+        self.model.append(window_metrics(hyp_pose, future, multimodal))
+        self.extras_model.append(_extras(hyp_pose, future, obs_last, parents, rate))
+        zero = np.repeat(obs_last[None, None], future.shape[0], axis=1)  # [1, F, D]
+        self.base.append(window_metrics(zero, future, multimodal))
+        self.extras_base.append(_extras(zero, future, obs_last, parents, rate))
+        self.gt_jitter.append(_extras(future[None], future, obs_last, parents, rate)["jitter"])
+        self.curves.append(horizon_curves(hyp_pose, future, obs_last))
+        if self.calibration is not None:
+            self.curves[-1] |= envelope_curves(hyps, window, self.calibration, self.observed)
+            env = envelope_extras(self.curves[-1], rate)
+            self.extras_model[-1] |= env["model"]
+            self.extras_base[-1] |= env["baseline"]
+
+    def summary(self, horizon_s: np.ndarray) -> dict:
+        """``model``, ``baseline``, ``ground_truth`` and ``curves`` (at ``horizon_s`` seconds), window means."""
+        def mean(rows):
+            return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
+
+        curves = self.curves
+        return {
+            "model": mean(self.model) | mean(self.extras_model),
+            "baseline": mean(self.base) | mean(self.extras_base),
+            "ground_truth": {"jitter": float(np.mean(self.gt_jitter))},
+            "curves": {"seconds": horizon_s.round(6).tolist()} | {k: np.mean([c[k] for c in curves], axis=0).tolist()
+                                                                  for k in curves[0]},
+        }
+
+
 def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
              subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
              multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
@@ -138,7 +179,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     gen = torch.Generator().manual_seed(seed)
     parents = ckpt.skeleton.parents
 
-    per_model, per_base, extras_model, extras_base, gt_jitter, curves = [], [], [], [], [], []
+    scores = _Scores(parents, ckpt.rate, calibration, h)
     travel = np.linalg.norm(windows[:, -1] - windows[:, h - 1], axis=-1).mean(-1)  # [W]: how far each future goes
     example_window = int(np.argmax(travel)) if example_hypotheses else -1
     example = None
@@ -153,19 +194,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         hyps = predictor.predict(windows[start:stop, :h], samples, generator=gen)  # [B, K, F, J, 3]
         hyp_pose = pose_features(hyps)
         for b, w in enumerate(range(start, stop)):
-            mm = future[groups[w]]
-            per_model.append(window_metrics(hyp_pose[b], future[w], mm))
-            extras_model.append(_extras(hyp_pose[b], future[w], obs_last[w], parents, ckpt.rate))
-            zero = np.repeat(obs_last[w][None, None], future.shape[1], axis=1)  # [1, F, D]
-            per_base.append(window_metrics(zero, future[w], mm))
-            extras_base.append(_extras(zero, future[w], obs_last[w], parents, ckpt.rate))
-            gt_jitter.append(_extras(future[w][None], future[w], obs_last[w], parents, ckpt.rate)["jitter"])
-            curves.append(horizon_curves(hyp_pose[b], future[w], obs_last[w]))
-            if calibration is not None:
-                curves[-1] |= envelope_curves(hyps[b], windows[w], calibration, h)
-                env = envelope_extras(curves[-1], ckpt.rate)
-                extras_model[-1] |= env["model"]
-                extras_base[-1] |= env["baseline"]
+            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]])
             if w == example_window:
                 example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),
                            "hypotheses": hyps[b, :example_hypotheses], "rate": ckpt.rate,
@@ -176,28 +205,18 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         bar.close()
     seconds = time.perf_counter() - t0
 
-    def mean(rows):
-        return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
-
-    multimodal_sizes = [len(g) for g in groups]
-    horizon_s = (np.arange(future.shape[1]) + 1) / ckpt.rate
     result = {
         "config": {
             "checkpoint": str(checkpoint), "data": str(data), "subjects": names, "windows": len(windows),
             "samples": samples, "seed": seed, "sampling": asdict(sampling),
-            "multimodal_threshold": multimodal_threshold, "multimodal_mean_size": float(np.mean(multimodal_sizes)),
+            "multimodal_threshold": multimodal_threshold,
+            "multimodal_mean_size": float(np.mean([len(g) for g in groups])),
             "observed": ckpt.model.observed, "horizon": ckpt.model.horizon, "rate": ckpt.rate,
             "coordinates": ckpt.coordinates, "model": ckpt.model.to_dict(), "checkpoint_info": ckpt.info,
             "calibrated": calibration is not None,
             "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
         },
-        "model": mean(per_model) | mean(extras_model),
-        "baseline": mean(per_base) | mean(extras_base),
-        "ground_truth": {"jitter": float(np.mean(gt_jitter))},
-        "curves": {"seconds": horizon_s.round(6).tolist()} | {k: np.mean([c[k] for c in curves], axis=0).tolist()
-                                                              for k in curves[0]},
-        "seconds": seconds,
-    }
+    } | scores.summary((np.arange(future.shape[1]) + 1) / ckpt.rate) | {"seconds": seconds}
     if example is not None:
         result["example"] = example
     return result

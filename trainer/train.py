@@ -11,26 +11,27 @@ from __future__ import annotations
 import json
 import logging
 import os
-import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from edge.files import atomic_write, sha256_of
-from edge.model.checkpoint import Checkpoint, save_checkpoint
+from edge.files import sha256_of
+from edge.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from edge.model.codec import MotionCodec
 from edge.model.dct import to_dct
 from edge.model.diffusion import NoiseSchedule, diffusion_loss
 from edge.model.motion import Normalisation, canonicalise, feature_count, to_features
 from edge.model.network import ModelConfig, TransFusion
+from edge.typedconfig import ConfigError
 
 from .config import TrainConfig
 from .data.dataset import (DatasetError, MotionDataset, WindowSampler, augment, evaluation_windows, load_dataset,
                            window_frames)
-from .optim import EMA, learning_rate, parameter_groups, pick_device, set_learning_rate
+from .loop import Loop, Step, load_state, save_state
+from .optim import EMA, learning_rate, parameter_groups, pick_device
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +120,6 @@ class MixedSampler:
     @classmethod
     def of(cls, main, data, dataset, frames: int, cfg, exclude: list[str] = ()) -> MixedSampler:
         """``exclude``: ``SUBJECT/CLIP`` names left out of the mixed datasets (the base model's validation clips)."""
-        from edge.typedconfig import ConfigError
-
         samplers, weights = [main], [1.0 - sum(m.weight for m in data.mix)]
         for i, m in enumerate(data.mix):
             try:
@@ -153,7 +152,8 @@ def _checksum(net: torch.nn.Module) -> torch.Tensor:
     return torch.stack([p.detach().double().sum() for p in net.parameters()]).sum().reshape(1)
 
 
-def train(cfg: TrainConfig, resume: bool = True) -> Path:
+def _start_rank(cfg: TrainConfig) -> tuple[int, int, torch.device]:
+    """``WORLD_SIZE``, this process's ``RANK`` and its device; under ``torchrun`` the process group joined."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     device = pick_device(cfg.run.device, cfg.source_file, "run.device")
@@ -163,176 +163,216 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.run.threads:
         torch.set_num_threads(cfg.run.threads)
-    out = Path(cfg.run.out)
-    out.mkdir(parents=True, exist_ok=True)
+    return world, rank, device
 
-    data = cfg.data
-    dataset = load_dataset(cfg.resolve(data.path), cfg.resolve(data.meta) if data.meta else None,
-                           rate=cfg.model.rate, joints=data.joints)
-    subjects = dataset.subjects(data.train_subjects or "train")
-    mcfg = ModelConfig.of(cfg.model, feature_count(dataset.skeleton.joints, cfg.model.coordinates))
-    try:
-        train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames,
-                                              data.validation_subjects)
-    except DatasetError as exc:
-        from edge.typedconfig import ConfigError
 
-        raise ConfigError(cfg.source_file, "data.validation_subjects", str(exc)) from None
-    sampled = window_frames(mcfg.frames, cfg.optim.speed)  # longer when the speed augmentation may play it faster
-    sampler = WindowSampler(train_set, list(train_set.clips), sampled)
-    # a fine-tune keeps the base model's validation clips out of the data it mixes in, so that they still
-    # measure what it forgot (and its distillation keeps them out too)
-    from edge.model.checkpoint import load_checkpoint
+@dataclass
+class TrainingData:
+    """What a run trains on: ``dataset`` and its training ``subjects``, their clips split into ``train_set``
+    and ``val_set``, the ``sampler`` of training windows (mixed datasets included), the model configuration
+    ``mcfg``, and the ``base`` checkpoint of a fine-tune with ``base_held``, its validation clips kept out of
+    the mixed datasets."""
 
-    base = load_checkpoint(cfg.resolve(cfg.run.init_from)) if cfg.run.init_from else None  # checked below
-    base_held = list(base.info.get("validation_clips") or []) if base is not None and data.mix else []
-    if data.mix:
-        sampler = MixedSampler.of(sampler, data, dataset, sampled, cfg, exclude=base_held)
-    rng = np.random.default_rng(cfg.run.seed)
-    heading, skeleton, target = cfg.model.heading, dataset.skeleton, cfg.model.target
-    norm, cond_norm = compute_normalisation(BatchMaker(mcfg, cfg.model.coordinates, Normalisation.identity(
-        mcfg.features), heading, skeleton, target), sampler, cfg, skeleton, mcfg.features, rng)
-    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, heading, skeleton, target, c)
-    maker = make(norm, cond_norm)
-    schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
+    dataset: MotionDataset
+    subjects: list[str]
+    train_set: MotionDataset
+    val_set: MotionDataset | None
+    sampler: WindowSampler | MixedSampler
+    mcfg: ModelConfig
+    base: Checkpoint | None
+    base_held: list[str]
 
+    @classmethod
+    def load(cls, cfg: TrainConfig) -> TrainingData:
+        data = cfg.data
+        dataset = load_dataset(cfg.resolve(data.path), cfg.resolve(data.meta) if data.meta else None,
+                               rate=cfg.model.rate, joints=data.joints)
+        subjects = dataset.subjects(data.train_subjects or "train")
+        mcfg = ModelConfig.of(cfg.model, feature_count(dataset.skeleton.joints, cfg.model.coordinates))
+        try:
+            train_set, val_set = split_validation(dataset, subjects, data.validation_fraction, mcfg.frames,
+                                                  data.validation_subjects)
+        except DatasetError as exc:
+            raise ConfigError(cfg.source_file, "data.validation_subjects", str(exc)) from None
+        sampled = window_frames(mcfg.frames, cfg.optim.speed)  # longer when the speed augmentation may play it faster
+        sampler = WindowSampler(train_set, list(train_set.clips), sampled)
+        # a fine-tune keeps the base model's validation clips out of the data it mixes in, so that they still
+        # measure what it forgot (and its distillation keeps them out too)
+        base = load_checkpoint(cfg.resolve(cfg.run.init_from)) if cfg.run.init_from else None  # checked later
+        base_held = list(base.info.get("validation_clips") or []) if base is not None and data.mix else []
+        if data.mix:
+            sampler = MixedSampler.of(sampler, data, dataset, sampled, cfg, exclude=base_held)
+        return cls(dataset, subjects, train_set, val_set, sampler, mcfg, base, base_held)
+
+
+def _check_base(cfg: TrainConfig, base: Checkpoint, mcfg: ModelConfig) -> None:
+    """A fine-tune's base must be a teacher of this configuration's model, target and heading."""
+    if base.info.get("distilled_by"):
+        raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} is a distilled one-step student "
+                          f"(trainer distill, from {base.info.get('teacher')}): fine-tune its teacher (for the "
+                          "shipped model: edge/assets/transfusion-cmu-teacher.safetensors), then distil the "
+                          "result again")
+    shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}
+    if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
+        raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} holds a different model "
+                          f"({base.model}, {base.coordinates}) than this configuration's model section")
+    target, heading = cfg.model.target, cfg.model.heading
+    if base.target != target or base.heading != heading:
+        raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} was trained with target "
+                          f"{base.target!r} and heading {base.heading!r}, not {target!r} and {heading!r}")
+
+
+@dataclass
+class _Model:
+    """The network, its EMA and optimiser, the normalisations its checkpoint records, a fine-tune's
+    ``provenance``, and where a resumed run starts (``start``, ``elapsed`` seconds before)."""
+
+    net: TransFusion
+    ema: EMA
+    opt: torch.optim.Optimizer
+    norm: Normalisation
+    cond_norm: Normalisation
+    provenance: dict | None = None
+    start: int = 0
+    elapsed: float = 0.0
+
+
+def _build_model(cfg: TrainConfig, data: TrainingData, norm: Normalisation, cond_norm: Normalisation,
+                 device: torch.device, state_path: Path | None) -> _Model:
+    """The network from the seed, or from the base of a fine-tune (its normalisations too); then resumed from
+    ``state_path`` where it exists."""
     torch.manual_seed(cfg.run.seed)  # same initial weights on every rank
-    net = TransFusion(mcfg).to(device)
+    net = TransFusion(data.mcfg).to(device)
+    provenance, base = None, data.base
     if base is not None:
-        from edge.typedconfig import ConfigError
-
-        if base.info.get("distilled_by"):
-            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} is a distilled one-step student "
-                              f"(trainer distill, from {base.info.get('teacher')}): fine-tune its teacher (for the "
-                              "shipped model: edge/assets/transfusion-cmu-teacher.safetensors), then distil the "
-                              "result again")
-        shape = lambda m: {k: v for k, v in m.to_dict().items() if k != "dropout"}
-        if shape(base.model) != shape(mcfg) or base.coordinates != cfg.model.coordinates:
-            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} holds a different model "
-                              f"({base.model}, {base.coordinates}) than this configuration's model section")
-        if base.target != target or base.heading != heading:
-            raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} was trained with target "
-                              f"{base.target!r} and heading {base.heading!r}, not {target!r} and {heading!r}")
+        _check_base(cfg, base, data.mcfg)
         net.load_state_dict(base.state)
         norm, cond_norm = base.normalisation, base.condition_normalisation
-        maker = make(norm, cond_norm)
         log.info("fine-tuning from %s", cfg.run.init_from)
         provenance = {"checkpoint": str(cfg.run.init_from), "sha256": sha256_of(cfg.resolve(cfg.run.init_from)),
                       "trained_by": base.info.get("trained_by"), "dataset": base.info.get("dataset"),
                       "iterations": base.info.get("iterations")}
-    else:
-        provenance = None
     ema = EMA(net)
     opt = torch.optim.AdamW(parameter_groups(net, cfg.optim.weight_decay), lr=cfg.optim.lr)
-    start, elapsed_before = 0, 0.0
-    state_path = out / "state.pt"
-    if resume and state_path.exists():
-        state = torch.load(state_path, map_location=device, weights_only=True)
-        net.load_state_dict(state["net"])
-        ema.model.load_state_dict(state["ema"])
-        opt.load_state_dict(state["opt"])
-        norm = Normalisation(state["norm_mean"].cpu().numpy(), state["norm_std"].cpu().numpy())
-        cond_norm = Normalisation(state["cond_mean"].cpu().numpy(), state["cond_std"].cpu().numpy())
-        maker = make(norm, cond_norm)
-        start, elapsed_before = int(state["iteration"]), float(state["elapsed"])
-        log.info("resumed %s at iteration %d", state_path, start)
-    if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda"
-                                                          else None)
-    else:
-        model = net
-    rng = np.random.default_rng([cfg.run.seed, rank, start])  # each rank, each resume: its own stream
-    gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))  # steps and noise, drawn there
+    model = _Model(net, ema, opt, norm, cond_norm, provenance)
+    if state_path is not None and state_path.exists():
+        state = load_state(state_path, net, ema, opt, device)
+        model.norm = Normalisation(state["norm_mean"].cpu().numpy(), state["norm_std"].cpu().numpy())
+        model.cond_norm = Normalisation(state["cond_mean"].cpu().numpy(), state["cond_std"].cpu().numpy())
+        model.start, model.elapsed = int(state["iteration"]), float(state["elapsed"])
+        log.info("resumed %s at iteration %d", state_path, model.start)
+    return model
 
-    val_batch = None
-    if val_set is not None and rank == 0:
-        windows, _ = evaluation_windows(val_set, list(val_set.clips), mcfg.observed, mcfg.horizon)
-        pick = np.random.default_rng(1234).permutation(len(windows))[: cfg.run.validation_windows]
-        val_batch = tuple(x.to(device) for x in maker(windows[pick]))
-    n_params = sum(p.numel() for p in net.parameters())
-    if rank == 0:
-        log.info("model %s: %.2fM parameters; %d training windows, %d ranks", mcfg, n_params / 1e6, len(sampler),
-                 world)
-    log_file = open(out / "train_log.jsonl", "a") if rank == 0 else None
-    last_metrics: dict = {}  # the last logged training and validation loss, for the checkpoint's provenance
+
+def _checkpoint_info(cfg: TrainConfig, data: TrainingData, it: int, elapsed: float, parameters: int,
+                     metrics: dict, provenance: dict | None) -> dict:
+    """The checkpoint's ``info``: how, on what and how long it was trained, and its last losses."""
+    val_clips = data.val_set.clips if data.val_set else {}
+    info = {"trained_by": "trainer train", "config": cfg.source_file, "iterations": it, "minutes": elapsed / 60,
+            "train_subjects": data.subjects, "dataset": str(cfg.data.path), "parameters": parameters,
+            "config_values": asdict(cfg), "mix": [asdict(m) for m in cfg.data.mix],
+            "metrics": dict(metrics),
+            "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror,
+                                                       "scale": cfg.optim.scale, "speed": cfg.optim.speed},
+            "validation_clips": sorted(f"{s}/{c}" for s, v in val_clips.items() for c in v),
+            "mix_validation_clips": sorted(data.base_held)}
+    if provenance is not None:
+        info["fine_tuned_from"] = provenance
+    return info
+
+
+def _saver(cfg: TrainConfig, data: TrainingData, m: _Model, out: Path, world: int, rank: int,
+           device: torch.device, loop: Loop):
+    """``save(it, elapsed)``: on rank 0 ``model.safetensors`` (the EMA weights), ``state.pt`` and a checkpoint
+    record in the log; under DDP first the spread of the ranks' weight checksums (all ranks must call it)."""
+    parameters = sum(p.numel() for p in m.net.parameters())
 
     def save(it: int, elapsed: float) -> None:
         in_step = None
         if world > 1:  # all ranks must hold identical weights
             sums = [torch.zeros(1, dtype=torch.float64, device=device) for _ in range(world)]  # NCCL: on the GPU
-            dist.all_gather(sums, _checksum(net))
+            dist.all_gather(sums, _checksum(m.net))
             in_step = float(max(s.item() for s in sums) - min(s.item() for s in sums))
         if rank != 0:
             return
-        info = {"trained_by": "trainer train", "config": cfg.source_file, "iterations": it, "minutes": elapsed / 60,
-                "train_subjects": subjects, "dataset": str(data.path), "parameters": n_params,
-                "config_values": asdict(cfg), "mix": [asdict(m) for m in data.mix],
-                "metrics": dict(last_metrics),
-                "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror,
-                                                           "scale": cfg.optim.scale, "speed": cfg.optim.speed},
-                "validation_clips": sorted(f"{s}/{c}" for s, v in (val_set.clips if val_set else {}).items() for c in v),
-                "mix_validation_clips": sorted(base_held)}
-        if provenance is not None:
-            info["fine_tuned_from"] = provenance
-        ckpt = Checkpoint(mcfg, dataset.skeleton, dataset.rate, cfg.model.coordinates, norm,
-                          {k: v.cpu() for k, v in ema.model.state_dict().items()}, info, heading, target, cond_norm)
+        info = _checkpoint_info(cfg, data, it, elapsed, parameters, loop.metrics, m.provenance)
+        ckpt = Checkpoint(data.mcfg, data.dataset.skeleton, data.dataset.rate, cfg.model.coordinates, m.norm,
+                          {k: v.cpu() for k, v in m.ema.model.state_dict().items()}, info, cfg.model.heading,
+                          cfg.model.target, m.cond_norm)
         save_checkpoint(out / "model.safetensors", ckpt)
-        state = {"net": net.state_dict(), "ema": ema.model.state_dict(), "opt": opt.state_dict(),
-                 "norm_mean": torch.as_tensor(norm.mean), "norm_std": torch.as_tensor(norm.std),
-                 "cond_mean": torch.as_tensor(cond_norm.mean), "cond_std": torch.as_tensor(cond_norm.std),
-                 "iteration": it, "elapsed": elapsed}
-        atomic_write(state_path, lambda fh: torch.save(state, fh))
+        norms = {"norm_mean": torch.as_tensor(m.norm.mean), "norm_std": torch.as_tensor(m.norm.std),
+                 "cond_mean": torch.as_tensor(m.cond_norm.mean), "cond_std": torch.as_tensor(m.cond_norm.std)}
+        save_state(out / "state.pt", m.net, m.ema, m.opt, norms, it, elapsed)
         record = {"iteration": it, "event": "checkpoint", "path": str(out / "model.safetensors")}
         if in_step is not None:
             record["rank_checksum_spread"] = in_step
-        log_file.write(json.dumps(record) + "\n")
-        log_file.flush()
+        loop.log_file.write(json.dumps(record) + "\n")
+        loop.log_file.flush()
 
-    t0 = time.perf_counter()
-    running, it = [], start
-    budget = cfg.optim.time_budget_minutes  # this run's (a resumed run gets its own budget, not what is left)
-    for it in range(start, cfg.optim.iterations):
-        stop = torch.tensor([budget is not None and time.perf_counter() - t0 > budget * 60], dtype=torch.float32,
-                            device=device)
+    return save
+
+
+def _agree(world: int, device: torch.device):
+    """``agree(stop)``: rank 0's ``stop``, for every rank."""
+    def agree(stop: bool) -> bool:
+        flag = torch.tensor([stop], dtype=torch.float32, device=device)
         if world > 1:
-            dist.broadcast(stop, 0)
-        if stop.item():
-            log.warning("time budget of %.1f min reached at iteration %d of %d (this run started at %d); saved as it "
-                        "is", budget, it, cfg.optim.iterations, start)
-            break
-        net.train()
-        o = cfg.optim
-        lr = learning_rate(o.lr, it, o.iterations, o.lr_schedule, o.warmup, o.lr_decay, o.lr_decay_every)
-        set_learning_rate(opt, lr)
-        windows = augment(sampler.sample(o.batch_size, rng), dataset.skeleton, rng, o.rotate, o.mirror, o.scale,
+            dist.broadcast(flag, 0)
+        return bool(flag.item())
+
+    return agree
+
+
+def train(cfg: TrainConfig, resume: bool = True) -> Path:
+    """Trains ``cfg``'s model into ``run.out`` (resumed from its ``state.pt`` where ``resume``); returns the
+    checkpoint's path."""
+    world, rank, device = _start_rank(cfg)
+    out = Path(cfg.run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = TrainingData.load(cfg)
+    mcfg, skeleton, o = data.mcfg, data.dataset.skeleton, cfg.optim
+    rng = np.random.default_rng(cfg.run.seed)
+    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, cfg.model.heading, skeleton, cfg.model.target, c)
+    norm, cond_norm = compute_normalisation(make(Normalisation.identity(mcfg.features), None), data.sampler, cfg,
+                                            skeleton, mcfg.features, rng)
+    schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
+    m = _build_model(cfg, data, norm, cond_norm, device, out / "state.pt" if resume else None)
+    maker = make(m.norm, m.cond_norm)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(m.net, device_ids=[device.index] if device.type == "cuda"
+                                                          else None)
+    else:
+        model = m.net
+    rng = np.random.default_rng([cfg.run.seed, rank, m.start])  # each rank, each resume: its own stream
+    gen = torch.Generator(device=device).manual_seed(int(rng.integers(2**62)))  # steps and noise, drawn there
+
+    validate = None
+    if data.val_set is not None and rank == 0:
+        windows, _ = evaluation_windows(data.val_set, list(data.val_set.clips), mcfg.observed, mcfg.horizon)
+        pick = np.random.default_rng(1234).permutation(len(windows))[: cfg.run.validation_windows]
+        val_batch = tuple(x.to(device) for x in maker(windows[pick]))
+        validate = lambda: validation_loss(m.ema.model, schedule, val_batch, mcfg.prediction)
+    if rank == 0:
+        log.info("model %s: %.2fM parameters; %d training windows, %d ranks", mcfg,
+                 sum(p.numel() for p in m.net.parameters()) / 1e6, len(data.sampler), world)
+    log_file = open(out / "train_log.jsonl", "a") if rank == 0 else None
+
+    def batch_loss(it: int) -> torch.Tensor:
+        m.net.train()
+        windows = augment(data.sampler.sample(o.batch_size, rng), skeleton, rng, o.rotate, o.mirror, o.scale,
                           o.speed, mcfg.frames)
         x0, obs = maker(windows)
-        loss = diffusion_loss(model, schedule, x0.to(device), obs.to(device), mcfg.prediction,
-                              cfg.optim.condition_drop, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.optim.grad_clip:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.optim.grad_clip)
-        opt.step()
-        ema.update(net, cfg.optim.ema if it >= cfg.optim.ema_start else 0.0)
-        running.append(loss.item())
-        done = it + 1
-        if rank == 0 and done % cfg.run.log_every == 0:
-            rate = (done - start) / max(time.perf_counter() - t0, 1e-9)
-            record = {"iteration": done, "loss": float(np.mean(running)), "lr": lr, "it_per_s": rate,
-                      "minutes": (elapsed_before + time.perf_counter() - t0) / 60}
-            running = []
-            if val_batch is not None and done % cfg.run.validate_every == 0:
-                record["val_loss"] = validation_loss(ema.model, schedule, val_batch, mcfg.prediction)
-            last_metrics.update({k: record[k] for k in ("iteration", "loss", "val_loss") if k in record})
-            log.info(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
-            log_file.write(json.dumps(record) + "\n")
-            log_file.flush()
-        if done % cfg.run.checkpoint_every == 0:
-            save(done, elapsed_before + time.perf_counter() - t0)
-    else:
-        it = cfg.optim.iterations
-    save(it, elapsed_before + time.perf_counter() - t0)
+        return diffusion_loss(model, schedule, x0.to(device), obs.to(device), mcfg.prediction, o.condition_drop,
+                              generator=gen)
+
+    step = Step(m.net, m.opt, m.ema, batch_loss,
+                lambda it: learning_rate(o.lr, it, o.iterations, o.lr_schedule, o.warmup, o.lr_decay, o.lr_decay_every),
+                lambda it: o.ema if it >= o.ema_start else 0.0, o.grad_clip)
+    # a resumed run gets its own time budget, not what is left
+    loop = Loop(o.iterations, cfg.run.log_every, cfg.run.validate_every, cfg.run.checkpoint_every, log, log_file,
+                start=m.start, elapsed_before=m.elapsed, budget_minutes=o.time_budget_minutes,
+                budget_note=" (this run started at %(start)d); saved as it is", speed=True)
+    loop.run(step, _saver(cfg, data, m, out, world, rank, device, loop), validate, _agree(world, device))
     if log_file:
         log_file.close()
     if world > 1:

@@ -47,7 +47,6 @@ class Inbox:
         self._deciding: set[str] = set()
         self._lock = threading.Condition()
         self._size = 0
-        self.overflow = 0
         # why messages were dropped: a known track's queue full; an unknown key at its own cap; the shared lane
         # full and no served queue to take from (a key not yet looked at, or an unknown key's own queue the
         # longest); an older message of the longest served queue dropped to make room
@@ -87,7 +86,6 @@ class Inbox:
             q = self._trusted.get(item.key)
             if q is not None:
                 if len(q) >= self.per_key or self._size >= self.capacity:
-                    self.overflow += 1
                     self.drops["track_queue_full"] += 1
                     return item
                 dropped = None
@@ -96,7 +94,6 @@ class Inbox:
                 mine = len(q) if q is not None else 0
                 dropped = None
                 if mine >= self.untrusted_per_key:
-                    self.overflow += 1
                     self.drops["key_cap"] += 1
                     return item
                 if self._untrusted_size >= self.untrusted_capacity or self._size >= self.capacity:
@@ -106,18 +103,15 @@ class Inbox:
                     if victim is None and item.key not in self._served:  # nothing served yet: a new key takes
                         dropped = self._from_fresh(item.key)  # the newest message of the longest new queue
                         if dropped is None:
-                            self.overflow += 1
                             self.drops["no_room_for_new_key"] += 1
                             return item
                     elif victim is None or (len(victim) <= mine + 1 and item.key in self._served):
-                        self.overflow += 1
                         self.drops["no_room_for_new_key" if victim is None else "own_queue_longest"] += 1
                         return item
                     else:
                         dropped = victim.popleft()
                     self._untrusted_size -= 1
                     self._size -= 1
-                    self.overflow += 1
                     self.drops["made_room"] += 1
                     if victim is not None and not victim:  # gone: the next longest served one makes room next
                         del self._untrusted[self._longest]

@@ -138,9 +138,6 @@ class Ros2Graph:
         pub.put(payload, attachment=att.encode())
         return att
 
-    def topics(self) -> list[Ros2Topic]:
-        return [t for t, _ in self._publishers.values()]
-
     def close(self) -> None:
         for d in self._declared + [p for _, p in self._publishers.values()] + self._tokens:
             try:

@@ -1,19 +1,19 @@
 """Where the network runs: eager torch, the same weights exported to ONNX and run by ONNX Runtime
 (``predictor.backend: onnxruntime``), or both, the faster measured on this machine serving (``auto``, the
 edge's default, so also in ``bench/pipeline.py`` and ``bench/calibration.py``, which run edge-predict;
-``trainer eval`` and ``bench/predict.py`` run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
+``trainer eval`` and ``bench/model_call.py`` run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
 tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
 Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
 matrix kernels ran the network's products in 0.7x the time of the MKL that torch calls there (a
 ``[525, 128] x [128, 384]`` product: 1.28 ms in numpy's OpenBLAS, 1.84 ms in torch; the two-block network for
 25 samples on one thread: 15.6 against 21.4 ms, alternated, ad hoc), while on an AVX-512 Xeon the two were
-level (``bench/predict.py``). ``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
+level (``bench/model_call.py``). ``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
 
 The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process with importing ``onnx``,
 ad hoc; nothing written to disk) is made where it costs no prediction: ``edge-predict`` makes it in its own
 process at start-up, while the model processes start, and for a swap in a process of its own at a lower
-priority (``edge.runtime.worker.export_beside``), and hands the bytes to the model processes, which only open a
+priority (``edge.runtime.export.export_beside``), and hands the bytes to the model processes, which only open a
 session on them (~0.07 s); with ``predictor.process: false`` edge-predict exports the same way and hands
 the bytes to its own model (a swap's export beside it too). ``trainer eval --backend`` exports in its own
 process, holding its GIL for the export's duration.

@@ -1,9 +1,12 @@
-"""Noise schedule, the DDPM training loss, and samplers (DDIM with observation guidance, DPM-Solver++).
+"""Noise schedule, the DDPM training loss, the schedulers (DDIM, DPM-Solver++) and the sampling loop.
 
-Everything here takes the network as an argument and only calls ``net.embed_observation(...)``
-and ``net(x_t, t, condition)``; the samplers know nothing else about it. All tensors are in DCT
-space: ``[..., dct_rows, features]``. Every tensor made here is made on the device of the data it
-joins (random draws on the generator's device, then moved), so the network may live on a GPU.
+The schedulers follow Hugging Face diffusers: ``set_timesteps(steps, start_step)`` picks the steps,
+``step(model_output, t, x)`` turns the network's raw output into ``x0``/``eps`` and returns the sample
+at the next lower step; they never see the network. :func:`denoise` is the one sampling loop: it
+alone calls ``net.embed_observation(...)`` and ``net(x_t, t, condition)``, and applies the paper's
+observation guidance. All tensors are in DCT space: ``[..., dct_rows, features]``. Every tensor made
+here is made on the device of the data it joins (random draws on the generator's device, then
+moved), so the network may live on a GPU.
 """
 
 from __future__ import annotations
@@ -93,7 +96,7 @@ def diffusion_loss(net, schedule: NoiseSchedule, x0: torch.Tensor, observed_dct:
 
 
 def sampling_steps(total: int, steps: int, spacing: str = "trailing") -> list[int]:
-    """``steps`` diffusion steps, evenly spaced, highest first; the samplers then step to clean data.
+    """``steps`` diffusion steps, evenly spaced, highest first; the schedulers then step to clean data.
 
     ``trailing`` starts at ``total - 1`` (pure noise; what x0- and v-prediction need for few steps).
     ``leading`` is ``range(0, total, total // steps)`` reversed: 990, 980, ..., 0 for 100 steps of 1000.
@@ -133,105 +136,86 @@ class Guidance:
         return self.codec.replace_observed(x, known, self.observed)
 
 
-class Sampler:
-    """Shared machinery: condition embedding once per window, classifier-free guidance, warm starts.
+class Scheduler:
+    """Updates of a sample from one diffusion step to the next lower one, from the network's raw output.
 
-    ``sample(net, observed_dct [B, L, D], hypotheses K)`` returns ``[B, K, L, D]``.
+    :meth:`set_timesteps` picks ``timesteps`` (highest first) and resets the state; then one :meth:`step` per
+    entry, in order, each to :attr:`prev_timestep` (-1 after the last: clean data). One sampling at a time.
     """
 
-    def __init__(self, schedule: NoiseSchedule, prediction: str, steps: int = 100, guidance: Guidance | None = None,
-                 guidance_scale: float = 1.0, spacing: str = "auto", temperature: float = 1.0):
-        self.schedule, self.prediction, self.steps = schedule, prediction, steps
-        self.temperature = temperature  # scale of the initial noise: < 1 trades diversity for typicality
-        self.guidance, self.guidance_scale = guidance, guidance_scale
+    def __init__(self, schedule: NoiseSchedule, prediction: str, spacing: str = "auto"):
+        self.schedule, self.prediction = schedule, prediction
         self.spacing = ("leading" if prediction == "eps" else "trailing") if spacing == "auto" else spacing
+        self.timesteps: list[int] = []
+        self.step_index = 0  # steps taken since set_timesteps
 
-    def timesteps(self, start_step: int | None = None) -> list[int]:
+    def set_timesteps(self, steps: int, start_step: int | None = None) -> None:
+        """``steps`` steps spaced by ``spacing`` over the whole schedule or, for a warm start, evenly from
+        ``start_step`` down."""
         if start_step is None:
-            return sampling_steps(self.schedule.steps, self.steps, self.spacing)
-        # warm start: ``steps`` evenly spaced steps from ``start_step`` down
-        return [int(round((start_step + 1) * (1 - i / self.steps))) - 1 for i in range(self.steps)]
+            self.timesteps = sampling_steps(self.schedule.steps, steps, self.spacing)
+        else:
+            self.timesteps = [int(round((start_step + 1) * (1 - i / steps))) - 1 for i in range(steps)]
+        self.step_index = 0
 
-    def denoise(self, net, x: torch.Tensor, t: int, cond: torch.Tensor, uncond: torch.Tensor | None):
-        """(x0, eps) estimates at step ``t``; ``cond``/``uncond`` already expanded to ``x``'s batch."""
-        t_batch = torch.full((1,), t, dtype=torch.long, device=x.device)
-        out = net(x, t_batch, cond)
-        if uncond is not None:
-            out = out + (self.guidance_scale - 1.0) * (out - net(x, t_batch, uncond))
-        return split_prediction(out, x, self.schedule.level(t), self.prediction)
+    @property
+    def prev_timestep(self) -> int:
+        """The step the next :meth:`step` goes to; -1 (clean data) from the last."""
+        i = self.step_index + 1
+        return self.timesteps[i] if i < len(self.timesteps) else -1
 
-    @torch.no_grad()
-    def sample(self, net, observed_dct: torch.Tensor, hypotheses: int, generator: torch.Generator | None = None,
-               init: torch.Tensor | None = None, start_step: int | None = None,
-               known: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """``observed_dct`` is the network's condition; ``known`` (default: the same) is what the observation
-        guidance writes into the observed frames. The start is ``temperature * noise`` (``noise`` drawn here
-        unless given, ``[B * K, L, D]``), or, for a warm start, ``init`` ``[B, K, L, D]`` noised to ``start_step``."""
-        b, rows, d = observed_dct.shape
-        cond_row = net.embed_observation(observed_dct)  # [B, W]: once per window, not per hypothesis
-        cond = cond_row.repeat_interleave(hypotheses, dim=0)
-        uncond = None
-        if self.guidance_scale != 1.0:
-            off = torch.zeros(b, device=observed_dct.device)
-            uncond = net.embed_observation(observed_dct, off).repeat_interleave(hypotheses, dim=0)
-        obs = (observed_dct if known is None else known).repeat_interleave(hypotheses, dim=0)
-        steps = self.timesteps(start_step)
-        if noise is None:
-            noise = _random(torch.randn, (b * hypotheses, rows, d), observed_dct, generator, dtype=observed_dct.dtype)
-        if init is None:
-            x = self.temperature * noise
-        else:  # warm start: a previous estimate of the clean sample, noised to the first step
-            x = self.schedule.add_noise(init.reshape(b * hypotheses, rows, d), steps[0], noise)
-        x = self.run(net, x, steps, cond, uncond, obs, generator)
-        return x.view(b, hypotheses, rows, d)
-
-    def run(self, net, x, steps, cond, uncond, obs, generator):  # pragma: no cover - abstract
+    def step(self, model_output: torch.Tensor, t: int, x: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:  # pragma: no cover - abstract
+        """The sample at :attr:`prev_timestep` from ``x`` at step ``t`` and the network's output there."""
         raise NotImplementedError
 
 
-class DDIMSampler(Sampler):
-    """DDIM (Song et al. 2021) with ``eta`` (0: deterministic) and the paper's observation guidance."""
+class DDIMScheduler(Scheduler):
+    """DDIM (Song et al. 2021) with ``eta`` (0: deterministic; above, noise drawn from ``step``'s generator)."""
 
-    def __init__(self, *args, eta: float = 0.0, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, schedule: NoiseSchedule, prediction: str, spacing: str = "auto", eta: float = 0.0):
+        super().__init__(schedule, prediction, spacing)
         self.eta = eta
 
-    def run(self, net, x, steps, cond, uncond, obs, generator):
-        for i, t in enumerate(steps):
-            t_prev = steps[i + 1] if i + 1 < len(steps) else -1
-            a, a_prev = self.schedule.level(t), self.schedule.level(t_prev)
-            x0, eps = self.denoise(net, x, t, cond, uncond)
-            sigma = self.eta * ((1 - a_prev) / (1 - a) * (1 - a / a_prev)).clamp_min(0).sqrt()
-            x = a_prev.sqrt() * x0 + (1 - a_prev - sigma**2).clamp_min(0).sqrt() * eps
-            if self.eta > 0 and t_prev >= 0:
-                x = x + sigma * _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
-            if self.guidance is not None:
-                x = self.guidance.apply(x, obs, a_prev, generator)
+    def step(self, model_output: torch.Tensor, t: int, x: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        t_prev = self.prev_timestep
+        a, a_prev = self.schedule.level(t), self.schedule.level(t_prev)
+        x0, eps = split_prediction(model_output, x, a, self.prediction)
+        sigma = self.eta * ((1 - a_prev) / (1 - a) * (1 - a / a_prev)).clamp_min(0).sqrt()
+        x = a_prev.sqrt() * x0 + (1 - a_prev - sigma**2).clamp_min(0).sqrt() * eps
+        if self.eta > 0 and t_prev >= 0:
+            x = x + sigma * _random(torch.randn, x.shape, x, generator, dtype=x.dtype)
+        self.step_index += 1
         return x
 
 
-class DPMSolverSampler(Sampler):
-    """DPM-Solver++(2M) (Lu et al. 2022): a second-order multistep solver of the same ODE as DDIM."""
+class DPMSolverScheduler(Scheduler):
+    """DPM-Solver++(2M) (Lu et al. 2022): a second-order multistep solver of the same ODE as DDIM; the last
+    step's ``x0`` estimate and log-SNR step are its state between steps."""
 
-    def run(self, net, x, steps, cond, uncond, obs, generator):
-        prev_x0, prev_h = None, None
-        for i, t in enumerate(steps):
-            t_prev = steps[i + 1] if i + 1 < len(steps) else -1
-            a, a_prev = self.schedule.level(t), self.schedule.level(t_prev)
-            x0, _ = self.denoise(net, x, t, cond, uncond)
-            if t_prev < 0:
-                x = x0
-            else:
-                lam, lam_prev = _half_log_snr(a), _half_log_snr(a_prev)
-                h = lam_prev - lam
-                d = x0
-                if prev_x0 is not None:
-                    r = prev_h / h
-                    d = (1 + 1 / (2 * r)) * x0 - (1 / (2 * r)) * prev_x0
-                x = ((1 - a_prev) / (1 - a)).sqrt() * x - a_prev.sqrt() * torch.expm1(-h) * d
-                prev_x0, prev_h = x0, h
-            if self.guidance is not None:
-                x = self.guidance.apply(x, obs, a_prev, generator)
+    def set_timesteps(self, steps: int, start_step: int | None = None) -> None:
+        super().set_timesteps(steps, start_step)
+        self.prev_x0: torch.Tensor | None = None
+        self.prev_h: torch.Tensor | None = None
+
+    def step(self, model_output: torch.Tensor, t: int, x: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        t_prev = self.prev_timestep
+        a, a_prev = self.schedule.level(t), self.schedule.level(t_prev)
+        x0, _ = split_prediction(model_output, x, a, self.prediction)
+        if t_prev < 0:
+            x = x0
+        else:
+            lam, lam_prev = _half_log_snr(a), _half_log_snr(a_prev)
+            h = lam_prev - lam
+            d = x0
+            if self.prev_x0 is not None:
+                r = self.prev_h / h
+                d = (1 + 1 / (2 * r)) * x0 - (1 / (2 * r)) * self.prev_x0
+            x = ((1 - a_prev) / (1 - a)).sqrt() * x - a_prev.sqrt() * torch.expm1(-h) * d
+            self.prev_x0, self.prev_h = x0, h
+        self.step_index += 1
         return x
 
 
@@ -239,14 +223,54 @@ def _half_log_snr(a: torch.Tensor) -> torch.Tensor:
     return 0.5 * (torch.log(a) - torch.log1p(-a))
 
 
-SAMPLERS = {"ddim": DDIMSampler, "dpmsolver": DPMSolverSampler}
+SCHEDULERS = {"ddim": DDIMScheduler, "dpmsolver": DPMSolverScheduler}
 
 
-def make_sampler(name: str, schedule: NoiseSchedule, prediction: str, steps: int, guidance: Guidance | None,
-                 guidance_scale: float = 1.0, eta: float = 0.0, spacing: str = "auto",
-                 temperature: float = 1.0) -> Sampler:
-    if name not in SAMPLERS:
-        raise ValueError(f"unknown sampler {name!r} (expected one of {sorted(SAMPLERS)})")
+def make_scheduler(name: str, schedule: NoiseSchedule, prediction: str, eta: float = 0.0,
+                   spacing: str = "auto") -> Scheduler:
+    """The scheduler ``name`` (a key of :data:`SCHEDULERS`); ``eta`` is DDIM's (DPM-Solver++ has none)."""
+    if name not in SCHEDULERS:
+        raise ValueError(f"unknown sampler {name!r} (expected one of {sorted(SCHEDULERS)})")
     if name == "ddim":
-        return DDIMSampler(schedule, prediction, steps, guidance, guidance_scale, spacing, temperature, eta=eta)
-    return SAMPLERS[name](schedule, prediction, steps, guidance, guidance_scale, spacing, temperature)
+        return DDIMScheduler(schedule, prediction, spacing, eta=eta)
+    return SCHEDULERS[name](schedule, prediction, spacing)
+
+
+@torch.no_grad()
+def denoise(net, scheduler: Scheduler, observed_dct: torch.Tensor, hypotheses: int, steps: int,
+            generator: torch.Generator | None = None, init: torch.Tensor | None = None, start_step: int | None = None,
+            known: torch.Tensor | None = None, noise: torch.Tensor | None = None, guidance: Guidance | None = None,
+            guidance_scale: float = 1.0, temperature: float = 1.0) -> torch.Tensor:
+    """``hypotheses`` samples per window of ``observed_dct`` ``[B, L, D]`` -> ``[B, K, L, D]``, in ``steps``
+    steps of ``scheduler``.
+
+    ``observed_dct`` is the network's condition, embedded once per window (not per hypothesis);
+    ``guidance_scale`` other than 1 is classifier-free guidance (two network calls per step). ``guidance``
+    writes ``known`` (default: ``observed_dct``) into the observed frames after every step. The start is
+    ``temperature * noise`` (``noise`` ``[B * K, L, D]`` drawn here unless given), or, for a warm start,
+    ``init`` ``[B, K, L, D]`` (a previous estimate of the clean sample) noised to ``start_step``.
+    """
+    b, rows, d = observed_dct.shape
+    cond = net.embed_observation(observed_dct).repeat_interleave(hypotheses, dim=0)
+    uncond = None
+    if guidance_scale != 1.0:
+        off = torch.zeros(b, device=observed_dct.device)
+        uncond = net.embed_observation(observed_dct, off).repeat_interleave(hypotheses, dim=0)
+    obs = (observed_dct if known is None else known).repeat_interleave(hypotheses, dim=0)
+    scheduler.set_timesteps(steps, start_step)
+    if noise is None:
+        noise = _random(torch.randn, (b * hypotheses, rows, d), observed_dct, generator, dtype=observed_dct.dtype)
+    if init is None:
+        x = temperature * noise
+    else:
+        x = scheduler.schedule.add_noise(init.reshape(b * hypotheses, rows, d), scheduler.timesteps[0], noise)
+    for t in scheduler.timesteps:
+        t_batch = torch.full((1,), t, dtype=torch.long, device=x.device)
+        out = net(x, t_batch, cond)
+        if uncond is not None:
+            out = out + (guidance_scale - 1.0) * (out - net(x, t_batch, uncond))
+        alpha_bar = scheduler.schedule.level(scheduler.prev_timestep)  # of the step it goes to
+        x = scheduler.step(out, t, x, generator)
+        if guidance is not None:
+            x = guidance.apply(x, obs, alpha_bar, generator)
+    return x.view(b, hypotheses, rows, d)

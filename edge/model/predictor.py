@@ -15,7 +15,7 @@ import torch
 from .backend import FasterNetwork, OnnxRuntimeNetwork
 from .checkpoint import Checkpoint
 from .codec import MotionCodec
-from .diffusion import Guidance, NoiseSchedule, make_sampler
+from .diffusion import Guidance, NoiseSchedule, denoise, make_scheduler
 from .motion import anchor_start, canonicalise, from_features, keep_bone_lengths, to_features
 from .sampling import SamplingConfig, SamplingOverrides  # noqa: F401  (re-exported: the predictor's settings)
 
@@ -38,10 +38,9 @@ class MotionPredictor:
                                      start_backend))
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
-        guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
-        self.sampler = make_sampler(self.sampling.sampler, self.schedule, self.cfg.prediction,
-                                    self.sampling.ddim_steps, guidance, self.sampling.guidance_scale,
-                                    self.sampling.eta, self.sampling.spacing, self.sampling.temperature)
+        self.guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
+        self.scheduler = make_scheduler(self.sampling.sampler, self.schedule, self.cfg.prediction,
+                                        eta=self.sampling.eta, spacing=self.sampling.spacing)
 
     @property
     def observed(self) -> int:
@@ -89,10 +88,19 @@ class MotionPredictor:
             if R is not None:
                 prev = prev @ R.transpose(-1, -2)[:, None, None]
             init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
-        coeffs = self.sampler.sample(self.net, condition, hypotheses, generator, init=init, start_step=start,
-                                     known=known)
+        coeffs = self.denoise(condition, hypotheses, generator, init=init, start_step=start, known=known)
         future = self._continue_observed(self._positions(coeffs, feats, anchor, R), given)  # the input's frame
         return future.permute(2, 3, 4, 0, 1).contiguous().numpy()  # [J, 3, B, K, F] -> [B, K, F, J, 3]
+
+    def denoise(self, condition: torch.Tensor, hypotheses: int, generator: torch.Generator | None = None,
+                init: torch.Tensor | None = None, start_step: int | None = None,
+                known: torch.Tensor | None = None) -> torch.Tensor:
+        """Samples ``[B, K, L, D]`` for the network's ``condition`` ``[B, L, D]`` with this predictor's sampling
+        (:func:`~edge.model.diffusion.denoise`); ``known``, ``init`` and ``start_step`` as there."""
+        s = self.sampling
+        return denoise(self.net, self.scheduler, condition, hypotheses, s.ddim_steps, generator, init=init,
+                       start_step=start_step, known=known, guidance=self.guidance, guidance_scale=s.guidance_scale,
+                       temperature=s.temperature)
 
     def _positions(self, coeffs: torch.Tensor, feats: torch.Tensor, anchor: torch.Tensor, R: torch.Tensor | None):
         """Samples ``[B, K, L, D]`` -> future positions, joint-major ``[J, 3, B, K, F]``, in the input's frame: the
@@ -164,7 +172,7 @@ class Chunked(torch.nn.Module):
     joined: the samples are independent, so the result is the same, and a CPU's caches hold the activations of
     a chunk (width 128 x 21 tokens: ~1 MB per 100 samples and layer) where those of a whole batch spill. On an
     AVX2 EPYC, four people per call (200 samples) took 0.72x the time of one network call, eight 0.94x
-    (``bench/predict.py``'s "4 tracks per call" and "8 tracks per call" rows, with and without "one network
+    (``bench/model_call.py``'s "4 tracks per call" and "8 tracks per call" rows, with and without "one network
     call"); 100 samples and fewer are one call."""
 
     SAMPLES = 100
@@ -185,7 +193,7 @@ class Chunked(torch.nn.Module):
 
 
 class _Autocast(torch.nn.Module):
-    """Run the network under CPU bf16 autocast; outputs back in fp32 for the sampler's arithmetic."""
+    """Run the network under CPU bf16 autocast; outputs back in fp32 for the scheduler's arithmetic."""
 
     def __init__(self, net: torch.nn.Module):
         super().__init__()

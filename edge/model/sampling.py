@@ -18,7 +18,7 @@ from typing import Literal, get_args
 
 from .validate import require
 
-SamplerName = Literal["ddim", "dpmsolver"]  # the keys of edge.model.diffusion.SAMPLERS (a test checks)
+SamplerName = Literal["ddim", "dpmsolver"]  # the keys of edge.model.diffusion.SCHEDULERS (a test checks)
 PrecisionName = Literal["fp32", "bf16", "int8"]
 BackendName = Literal["torch", "onnxruntime", "auto"]  # edge.model.backend (auto: the faster here)
 SpacingName = Literal["auto", "trailing", "leading"]  # auto: leading for eps-prediction, else trailing

@@ -19,7 +19,9 @@ from edge.model.calibration import checkpoint_calibration
 from edge.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from edge.model.predictor import SamplingConfig
 from edge.typedconfig import ConfigError
-from edge.runtime.worker import InProcessModel, ModelPool, ModelSpec, PooledModel, export_beside
+from edge.runtime.export import export_beside
+from edge.runtime.model_spec import InProcessModel, ModelSpec
+from edge.runtime.pool import ModelPool, PooledModel
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +78,8 @@ class PredictionResult:
 
 
 class PredictStage:
-    """The serving model (a checkpoint, its sampling, and the call: :mod:`edge.runtime.worker`, in its own process by
-    default) and the envelope of its hypotheses."""
+    """The serving model (a checkpoint, its sampling, and the call: :mod:`edge.runtime.model_spec`, in its own process
+    by default) and the envelope of its hypotheses."""
 
     def __init__(self, checkpoint: Checkpoint, sampling: SamplingConfig, model, hypotheses: int,
                  rotation: CellRotation, model_id: str = "", max_batch: int = 1, envelope: Envelope | None = None,

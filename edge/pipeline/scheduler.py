@@ -8,7 +8,7 @@ that prediction's hypotheses (for warm starts). It hears of the track table's ch
 Rate: a fixed schedule per track; a slow prediction is made up by starting the next at once, and
 beyond one period behind, the schedule restarts from now (never a queue of stale work). Of the tracks
 due now, the least recently predicted goes first. While the model keeps up, a call holds one track per
-model process (``per_call``: one, or the pool's processes, :mod:`edge.runtime.worker`): with one process, tracks that
+model process (``per_call``: one, or the pool's processes, :mod:`edge.runtime.pool`): with one process, tracks that
 appeared together drift apart by one call each, and each prediction waits for one call, not for
 everyone's. With a pool of ``n`` processes and more tracks than processes, the due track is joined by the
 tracks due soonest within half a period (``PAIR_S``), up to ``n``: the pool then gives each process whole

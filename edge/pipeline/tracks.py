@@ -39,7 +39,6 @@ class Track:
     history: MotionHistory
     last_stamp: float | None = None
     last_received: float = 0.0
-    resets: int = 0
     spacing: float = 0.0  # recent capture spacing of its frames (s, smoothed): when its next frame is due
 
 
@@ -110,7 +109,6 @@ class TrackTable:
             if dt > cfg.max_gap_s:
                 track.filter = JointFilter(self.joints, cfg)
                 track.history.clear()
-                track.resets += 1
                 events.append(("reset", frame.track_id))
                 log.info("track %s reset after a %.2f s gap", frame.track_id, dt)
             else:

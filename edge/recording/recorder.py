@@ -1,7 +1,7 @@
 """Stage 6: every session to MCAP (zstd chunks, schemas embedded), flushed every second, rotated.
 
-A writer thread owns the file; stages hand it records through :class:`RecordTap` (which builds the
-messages) and :meth:`Recorder.write`, which never blocks. Each channel carries its ``ros2msg`` schema
+A writer thread owns the file; stages hand it records through :class:`~edge.recording.tap.RecordTap` (which builds
+the messages) and :meth:`Recorder.write`, which never blocks. Each channel carries its ``ros2msg`` schema
 and ``cdr`` payloads so Foxglove and any MCAP tool decode it without this project; the optional
 scene channel is the Foxglove SDK's official ``foxglove.SceneUpdate`` (protobuf). A segment's header
 is on disk as soon as it opens; a flush at least every ``flush_s`` ends the open chunk and writes it
@@ -25,16 +25,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from edge import messages
-from edge.messages import skeleton_cdr
-from edge.runtime.threads import name_this_thread
 from edge.config import CellConfig, RecordingSection
-from edge.io.axes import CellRotation
-from edge.types import Fault, RawMessage, escape
-from edge.io.view import SceneState, scene_schema, scene_update
+from edge.io.view import scene_schema
+from edge.runtime.threads import start_thread
+from edge.types import escape
 
 log = logging.getLogger(__name__)
 
@@ -53,22 +50,6 @@ class Record:
     log_time: int  # ns, when the predictor received/made it
     publish_time: int  # ns, the source timestamp
     sequence: int = 0
-
-
-def compact_prediction(msg, frame_every: int, hypotheses: int):
-    """The same Prediction, smaller: every ``frame_every``-th future frame (the last one of each group, so that
-    ``step`` x ``frame_every`` keeps "frame f is at stamp + (f + 1) x step" true), its envelope (mean and
-    radius), and the first ``hypotheses`` of its hypotheses (0: the envelope only)."""
-    k, f = int(msg.hypotheses), int(msg.horizon)
-    j = len(msg.joint_names)
-    frames = np.arange(frame_every - 1, f, frame_every)
-    kept = min(hypotheses, k)
-    positions = np.asarray(msg.positions, np.float32).reshape(k, f, j, 3)[:kept, frames]
-    return dataclasses.replace(
-        msg, step=messages.duration(messages.seconds(msg.step) * frame_every), hypotheses=kept, horizon=len(frames),
-        positions=np.ascontiguousarray(positions).reshape(-1),
-        mean=np.ascontiguousarray(np.asarray(msg.mean, np.float32).reshape(f, j, 3)[frames]).reshape(-1),
-        radius90=np.ascontiguousarray(np.asarray(msg.radius90, np.float32).reshape(f, j)[frames]).reshape(-1))
 
 
 class Recorder:
@@ -90,7 +71,7 @@ class Recorder:
         self._queue: collections.deque[Record | None] = collections.deque()
         self._queued_bytes = 0
         self._cv = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread: threading.Thread | None = None
         self._writer: Writer | None = None
         self._stream = None
         self._channels: dict[str, int] = {}
@@ -103,7 +84,7 @@ class Recorder:
         """Create the folder and open the first segment; raises OSError when it cannot be written."""
         self.folder.mkdir(parents=True, exist_ok=True)
         self._open()
-        self._thread.start()
+        self._thread = start_thread("recorder", self._run)
         return self
 
     def write(self, record: Record) -> None:
@@ -124,7 +105,7 @@ class Recorder:
                     "deleted": len(self.deleted)}
 
     def close(self, timeout: float = 10.0) -> None:
-        if self._thread.is_alive():
+        if self._thread is not None and self._thread.is_alive():
             with self._cv:
                 self._queue.append(None)
                 self._cv.notify()
@@ -267,7 +248,6 @@ class Recorder:
             return record
 
     def _run(self) -> None:
-        name_this_thread("edge-recorder")
         last_flush = time.monotonic()
         while True:
             record = self._next(max(0.0, self.cfg.flush_s - (time.monotonic() - last_flush)))
@@ -330,78 +310,3 @@ def open_recorder(cfg: CellConfig, ckpt, model_id: str) -> Recorder:
 
         raise ConfigError(cfg.source_file, "recording.folder",
                           f"cannot record to {folder}: {exc.strerror or exc}") from None
-
-
-class RecordTap:
-    """What the stages hand the recorder, as MCAP records: every input frame as received, the refused ones
-    with the reason, the filtered frames, predictions, status and the scene. Builds the messages so that
-    the stages only say what happened. With ``recorder=None`` (recording off) every call does nothing."""
-
-    def __init__(self, recorder: Recorder | None, cfg: RecordingSection, base: str, frame_id: str,
-                 model_joints: list[str], parents, rotation: CellRotation):
-        self.recorder, self.cfg, self.base, self.frame_id = recorder, cfg, base, frame_id
-        self.model_joints, self.parents, self.rotation = list(model_joints), list(parents), rotation
-        self._all_valid = np.ones(len(self.model_joints), np.uint8)
-        self._names_block = skeleton_cdr.names_block(self.model_joints)  # every filtered frame's joint names
-        self._scene_due: dict[str, float] = {}
-
-    def _put(self, topic: str, schema: str, data: bytes, log_time: float, publish_time: float | None = None,
-             seq: int = 0) -> None:
-        self.recorder.write(Record(topic, schema, data, messages.to_ns(log_time),
-                                   messages.to_ns(log_time if publish_time is None else publish_time), seq))
-
-    def frame(self, raw: RawMessage, attachment: messages.Attachment | None) -> None:
-        """An accepted input frame, byte for byte, on its own key's channel."""
-        if self.recorder:
-            sent = messages.from_ns(attachment.source_timestamp) if attachment else None
-            self._put("/" + raw.key, messages.SKELETON_FRAME, raw.payload, raw.received, sent,
-                      attachment.sequence_number if attachment else 0)
-
-    def rejected(self, fault: Fault, now: float) -> None:
-        if self.recorder and fault.raw is not None:
-            raw = fault.raw
-            cut = f" (first {len(raw.payload)} of {raw.size} bytes kept)" if raw.size > len(raw.payload) else ""
-            msg = messages.msg_class(messages.REJECTED_FRAME)(
-                header=messages.header(now, self.frame_id), key=raw.key, reason=fault.kind,
-                detail=fault.detail + ("" if fault.refused else " (frame used)") + cut,
-                payload=np.frombuffer(raw.payload, np.uint8))
-            self._put(f"/{self.base}/rejected", messages.REJECTED_FRAME, messages.encode(msg, messages.REJECTED_FRAME),
-                      now)
-
-    def filtered(self, track_id: str, stamp: float, positions: np.ndarray, variance: np.ndarray, now: float) -> None:
-        if self.recorder and self.cfg.filtered:
-            sec, nanosec = divmod(messages.to_ns(stamp), messages.NS_PER_S)
-            payload = skeleton_cdr.write(sec, nanosec, self.frame_id, track_id, self._names_block,
-                                         self.rotation.to_cell(positions), self._all_valid, variance)
-            self._put(f"/{self.base}/filtered/{track_id}", messages.SKELETON_FRAME, payload, now, stamp)
-
-    def prediction(self, key: str, payload: bytes, attachment: messages.Attachment, msg=None) -> None:
-        """A published prediction (``payload``, and ``msg``, its message before encoding): as published with
-        ``full_predictions`` (or without ``msg``), else compact (:func:`compact_prediction`)."""
-        seq = attachment.sequence_number
-        if self.recorder and seq % self.cfg.prediction_every == 0:
-            sent = messages.from_ns(attachment.source_timestamp)
-            if msg is not None and not self.cfg.full_predictions:
-                k = self.cfg.hypotheses if seq % self.cfg.hypotheses_every == 0 else 0
-                payload = messages.encode(compact_prediction(msg, self.cfg.frame_every, k), messages.PREDICTION)
-            self._put("/" + key, messages.PREDICTION, payload, sent, sent, seq)
-
-    def status(self, key: str, payload: bytes, attachment: messages.Attachment, now: float) -> None:
-        if self.recorder:
-            self._put("/" + key, messages.PREDICTOR_STATUS, payload, now, now, attachment.sequence_number)
-
-    def wants_scene(self, track_id: str, now: float) -> bool:
-        return bool(self.recorder and self.cfg.scene) and now >= self._scene_due.get(track_id, 0.0)
-
-    def scene(self, result, newest: np.ndarray, rate: float, now: float) -> None:
-        """``result``: a PredictionResult (cell frame); ``newest``: the track's newest filtered pose (model frame)."""
-        self._scene_due[result.track_id] = now + 1.0 / self.cfg.scene_rate_hz
-        state = SceneState(result.track_id, result.stamp, self.rotation.to_cell(newest),
-                           hypotheses=result.hypotheses[: self.cfg.scene_hypotheses], mean=result.mean,
-                           radius=result.radius90)
-        self._put(f"/{self.base}/scene", SCENE_SCHEMA, scene_update(state, self.parents, self.frame_id, rate).encode(),
-                  now, result.stamp)
-
-    def on_track_event(self, event: str, track_id: str) -> None:
-        if event == "expired":
-            self._scene_due.pop(track_id, None)

@@ -9,23 +9,24 @@ import threading
 import zenoh
 
 from edge import __version__
-from edge.runtime import loops
 from edge.config import CellConfig
 from edge.io.decode import FrameDecoder
 from edge.io.inbox import Inbox, sample_queuer
-from edge.pipeline.predict_stage import PredictStage
 from edge.io.publisher import Publisher
-from edge.recording.recorder import RecordTap, open_recorder
 from edge.io.ros2_keys import Ros2Bridge
+from edge.io.view import LiveView
+from edge.io.zenoh_session import open_session
+from edge.pipeline.predict_stage import PredictStage
 from edge.pipeline.scheduler import PredictionScheduler
 from edge.pipeline.self_score import SelfScorer
-from edge.io.zenoh_session import open_session
-from edge.runtime.status import Status
 from edge.pipeline.tracks import TrackTable
+from edge.recording.recorder import open_recorder
+from edge.recording.tap import RecordTap
+from edge.runtime import loops
+from edge.runtime.pool import ModelPool
+from edge.runtime.status import Status
 from edge.runtime.swap import ModelSlot
 from edge.runtime.threads import start_thread
-from edge.io.view import LiveView
-from edge.runtime.worker import ModelPool
 
 log = logging.getLogger("edge")
 
@@ -56,6 +57,7 @@ class EdgeApp:
         self.status, self.running, self.stopped = Status(cfg.predictor.rate_hz), threading.Event(), threading.Event()
         self._own_session, self.session = session is None, session
         self.recorder = self.publisher = self.source = self.tap = self.ros2 = self.view = None  # built by start()
+        self.stages: loops.Stages | None = None  # what the loops are handed, once start() has built it all
         self.threads, self._declared = [], []
 
     def start(self) -> EdgeApp:
@@ -79,34 +81,38 @@ class EdgeApp:
         for stage in (s for s in (self.scheduler, self.publisher, self.tap, self.scorer, self.view) if s is not None):
             self.tracks.listen(stage.on_track_event)
         self.tracks.listen(lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track))
+        self.stages = loops.Stages(inbox=self.inbox, decoder=self.decoder, tracks=self.tracks,
+                                   scheduler=self.scheduler, models=self.models, publisher=self.publisher,
+                                   tap=self.tap, scorer=self.scorer, status=self.status, recorder=self.recorder,
+                                   view=self.view)
         self.running.set()
-        for name, target, *args in (
-                ("ingest", loops.ingest_loop, self.running, self.inbox, self.decoder, self.tracks, self.tap,
-                 self.status, self.view),
-                ("predict", loops.predict_loop, self.running, self.scheduler, self.tracks, self.models, self.publisher,
-                 self.tap, self.status, self.scorer, self.model_joints, cfg.skeleton.frame_id, self.view),
-                ("score", loops.score_loop, self.running, self.scorer, self.tracks, self.status),
-                ("status", loops.status_loop, self.stopped, cfg.log.status_period_s, self.tracks, self.scheduler,
-                 self.publisher, self.recorder, self.tap, self.status, self.scorer, f"{base}/predictor/status",
-                 cfg.skeleton.frame_id, cfg.log.status_line, self.view, self.models),
-                ("model", self.models.watch_loop, self.stopped)):
-            self.threads.append(start_thread(name, target, *args))
+        self._start_threads()
         health = f"{base}/predictor/health"
         self._declared += [self.session.declare_subscriber(f"{base}/skeleton/*", on_raw),
                            self.session.declare_queryable(health, loops.health_replier(health, self.snapshot)),
                            self.session.declare_queryable(f"{base}/predictor/model", self.models.on_query),
                            self.session.liveliness().declare_token(f"{base}/alive/predictor")]
         if cfg.source.kind == "replay":
-            from edge.recording.replay import ReplaySource
+            from edge.recording.source import ReplaySource
 
             self.source = ReplaySource.from_config(cfg, open_session(cfg, client_of_self=True)).start()
         log.info("edge-predict %s: %s on %s/skeleton/*%s", __version__, self.models.stage.describe(), base,
                  self.ros2 or "")
         return self
 
+    def _start_threads(self) -> None:
+        cfg, stages, frame_id = self.cfg, self.stages, self.cfg.skeleton.frame_id
+        self.threads.append(start_thread("ingest", loops.ingest_loop, self.running, stages))
+        self.threads.append(start_thread("predict", loops.predict_loop, self.running, stages,
+                                         joint_names=self.model_joints, frame_id=frame_id))
+        self.threads.append(start_thread("score", loops.score_loop, self.running, stages))
+        self.threads.append(start_thread("status", loops.status_loop, self.stopped, stages,
+                                         period=cfg.log.status_period_s, key=f"{cfg.zenoh.base}/predictor/status",
+                                         frame_id=frame_id, status_line=cfg.log.status_line))
+        self.threads.append(start_thread("model", self.models.watch_loop, self.stopped))
+
     def snapshot(self) -> dict:
-        return loops.snapshot(self.status, self.tracks, self.scheduler, self.publisher, self.recorder, self.scorer,
-                              inbox=self.inbox, models=self.models)
+        return loops.snapshot(self.stages, inbox=True)
 
     def stop(self) -> None:
         if self.stopped.is_set():
@@ -130,5 +136,5 @@ class EdgeApp:
                 closing.close()
         if self._own_session and self.session is not None:
             self.session.close()
-        if self.publisher is not None:
+        if self.stages is not None:
             log.info("stopped: %s", Status.line(self.snapshot()))

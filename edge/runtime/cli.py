@@ -10,9 +10,9 @@ import sys
 import threading
 from pathlib import Path
 
-from edge.runtime.app import EdgeApp
 from edge.config import load_config
 from edge.io.zenoh_session import init_zenoh_log
+from edge.runtime.app import EdgeApp
 from edge.runtime.status import setup_logging
 from edge.typedconfig import ConfigError
 

@@ -6,9 +6,9 @@
                frames -> the envelope's online recalibration, the live scores
     [status]   once a second: track expiry (events to the listeners), status message and line, fault log
 
-Each loop only hands objects from one stage to the next; every stage keeps its own state.
-A loop survives any one record: an exception is counted as an ``internal`` fault and logged, and the
-loop goes on.
+Each loop only hands objects from one stage to the next (the stages, by name: :class:`Stages`); every stage
+keeps its own state. A loop survives any one record: an exception is counted as an ``internal`` fault and
+logged, and the loop goes on.
 """
 
 from __future__ import annotations
@@ -17,24 +17,47 @@ import logging
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 from edge import messages
 from edge.io.decode import FrameDecoder, parse_attachment
 from edge.io.inbox import Inbox
-from edge.types import RawMessage, escape
 from edge.io.publisher import Publisher, prediction_message, status_message
-from edge.recording.recorder import RecordTap
+from edge.io.view import LiveView
+from edge.pipeline.predict_stage import PredictStage
 from edge.pipeline.scheduler import PredictionScheduler
 from edge.pipeline.self_score import SelfScorer
+from edge.pipeline.tracks import TrackTable
+from edge.recording.recorder import Recorder
+from edge.recording.tap import RecordTap
 from edge.runtime.status import Status
 from edge.runtime.swap import ModelSlot
 from edge.runtime.threads import release_memory
-from edge.pipeline.tracks import TrackTable
+from edge.types import RawMessage, escape
 
 log = logging.getLogger("edge")
 
 ALIGN_S = 0.012  # a round waits for its track's next frame when that is due within this (a 120 Hz frame: 8 ms)
 # and no other track is due before this wait and one call are over
+TRIM_PERIOD_S = 60.0  # freed heap handed back to the OS at most this often (a flood's buffers, say)
+
+
+@dataclass(frozen=True)
+class Stages:
+    """The stages the loops hand data between, built and wired by :class:`edge.runtime.app.EdgeApp`
+    (``recorder``: None when not recording; ``view``: None without a live view)."""
+
+    inbox: Inbox
+    decoder: FrameDecoder
+    tracks: TrackTable
+    scheduler: PredictionScheduler
+    models: ModelSlot
+    publisher: Publisher
+    tap: RecordTap
+    scorer: SelfScorer
+    status: Status
+    recorder: Recorder | None = None
+    view: LiveView | None = None
 
 
 def _internal(status: Status, where: str, exc: BaseException) -> None:
@@ -42,99 +65,99 @@ def _internal(status: Status, where: str, exc: BaseException) -> None:
     log.debug("internal error in %s", where, exc_info=True)
 
 
-def ingest_loop(running: threading.Event, inbox: Inbox, decoder: FrameDecoder, tracks: TrackTable, tap: RecordTap,
-                status: Status, view=None) -> None:
+def ingest_loop(running: threading.Event, stages: Stages) -> None:
+    """Inbox -> decoder -> tracks -> tap and view, until ``running`` is cleared; then what is queued still."""
+    s = stages
+
     def handle(raw: RawMessage) -> None:
-        frame, faults = decoder.decode(raw)
+        frame, faults = s.decoder.decode(raw)
         att, att_fault = parse_attachment(raw)
         if att_fault:
             faults.append(att_fault)
         out, now = None, time.time()
         if frame is not None:
-            out, more = tracks.accept(frame, now)
+            out, more = s.tracks.accept(frame, now)
             faults += more
             if out is not None:
-                inbox.trust(raw.key)
-                tap.frame(raw, att)
-                tap.filtered(frame.track_id, frame.stamp, out.positions, out.variance, now)
-                if view is not None:
-                    view.frame(frame.track_id, frame.positions, frame.valid)
-        status.received(now, accepted=out is not None)  # both counts in one step: a snapshot never splits them
+                s.inbox.trust(raw.key)
+                s.tap.frame(raw, att)
+                s.tap.filtered(frame.track_id, frame.stamp, out.positions, out.variance, now)
+                if s.view is not None:
+                    s.view.frame(frame.track_id, frame.positions, frame.valid)
+        s.status.received(now, accepted=out is not None)  # both counts in one step: a snapshot never splits them
         for fault in faults:
-            status.fault(fault.kind, fault.detail, fault.track_id)
-            tap.rejected(fault, raw.received)
+            s.status.fault(fault.kind, fault.detail, fault.track_id)
+            s.tap.rejected(fault, raw.received)
 
     def guarded(raw: RawMessage) -> None:
         try:
             handle(raw)
         except Exception as exc:  # never let one record stop the thread
-            status.received(time.time(), accepted=False)
-            _internal(status, "ingest", exc)
+            s.status.received(time.time(), accepted=False)
+            _internal(s.status, "ingest", exc)
 
     while running.is_set():
-        for raw in inbox.get_batch(timeout=0.05):
+        for raw in s.inbox.get_batch(timeout=0.05):
             guarded(raw)
-    for raw in inbox.drain():  # on shutdown: what was received is still checked and recorded
+    for raw in s.inbox.drain():  # on shutdown: what was received is still checked and recorded
         guarded(raw)
 
 
-def predict_loop(running: threading.Event, scheduler: PredictionScheduler, tracks: TrackTable, models: ModelSlot,
-                 publisher: Publisher, tap: RecordTap, status: Status, scorer: SelfScorer, joint_names: list[str],
-                 frame_id: str, view=None) -> None:
-    step = scheduler.step
+def predict_loop(running: threading.Event, stages: Stages, joint_names: list[str], frame_id: str) -> None:
+    """Rounds of the serving model on the due tracks, until ``running`` is cleared (``joint_names``,
+    ``frame_id``: what each prediction message names)."""
     while running.is_set():
         try:
-            with models.serving() as stage:  # the serving model, for this round (a hot swap: at the next)
-                busy = _round(stage, scheduler, tracks, publisher, tap, status, scorer, joint_names, frame_id, step,
-                              view)
+            with stages.models.serving() as serving:  # the serving model, for this round (a hot swap: at the next)
+                busy = _round(stages, serving, joint_names, frame_id)
             if not busy:
                 time.sleep(0.002)
         except Exception as exc:
-            _internal(status, "predict", exc)
+            _internal(stages.status, "predict", exc)
             time.sleep(0.1)
 
 
-def _round(stage, scheduler: PredictionScheduler, tracks: TrackTable, publisher: Publisher, tap: RecordTap,
-           status: Status, scorer: SelfScorer, joint_names: list[str], frame_id: str, step: float, view) -> bool:
+def _round(stages: Stages, serving: PredictStage, joint_names: list[str], frame_id: str) -> bool:
     """One round of the predict loop: the due tracks' windows -> the model -> published, recorded, scored.
     False when no track was due."""
-    ready, now = tracks.ready(), time.monotonic()
-    due = scheduler.due(now, ready, stage.parallel)
+    s, step = stages, stages.scheduler.step
+    ready, now = s.tracks.ready(), time.monotonic()
+    due = s.scheduler.due(now, ready, serving.parallel)
     # start on a fresh frame, not one up to a frame period old, when that delays no other track's round
-    if due and scheduler.keeping_up and scheduler.slack(now, due) > ALIGN_S + scheduler.last_call_s:
-        tracks.wait_for_frame({k: ready[k] for k in due}, ALIGN_S)
-    jobs = scheduler.jobs(tracks.windows(due)) if due else []
+    if due and s.scheduler.keeping_up and s.scheduler.slack(now, due) > ALIGN_S + s.scheduler.last_call_s:
+        s.tracks.wait_for_frame({k: ready[k] for k in due}, ALIGN_S)
+    jobs = s.scheduler.jobs(s.tracks.windows(due)) if due else []
     if not jobs:
         return False
-    results = stage.run(jobs)
+    results = serving.run(jobs)
     done, wall = time.monotonic(), time.time()
-    status.computed(wall, results[0].compute_s, len(results))
+    s.status.computed(wall, results[0].compute_s, len(results))
     for r in results:
-        msg = prediction_message(r, joint_names, step, frame_id, stage.model_id, stage.envelope.guarantee)
+        msg = prediction_message(r, joint_names, step, frame_id, serving.model_id, serving.envelope.guarantee)
         payload = messages.encode(msg, messages.PREDICTION)
-        key, att = publisher.put_prediction(r.track_id, payload)
+        key, att = s.publisher.put_prediction(r.track_id, payload)
         sent = messages.from_ns(att.source_timestamp)
-        status.predicted(sent, sent - r.stamp, r.track_id)
-        tap.prediction(key, payload, att, msg)
-        recorded = tap.wants_scene(r.track_id, wall)
-        newest = tracks.newest_pose(r.track_id) if recorded or view is not None else None
+        s.status.predicted(sent, sent - r.stamp, r.track_id)
+        s.tap.prediction(key, payload, att, msg)
+        recorded = s.tap.wants_scene(r.track_id, wall)
+        newest = s.tracks.newest_pose(r.track_id) if recorded or s.view is not None else None
         if newest is not None and recorded:
-            tap.scene(r, newest, 1.0 / step, wall)
-        if view is not None:
-            view.prediction(r, newest, wall)
-    scheduler.finished(results, done)
-    scorer.submit(results)
+            s.tap.scene(r, newest, 1.0 / step, wall)
+        if s.view is not None:
+            s.view.prediction(r, newest, wall)
+    s.scheduler.finished(results, done)
+    s.scorer.submit(results)
     return True
 
 
-def score_loop(running: threading.Event, scorer: SelfScorer, tracks: TrackTable, status: Status,
-               period: float = 0.25) -> None:
+def score_loop(running: threading.Event, stages: Stages, period: float = 0.25) -> None:
+    """Every ``period``: the predictions whose horizon has passed scored against the tracks' truth."""
     while running.is_set():
         time.sleep(period)
         try:
-            scorer.score(tracks.truth, tracks.newest_stamps(), time.time())
+            stages.scorer.score(stages.tracks.truth, stages.tracks.newest_stamps(), time.time())
         except Exception as exc:
-            _internal(status, "score", exc)
+            _internal(stages.status, "score", exc)
 
 
 def health_replier(key: str, snapshot):
@@ -144,25 +167,26 @@ def health_replier(key: str, snapshot):
     return lambda query: query.reply(key, Status.json(snapshot()), encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
-def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, scheduler: PredictionScheduler,
-                publisher: Publisher, recorder, tap: RecordTap, status: Status, scorer: SelfScorer, key: str,
-                frame_id: str, status_line: bool, view=None, models: ModelSlot | None = None) -> None:
+def status_loop(stopped: threading.Event, stages: Stages, period: float, key: str, frame_id: str,
+                status_line: bool) -> None:
+    """Every ``period`` until ``stopped``: track expiry, the status message on ``key`` (to the tap and the view
+    too), the fault log, and with ``status_line`` the status line (rewritten in place on a terminal)."""
     interactive = status_line and sys.stderr.isatty()
     trimmed = time.monotonic()
     while not stopped.wait(period):
         try:
             now = time.time()
-            tracks.expire(now)
-            if time.monotonic() - trimmed > 60.0:  # hand freed heap back to the OS (a flood's buffers, say)
+            stages.tracks.expire(now)
+            if time.monotonic() - trimmed > TRIM_PERIOD_S:  # hand freed heap back to the OS
                 trimmed = time.monotonic()
                 release_memory()
-            snap = snapshot(status, tracks, scheduler, publisher, recorder, scorer, now, models=models)
+            snap = snapshot(stages, now)
             payload = messages.encode(status_message(snap, now, frame_id), messages.PREDICTOR_STATUS)
-            att = publisher.put_status(key, payload)
-            tap.status(key, payload, att, now)
-            if view is not None:
-                view.status(snap, now)
-            status.flush_fault_log()
+            att = stages.publisher.put_status(key, payload)
+            stages.tap.status(key, payload, att, now)
+            if stages.view is not None:
+                stages.view.status(snap, now)
+            stages.status.flush_fault_log()
             if status_line:
                 line = Status.line(snap)
                 if interactive:
@@ -171,24 +195,21 @@ def status_loop(stopped: threading.Event, period: float, tracks: TrackTable, sch
                 else:
                     log.info("%s", line)
         except Exception as exc:
-            _internal(status, "status", exc)
+            _internal(stages.status, "status", exc)
     if interactive:
         sys.stderr.write("\n")
 
 
-def snapshot(status: Status, tracks: TrackTable, scheduler: PredictionScheduler, publisher: Publisher | None,
-             recorder, scorer: SelfScorer | None = None, now: float | None = None, inbox: Inbox | None = None,
-             models: ModelSlot | None = None) -> dict:
-    """The status figures with what the other stages say of themselves (recorder: None when not recording)."""
+def snapshot(stages: Stages, now: float | None = None, inbox: bool = False) -> dict:
+    """The status figures with what the other stages say of themselves (``inbox``: with the inbox's queue and
+    drops, as the health query answers)."""
     now = time.time() if now is None else now
-    snap = status.snapshot(now, active_tracks=len(tracks), keeping_up=scheduler.keeping_up,
-                           publishers=len(publisher) if publisher else 0,
-                           recording=recorder.status() if recorder else None)
-    if inbox is not None:
-        snap["inbox"] = {"queued": len(inbox), "dropped": dict(inbox.drops)}
-    if models is not None:
-        snap |= models.snapshot()
-    if scorer is not None:
-        snap["envelope"] = scorer.envelope.state(scorer.step)
-        snap["live_scores"] = scorer.snapshot(now)
+    s = stages
+    snap = s.status.snapshot(now, active_tracks=len(s.tracks), keeping_up=s.scheduler.keeping_up,
+                             publishers=len(s.publisher), recording=s.recorder.status() if s.recorder else None)
+    if inbox:
+        snap["inbox"] = {"queued": len(s.inbox), "dropped": dict(s.inbox.drops)}
+    snap |= s.models.snapshot()
+    snap["envelope"] = s.scorer.envelope.state(s.scorer.step)
+    snap["live_scores"] = s.scorer.snapshot(now)
     return snap

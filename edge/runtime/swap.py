@@ -8,12 +8,12 @@ asking thread, while predictions go on: it must be a usable checkpoint of the sa
 names and order), rate, observed window and horizon; with ``predictor.swap_gate.data`` set, ``trainer
 compare`` of the serving and the new checkpoint on those datasets must promote it (run beside the
 predictor, at a lower priority); it is warmed up, then the reference is swapped, so
-the next prediction is the new model's. In the model process (edge/runtime/worker.py) the new model is loaded
+the next prediction is the new model's. In the model process (edge/runtime/host.py) the new model is loaded
 beside the serving one; the process answers one request at a time, so the load (tens of milliseconds: the
 network built, and for ``backend: auto`` or ``onnxruntime`` an ONNX Runtime session opened on the export a
-process of its own made beforehand at a lower priority, edge.runtime.worker.export_beside) and a one-track warm-up
+process of its own made beforehand at a lower priority, edge.runtime.export.export_beside) and a one-track warm-up
 call delay one of the serving model's calls. With ``backend: auto`` the new model starts on the backend each
-process measured faster for the old one (edge.runtime.worker.ModelHost.load), so that no comparison of the two
+process measured faster for the old one (edge.runtime.host.ModelHost.load), so that no comparison of the two
 backends runs among the first calls after the swap. The old model is unloaded once the round that used it is
 over. The tracks' filters and histories, the scheduler's state and the self-scores are not touched. A
 refused checkpoint leaves the old one serving; the reason is logged, in the status (``model_error``) and in
@@ -34,6 +34,7 @@ from pathlib import Path
 
 from edge.model.checkpoint import Checkpoint
 from edge.pipeline.predict_stage import PredictStage, checkpoint_id
+from edge.runtime.threads import start_thread
 from edge.typedconfig import ConfigError
 
 log = logging.getLogger(__name__)
@@ -106,7 +107,7 @@ class ModelSlot:
             idle = [s for s in self._retired if id(s) not in self._users]
             self._retired = [s for s in self._retired if id(s) in self._users]
         for stage in idle:  # off the calling thread: ending a process may take a moment
-            threading.Thread(target=stage.close, name="model-retire", daemon=True).start()
+            start_thread("model-retire", stage.close)
 
     def close(self) -> None:
         """At shutdown: unload every model (the serving one and any retired one); swaps are refused from now
@@ -194,7 +195,7 @@ class ModelSlot:
 
     def request_in_background(self, reason: str) -> None:
         """For a signal handler: the load runs in its own thread, never in the handler."""
-        threading.Thread(target=self.request, args=(reason,), name="model-swap", daemon=True).start()
+        start_thread("model-swap", self.request, reason)
 
     def watch_loop(self, stopped: threading.Event, period: float = 1.0) -> None:
         """Swap when the configured file has been replaced and then held still for one period."""
@@ -222,7 +223,7 @@ class ModelSlot:
             finally:
                 query.drop()
 
-        threading.Thread(target=answer, name="model-query", daemon=True).start()
+        start_thread("model-query", answer)
 
     def snapshot(self) -> dict:
         return {"model": self._stage.model_id, "model_swaps": self.swaps, "model_error": self.error}

@@ -13,6 +13,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -35,12 +36,13 @@ def name_this_thread(name: str) -> None:
         log.debug("cannot name thread %s: %s", name, exc)
 
 
-def start_thread(name: str, target, *args) -> threading.Thread:
-    """A started daemon thread called ``name`` in Python and ``edge-<name>`` for the OS."""
+def start_thread(name: str, target: Callable[..., object], *args, **kwargs) -> threading.Thread:
+    """A started daemon thread that calls ``target(*args, **kwargs)``, called ``name`` in Python and
+    ``edge-<name>`` for the OS (15 bytes kept)."""
 
     def run():
         name_this_thread(f"edge-{name}")
-        target(*args)
+        target(*args, **kwargs)
 
     thread = threading.Thread(target=run, name=name, daemon=True)
     thread.start()

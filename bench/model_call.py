@@ -1,6 +1,6 @@
 """Latency, memory and accuracy of one prediction (50 hypotheses x 100 frames) per sampling configuration.
 
-    .venv/bin/python bench/predict.py --data ../shared/data/cmu/clips.npz [--reference-json runs/eval-100.json]
+    .venv/bin/python -m bench.model_call --data ../shared/data/cmu/clips.npz [--reference-json runs/eval-100.json]
 
 For each configuration: p50/p99 latency of one whole prediction (features, DCT, sampling, IDCT,
 positions) for one observed window, peak resident memory (each configuration runs in its own
@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 ACCURACY = ("ADE", "FDE", "MMADE", "MMFDE", "ADE-M", "FDE-M", "MMADE-M", "MMFDE-M", "APD")
 
@@ -56,8 +55,9 @@ def worker(spec: dict) -> dict:
     observed = observed.astype(np.float32)
     t0 = time.perf_counter()
     pool = None
-    if spec.get("pool"):  # model processes x threads each, as edge-predict calls them (edge.runtime.worker.ModelPool)
-        from edge.runtime.worker import ModelPool, ModelSpec
+    if spec.get("pool"):  # model processes x threads each, as edge-predict calls them (edge.runtime.pool.ModelPool)
+        from edge.runtime.model_spec import ModelSpec
+        from edge.runtime.pool import ModelPool
 
         pool = ModelPool(*spec["pool"], adapt_threads=False)
         onnx = None
@@ -95,8 +95,8 @@ def worker(spec: dict) -> dict:
 
 
 def run_worker(spec: dict) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True,
-                         cwd=ROOT)
+    out = subprocess.run([sys.executable, "-m", "bench.model_call", "--worker", json.dumps(spec)], capture_output=True,
+                         text=True, cwd=ROOT)
     if out.returncode:
         raise RuntimeError(out.stderr[-2000:])
     return json.loads(out.stdout.strip().splitlines()[-1])

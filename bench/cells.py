@@ -1,0 +1,43 @@
+"""Cells on loopback for the benchmarks: a free port, a client session, ``edge-predict`` and ``edge-replay`` as
+processes of their own."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+EDGE_PREDICT = [sys.executable, "-m", "edge.runtime.cli"]  # the edge-predict command, run from ROOT
+EDGE_REPLAY = [sys.executable, "-m", "edge.recording.replay"]  # the edge-replay command, run from ROOT
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def open_client(port: int, listen_port: int | None = None):
+    """A Zenoh peer session connected to ``tcp/127.0.0.1:<port>`` (listening on ``listen_port`` when given)."""
+    from edge.io.zenoh_session import open_peer
+
+    return open_peer([f"tcp/127.0.0.1:{port}"], [f"tcp/127.0.0.1:{listen_port}"] if listen_port else [])
+
+
+def edge_predict(config: Path, *args: str, **popen) -> subprocess.Popen:
+    """``edge-predict --config <config> <args>`` started from ROOT; ``popen``: :class:`subprocess.Popen`'s
+    keywords (where its output goes)."""
+    return subprocess.Popen([*EDGE_PREDICT, "--config", str(config), *args], cwd=ROOT, **popen)
+
+
+def wait_alive(session, key: str, timeout: float = 120.0) -> bool:
+    """Whether a liveliness token on ``key`` became visible to ``session`` within ``timeout`` seconds."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
+            return True
+    return False
