@@ -45,6 +45,33 @@ def test_baseline_is_the_zero_velocity_prediction(tiny_checkpoint, tmp_path):
     assert a["baseline"]["APD"] == 0.0 and a["config"]["windows"] == len(windows)
 
 
+def test_constant_velocity_moves_the_last_pose_on_at_its_last_velocity(tiny_checkpoint, tmp_path, capsys):
+    a = run_eval(tiny_checkpoint, tmp_path / "a.json", "--subjects", "S35")
+    assert "constant velocity" in capsys.readouterr().out
+    data = load_dataset(SAMPLE)
+    windows, _ = evaluation_windows(data, ["S35"], 25, 100)
+    pose = pose_features(windows)
+    step = np.arange(1, 101)[None, :, None]
+    const = pose[:, 24:25] + step * (pose[:, 24:25] - pose[:, 23:24])
+    err = np.linalg.norm(pose[:, 25:] - const, axis=-1)
+    cv = a["constant_velocity"]
+    assert cv["ADE"] == pytest.approx(err.mean(1).mean(), rel=1e-6)
+    assert cv["FDE"] == pytest.approx(err[:, -1].mean(), rel=1e-6)
+    assert cv["E@1s"] == pytest.approx(err[:, 49].mean(), rel=1e-6)
+    assert np.mean(a["curves"]["constant_velocity"]) == pytest.approx(cv["ADE"])
+    assert cv["ADE"] != pytest.approx(a["baseline"]["ADE"])  # S35 walks: moving on is not standing still
+
+
+def test_constant_velocity_is_exact_on_uniform_motion():
+    from trainer.evaluate import constant_velocity
+
+    rng = np.random.default_rng(0)
+    start, velocity = rng.normal(size=12), rng.normal(size=12)
+    track = start[None] + np.arange(30)[:, None] * velocity[None]  # [30, D]: uniform motion
+    np.testing.assert_allclose(constant_velocity(track[9], track[8], 20), track[10:30], atol=1e-12)
+    np.testing.assert_array_equal(constant_velocity(track[9], track[9], 5), np.repeat(track[9][None], 5, 0))
+
+
 def test_eval_plots_the_curves_it_reports(tiny_checkpoint, tmp_path):
     """`--plots` writes the error figure and one window's skeletons; the curves behind them agree with the
     table (FDE is the best-of-K curve's last frame, zero velocity's ADE its curve's mean)."""

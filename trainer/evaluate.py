@@ -1,4 +1,5 @@
-"""``trainer eval``: the paper's protocol on a dataset's test subjects, beside a zero-velocity baseline."""
+"""``trainer eval``: the paper's protocol on a dataset's test subjects, beside the trivial predictors: zero velocity
+(the person stays where they are) and constant velocity (the last observed pose moves on at its last velocity)."""
 
 from __future__ import annotations
 
@@ -72,13 +73,25 @@ def select_windows(ckpt, checkpoint, data, meta=None, subjects: list[str] | None
     return windows, index, names
 
 
-def horizon_curves(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray) -> dict:
+def constant_velocity(last_obs: np.ndarray, before_last: np.ndarray, frames: int) -> np.ndarray:
+    """The constant-velocity prediction ``[frames, D]``: the last observed pose moved on by its last frame's
+    displacement every frame (``last_obs``, ``before_last`` [D], one model frame apart)."""
+    step = np.arange(1, frames + 1, dtype=np.float64)[:, None]
+    return last_obs[None] + step * (last_obs - before_last)[None]
+
+
+def horizon_curves(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarray,
+                   const: np.ndarray | None = None) -> dict:
     """One window's error at every predicted frame: the best, median and worst of the K hypotheses (the
-    median as ADE-M picks it) and zero velocity's. ``hyp_pose`` [K, F, D], ``future`` [F, D], ``last_obs`` [D]."""
+    median as ADE-M picks it), zero velocity's and (given ``const`` [F, D]) constant velocity's.
+    ``hyp_pose`` [K, F, D], ``future`` [F, D], ``last_obs`` [D]."""
     err = np.sort(np.linalg.norm(hyp_pose - future[None], axis=-1), axis=0)  # [K, F], ascending per frame
     k = len(err)
-    return {"model_best": err[0], "model_median": err[(k - 1) // 2], "model_worst": err[-1],
-            "zero_velocity": np.linalg.norm(future - last_obs[None], axis=-1)}
+    out = {"model_best": err[0], "model_median": err[(k - 1) // 2], "model_worst": err[-1],
+           "zero_velocity": np.linalg.norm(future - last_obs[None], axis=-1)}
+    if const is not None:
+        out["constant_velocity"] = np.linalg.norm(future - const, axis=-1)
+    return out
 
 
 def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed: int) -> dict:
@@ -117,25 +130,29 @@ def envelope_extras(curves: dict, rate: float) -> dict:
 
 
 class _Scores:
-    """Each window's metrics and extras of the model and of zero velocity, the ground truth's jitter and the
-    window's curves; averaged over the windows by :meth:`summary`."""
+    """Each window's metrics and extras of the model, of zero velocity and of constant velocity, the ground
+    truth's jitter and the window's curves; averaged over the windows by :meth:`summary`."""
 
     def __init__(self, parents, rate: float, calibration, observed: int):
         self.parents, self.rate, self.calibration, self.observed = parents, rate, calibration, observed
         self.model, self.base, self.extras_model, self.extras_base, self.gt_jitter, self.curves = [], [], [], [], [], []
+        self.const, self.extras_const = [], []
 
     def add(self, hyps: np.ndarray, hyp_pose: np.ndarray, window: np.ndarray, future: np.ndarray,
-            obs_last: np.ndarray, multimodal: np.ndarray) -> None:
-        """One window: its hypotheses (positions and pose features), the window, its future and last observed
-        pose features, and the futures of its multimodal group."""
+            obs_last: np.ndarray, multimodal: np.ndarray, obs_before_last: np.ndarray) -> None:
+        """One window: its hypotheses (positions and pose features), the window, its future, last and
+        before-last observed pose features, and the futures of its multimodal group."""
         parents, rate = self.parents, self.rate
         self.model.append(window_metrics(hyp_pose, future, multimodal))
         self.extras_model.append(_extras(hyp_pose, future, obs_last, parents, rate))
         zero = np.repeat(obs_last[None, None], future.shape[0], axis=1)  # [1, F, D]
         self.base.append(window_metrics(zero, future, multimodal))
         self.extras_base.append(_extras(zero, future, obs_last, parents, rate))
+        const = constant_velocity(obs_last, obs_before_last, future.shape[0])  # [F, D]
+        self.const.append(window_metrics(const[None], future, multimodal))
+        self.extras_const.append(_extras(const[None], future, obs_last, parents, rate))
         self.gt_jitter.append(_extras(future[None], future, obs_last, parents, rate)["jitter"])
-        self.curves.append(horizon_curves(hyp_pose, future, obs_last))
+        self.curves.append(horizon_curves(hyp_pose, future, obs_last, const))
         if self.calibration is not None:
             self.curves[-1] |= envelope_curves(hyps, window, self.calibration, self.observed)
             env = envelope_extras(self.curves[-1], rate)
@@ -143,7 +160,8 @@ class _Scores:
             self.extras_base[-1] |= env["baseline"]
 
     def summary(self, horizon_s: np.ndarray) -> dict:
-        """``model``, ``baseline``, ``ground_truth`` and ``curves`` (at ``horizon_s`` seconds), window means."""
+        """``model``, ``baseline`` (zero velocity), ``constant_velocity``, ``ground_truth`` and ``curves`` (at
+        ``horizon_s`` seconds), window means."""
         def mean(rows):
             return {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
 
@@ -151,6 +169,7 @@ class _Scores:
         return {
             "model": mean(self.model) | mean(self.extras_model),
             "baseline": mean(self.base) | mean(self.extras_base),
+            "constant_velocity": mean(self.const) | mean(self.extras_const),
             "ground_truth": {"jitter": float(np.mean(self.gt_jitter))},
             "curves": {"seconds": horizon_s.round(6).tolist()} | {k: np.mean([c[k] for c in curves], axis=0).tolist()
                                                                   for k in curves[0]},
@@ -174,7 +193,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     calibration = checkpoint_calibration(ckpt)
     h = ckpt.model.observed
     pose = pose_features(windows)  # [W, N, D]
-    obs_last, future = pose[:, h - 1], pose[:, h:]
+    obs_before_last, obs_last, future = pose[:, max(h - 2, 0)], pose[:, h - 1], pose[:, h:]  # one frame: no velocity
     groups = multimodal_groups(obs_last, multimodal_threshold)
     gen = torch.Generator().manual_seed(seed)
     parents = ckpt.skeleton.parents
@@ -194,7 +213,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         hyps = predictor.predict(windows[start:stop, :h], samples, generator=gen)  # [B, K, F, J, 3]
         hyp_pose = pose_features(hyps)
         for b, w in enumerate(range(start, stop)):
-            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]])
+            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]], obs_before_last[w])
             if w == example_window:
                 example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),
                            "hypotheses": hyps[b, :example_hypotheses], "rate": ckpt.rate,
@@ -223,16 +242,18 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
 
 
 def markdown_table(result: dict) -> str:
-    model, base = result["model"], result["baseline"]
-    lines = ["| metric | TransFusion | zero-velocity | change |", "|---|---:|---:|---:|"]
+    model, base, const = result["model"], result["baseline"], result.get("constant_velocity", {})
+    lines = ["| metric | TransFusion | zero-velocity | change | constant velocity |", "|---|---:|---:|---:|---:|"]
     keys = list(METRICS) + [k for k in model if k not in METRICS]
     for k in keys:
         m, b = model.get(k), base.get(k)
         if m is None:
             continue
         change = f"{100 * (m - b) / b:+.1f}%" if b not in (None, 0) and k != "APD" else ""
-        lines.append(f"| {k} | {m:.4f} | {'' if b is None else f'{b:.4f}'} | {change} |")
-    lines.append(f"| jitter (ground truth) | {result['ground_truth']['jitter']:.4f} | | |")
+        cv = const.get(k) if k not in ("APD",) and not k.startswith(("coverage", "radius")) else None
+        lines.append(f"| {k} | {m:.4f} | {'' if b is None else f'{b:.4f}'} | {change} | "
+                     f"{'' if cv is None else f'{cv:.4f}'} |")
+    lines.append(f"| jitter (ground truth) | {result['ground_truth']['jitter']:.4f} | | | |")
     c = result["config"]
     s = c["sampling"]
     lines.append("")
