@@ -65,6 +65,9 @@ predictor:
                                    # probability (0.9); body: all joints of a frame at once (a larger radius)
   recalibrate: true                # adapt the radius online to the coverage measured in this cell
   recalibration_rate: 0.03         # log-radius step per scored prediction
+  safety_net: true                 # the envelope's centre moves toward the last observed pose where the model's
+                                   # mean has been further from the truth (a share per future frame, learned live)
+  # safety_net_memory: 300         # scored predictions the share remembers
   # anchor_frames: 20              # hypotheses continue from the current pose and velocity over this many frames
   # keep_bones: true               # hypotheses keep the bone lengths of the observed window
   # The checkpoint is swapped without a restart on SIGHUP, when its file is replaced, or on a query on

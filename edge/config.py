@@ -183,6 +183,10 @@ class PredictorSection(SamplingOverrides):
     recalibrate: bool = True  # adapt the calibrated radius online to the coverage this cell shows
     recalibration_rate: float = 0.03  # step of the online adaptation (log-radius per scored prediction)
     envelope_scale: float = 1.0  # the calibrated radius at start is multiplied by this (benchmarks: a wrong start)
+    # the envelope's centre pulled toward the last observed pose where the model's mean has been further from the
+    # truth, by a share per future frame learned from the scored predictions (edge/pipeline/envelope.py)
+    safety_net: bool = True
+    safety_net_memory: int = 300  # scored predictions the share remembers (exponential forgetting)
 
     @property
     def model_workers(self) -> int:
@@ -210,6 +214,8 @@ class PredictorSection(SamplingOverrides):
         require(0 < self.recalibration_rate <= 1, "recalibration_rate", f"must be in (0, 1], got "
                 f"{self.recalibration_rate}")
         require(0.05 <= self.envelope_scale <= 20, "envelope_scale", f"must be in [0.05, 20], got {self.envelope_scale}")
+        require(isinstance(self.safety_net_memory, int) and 10 <= self.safety_net_memory <= 100_000,
+                "safety_net_memory", f"must be an integer in 10..100000, got {self.safety_net_memory!r}")
 
 
 @dataclass

@@ -31,6 +31,7 @@ def _prediction(k=6, f=100, j=4, step=0.02):
         header=messages.header(100.0, "cell"), track_id="p", joint_names=[f"j{i}" for i in range(j)],
         step=messages.duration(step), hypotheses=k, horizon=f, positions=pos.reshape(-1),
         mean=pos.mean(0).reshape(-1), radius90=np.abs(rng.normal(size=(f, j))).astype(np.float32).reshape(-1),
+        centre_share=np.linspace(1, 0, f, dtype=np.float32),
         model="m", envelope="joint 0.90")
 
 

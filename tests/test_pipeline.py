@@ -101,7 +101,17 @@ def test_predictions_have_the_documented_shape(run):
     assert msg.radius90.shape == (100 * 17,) and (msg.radius90 >= 0).all()
     assert messages.seconds(msg.step) == pytest.approx(0.02)
     hyps = msg.positions.reshape(K, 100, 17, 3)
-    np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)
+    # the centre: the hypotheses' mean, and where the safety net took some of it, the newest observed pose
+    share = msg.centre_share
+    assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()
+    centre, mean = msg.mean.reshape(100, 17, 3), hyps.mean(0)
+    whole = share == 1
+    np.testing.assert_allclose(mean[whole], centre[whole], atol=1e-4)
+    part = share < 0.9
+    if part.any():  # the rest of the centre is one pose, the same at every future frame
+        w = share[part, None, None]
+        pose = (centre[part] - w * mean[part]) / (1 - w)
+        np.testing.assert_allclose(pose, np.broadcast_to(pose[:1], pose.shape), atol=1e-3)
     # the stamp is the capture time of a frame that was sent, and the prediction starts near it
     sent = {messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp): p
             for k, p, _ in run["sent"] if k.endswith("person1") and len(p) > 100}
@@ -149,9 +159,13 @@ def test_the_predictor_scores_itself_against_the_truth_that_arrives_later(run):
     assert 0 < cell["ade"] <= cell["ade_median"] and cell["zero_velocity_ade"] > 0 and 0 <= cell["coverage"] <= 1
     assert env["mode"] == "joint" and env["coverage_target"] == 0.9 and env["online"]
     assert env["updates"] >= live["session"]["scored"]  # every scored prediction fed the recalibration
+    assert env["safety_net"] and env["centre_updates"] == env["updates"]  # ... and the safety net
+    assert all(0 <= w <= 1 for w in env["model_share"].values()) and len(env["model_share"]) == 4
+    assert 0 <= cell["still_coverage"] <= 1 and {"coverage_0.5s", "still_coverage_2s"} <= set(cell)
     st = messages.decode(run["status"][-1][1], messages.PREDICTOR_STATUS)
     assert st.envelope_mode == "joint" and st.coverage_target == pytest.approx(0.9)
     assert st.predictions_scored >= 1 and len(st.envelope_multiplier) == 4
+    assert len(st.envelope_model_share) == 4 and 0 <= st.still_coverage_last_minute <= 1
     assert list(st.scored_tracks) and len(st.track_ade_last_minute) == len(st.scored_tracks)
     msg, _, _ = decode_predictions(run, "person1")[-1]
     assert msg.envelope.startswith("joint 0.90 (conformal, adapted online")

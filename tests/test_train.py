@@ -188,3 +188,19 @@ def test_device_option():
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="t.yaml: key 'run.device': is 'cuda' but torch sees no CUDA device"):
             pick_device("cuda", "t.yaml", "run.device")
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.5])
+def test_training_never_samples_a_test_subject_with_or_without_validation_clips(fraction):
+    """Nothing held out (``validation_fraction: 0``) still means the training subjects only."""
+    from trainer.data.dataset import load_dataset
+    from trainer.train import split_validation
+
+    dataset = load_dataset(SAMPLE)
+    train = dataset.subjects("train")
+    assert set(dataset.clips) - set(train), "the sample must have test subjects for this test to mean anything"
+    kept, held = split_validation(dataset, train, fraction, 125)
+    assert set(kept.clips) <= set(train)
+    assert held is None if fraction == 0 else set(held.clips) <= set(train)
+    clips = lambda d: {(s, c) for s, v in d.clips.items() for c in v}  # noqa: E731
+    assert clips(kept) | (clips(held) if held else set()) == {(s, c) for s in train for c in dataset.clips[s]}

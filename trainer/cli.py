@@ -44,8 +44,8 @@ def cmd_eval(args) -> int:
         torch.set_num_threads(args.threads)
     result = evaluate(args.checkpoint, args.data, args.meta, args.subjects, samples=args.samples, seed=args.seed,
                       batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
-                      progress=not args.no_progress, max_windows=args.max_windows, ddim_steps=args.ddim_steps,
-                      sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
+                      progress=not args.no_progress, max_windows=args.max_windows, spread=args.spread,
+                      ddim_steps=args.ddim_steps, sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
                       backend=args.backend,
                       temperature=args.temperature, anchor_frames=args.anchor_frames,
                       keep_bones=None if args.keep_bones is None else args.keep_bones == "on",
@@ -165,6 +165,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--multimodal-threshold", type=float, default=0.5)
     p.add_argument("--batch-windows", type=int, default=4)
     p.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
+    p.add_argument("--spread", action="store_true", help="with --max-windows: N windows evenly spaced over all "
+                   "of them (every subject and clip in proportion), not the first N")
     p.add_argument("--threads", type=int)
     p.add_argument("--json", help="write every metric and the configuration used here")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures here (needs matplotlib: the 'plots' extra)")

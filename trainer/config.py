@@ -51,6 +51,9 @@ class ModelSection(ModelHyperparameters):
 
     coordinates: Literal["root_relative", "global"] = "root_relative"
     heading: Literal["none", "canonical"] = "none"  # canonical: turn each window to face a fixed way first
+    # canonical: retarget each window to one skeleton first, the training data's median bone lengths (each bone's
+    # direction and the root kept); hypotheses are given the person's own bones after sampling
+    proportions: Literal["own", "canonical"] = "own"
     target: Literal["window", "residual"] = "window"  # residual: diffuse the departure from the last pose
     rate: float | None = None  # model rate in Hz; default the dataset's
     normalise: Literal["none", "features", "dct"] = "none"  # standardise per feature, or per DCT coefficient
@@ -80,6 +83,10 @@ class OptimConfig:
     mirror: bool = True  # augmentation: left-right mirroring
     scale: float = 0.0  # augmentation: body size scaled by a random factor in [1 - scale, 1 + scale]
     speed: float = 0.0  # augmentation: motion played at a random speed in [1 - speed, 1 + speed]
+    bones: float = 0.0  # augmentation: each bone's length scaled by its own factor in [1 - bones, 1 + bones]
+    tilt: float = 0.0  # augmentation: degrees, rotation in [-tilt, tilt] about a random horizontal axis
+    observation_noise: float = 0.0  # augmentation: metres, a filter's smoothed residual on the observed frames
+    drop_joints: float = 0.0  # augmentation: probability per window that one joint coasts over its last frames
 
     def __post_init__(self):
         require(self.batch_size > 0, "batch_size", "must be positive")
@@ -92,6 +99,17 @@ class OptimConfig:
         require(self.weight_decay >= 0, "weight_decay", "must be at least 0")
         require(0.0 <= self.scale < 0.5, "scale", "must be in [0, 0.5)")
         require(0.0 <= self.speed < 0.5, "speed", "must be in [0, 0.5)")
+        require(0.0 <= self.bones < 0.5, "bones", f"must be in [0, 0.5), got {self.bones}")
+        require(0.0 <= self.tilt <= 30.0, "tilt", f"must be in [0, 30] degrees, got {self.tilt}")
+        require(0.0 <= self.observation_noise <= 0.05, "observation_noise",
+                f"must be in [0, 0.05] metres, got {self.observation_noise}")
+        require(0.0 <= self.drop_joints < 1.0, "drop_joints", f"must be in [0, 1), got {self.drop_joints}")
+
+    def augmentation(self) -> dict:
+        """The keyword arguments of :func:`trainer.data.dataset.augment`: rotate, mirror, scale, speed, and those of
+        bones, tilt, observation_noise and drop_joints that are switched on (what the checkpoint records)."""
+        extra = {k: getattr(self, k) for k in ("bones", "tilt", "observation_noise", "drop_joints") if getattr(self, k)}
+        return {"rotate": self.rotate, "mirror": self.mirror, "scale": self.scale, "speed": self.speed} | extra
 
 
 @dataclass

@@ -131,7 +131,7 @@ def generate_pairs(cfg: DistillConfig, teacher: Checkpoint, out: Path, key: str 
              len(data.sequences(subjects)), ", ".join(subjects), len(held))
     rng = np.random.default_rng(cfg.seed)
     maker = BatchMaker(mcfg, teacher.coordinates, teacher.normalisation, teacher.heading, teacher.skeleton,
-                       teacher.target, teacher.condition_normalisation)
+                       teacher.target, teacher.condition_normalisation, teacher.bone_lengths)
     windows = augment(sampler.sample(cfg.windows, rng), data.skeleton, rng)
     _, obs = maker(windows)  # [W, L, D] the condition
     known = maker.known(windows)
@@ -208,7 +208,8 @@ def distill(cfg: DistillConfig) -> Path:
         save_checkpoint(out / "model.safetensors", Checkpoint(scfg, teacher.skeleton, teacher.rate, teacher.coordinates,
                                                               teacher.normalisation, ema.model.state_dict(), info,
                                                               teacher.heading, teacher.target,
-                                                              teacher.condition_normalisation))
+                                                              teacher.condition_normalisation,
+                                                              teacher.bone_lengths))
 
     log.info("distilling %s into a one-step student: %d pairs, %d iterations", cfg.teacher, n, cfg.iterations)
     log_file.write(json.dumps({"iteration": 0, "val_loss": val_loss()}) + "\n")

@@ -179,7 +179,7 @@ class _Scores:
 def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
              subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
              multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
-             example_hypotheses: int = 0, **sampling_overrides) -> dict:
+             example_hypotheses: int = 0, spread: bool = False, **sampling_overrides) -> dict:
     """The paper's metrics of ``checkpoint`` on ``data`` beside zero velocity, with the error, coverage and
     envelope radius at every predicted frame (``curves``, averaged over windows). With
     ``example_hypotheses`` > 0, ``result["example"]`` holds the window whose future moves most, as
@@ -188,8 +188,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
     predictor = MotionPredictor(ckpt, sampling)
     windows, index, names = select_windows(ckpt, checkpoint, data, meta, subjects)
-    if max_windows:
-        windows, index = windows[:max_windows], index[:max_windows]
+    if max_windows:  # the first N, or (``spread``) N evenly spaced over all of them
+        n = min(max_windows, len(windows))
+        pick = np.unique(np.linspace(0, len(windows) - 1, n).round().astype(int)) if spread else np.arange(n)
+        windows, index = windows[pick], [index[i] for i in pick]
     calibration = checkpoint_calibration(ckpt)
     h = ckpt.model.observed
     pose = pose_features(windows)  # [W, N, D]
@@ -227,6 +229,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     result = {
         "config": {
             "checkpoint": str(checkpoint), "data": str(data), "subjects": names, "windows": len(windows),
+            "window_pick": ("spread" if spread else "first") if max_windows else "all",
             "samples": samples, "seed": seed, "sampling": asdict(sampling),
             "multimodal_threshold": multimodal_threshold,
             "multimodal_mean_size": float(np.mean([len(g) for g in groups])),

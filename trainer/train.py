@@ -23,7 +23,7 @@ from edge.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from edge.model.codec import MotionCodec
 from edge.model.dct import to_dct
 from edge.model.diffusion import NoiseSchedule, diffusion_loss
-from edge.model.motion import Normalisation, canonicalise, feature_count, to_features
+from edge.model.motion import Normalisation, canonicalise, feature_count, retarget, to_features
 from edge.model.network import ModelConfig, TransFusion
 from edge.typedconfig import ConfigError
 
@@ -48,8 +48,9 @@ def split_validation(dataset: MotionDataset, subjects: list[str], fraction: floa
                                          {}, dataset.source)
         return mk([s for s in subjects if s not in held_subjects]), mk(held_subjects)
     long = [(s, c) for s, c, clip in dataset.sequences(subjects) if len(clip) > frames]
-    if fraction <= 0 or len(long) < 2:
-        return dataset, None
+    if fraction <= 0 or len(long) < 2:  # nothing held out: every clip of the training subjects, and no other's
+        return MotionDataset({s: dict(dataset.clips[s]) for s in subjects}, dataset.skeleton, dataset.rate, {},
+                             dataset.source), None
     every = max(int(round(1 / fraction)), 2)
     held = set(long[every // 2::every])
     train = {s: {c: x for c, x in dataset.clips[s].items() if (s, c) not in held} for s in subjects}
@@ -61,16 +62,21 @@ def split_validation(dataset: MotionDataset, subjects: list[str], fraction: floa
 
 
 class BatchMaker:
-    """Windows of positions -> (clean diffusion sample ``x0``, the network's condition), via the codec."""
+    """Windows of positions -> (clean diffusion sample ``x0``, the network's condition), via the codec;
+    with ``lengths`` (canonical proportions, ``[J - 1]``) each window retargeted to those bones first."""
 
     def __init__(self, mcfg: ModelConfig, coordinates: str, norm: Normalisation, heading: str = "none",
-                 skeleton=None, target: str = "window", condition_norm: Normalisation | None = None):
+                 skeleton=None, target: str = "window", condition_norm: Normalisation | None = None,
+                 lengths: np.ndarray | None = None):
         self.cfg, self.coordinates, self.heading, self.skeleton = mcfg, coordinates, heading, skeleton
+        self.lengths = lengths
         self.codec = MotionCodec(mcfg, norm, target, condition_norm)
         self.basis = self.codec.basis
 
     def features(self, windows: np.ndarray) -> torch.Tensor:
         w = torch.as_tensor(windows)
+        if self.lengths is not None:
+            w = retarget(w, self.lengths, self.skeleton.parents)
         if self.heading == "canonical":
             w, _ = canonicalise(w, self.cfg.observed, self.skeleton)
         feats, _ = to_features(w, self.cfg.observed, self.coordinates)
@@ -100,8 +106,8 @@ def compute_normalisation(maker: BatchMaker, sampler: WindowSampler, cfg: TrainC
     """Statistics of augmented training windows, per feature (time domain) or per DCT coefficient: of the
     diffusion target (the window, or its residual) and of the condition (the padded observation)."""
     o = cfg.optim
-    windows = augment(sampler.sample(4096, rng), skeleton, rng, o.rotate, o.mirror, o.scale, o.speed,
-                      maker.cfg.frames)
+    windows = augment(sampler.sample(4096, rng), skeleton, rng, frames=maker.cfg.frames, observed=maker.cfg.observed,
+                      **o.augmentation())
     feats = maker.features(windows)
     reference = maker.codec.reference(feats[:, : maker.cfg.observed])
     target = feats - reference if cfg.model.target == "residual" else feats
@@ -170,8 +176,8 @@ def _start_rank(cfg: TrainConfig) -> tuple[int, int, torch.device]:
 class TrainingData:
     """What a run trains on: ``dataset`` and its training ``subjects``, their clips split into ``train_set``
     and ``val_set``, the ``sampler`` of training windows (mixed datasets included), the model configuration
-    ``mcfg``, and the ``base`` checkpoint of a fine-tune with ``base_held``, its validation clips kept out of
-    the mixed datasets."""
+    ``mcfg``, the ``base`` checkpoint of a fine-tune with ``base_held``, its validation clips kept out of
+    the mixed datasets, and the canonical proportions' bone ``lengths`` (None: own proportions)."""
 
     dataset: MotionDataset
     subjects: list[str]
@@ -181,6 +187,7 @@ class TrainingData:
     mcfg: ModelConfig
     base: Checkpoint | None
     base_held: list[str]
+    lengths: np.ndarray | None = None
 
     @classmethod
     def load(cls, cfg: TrainConfig) -> TrainingData:
@@ -202,11 +209,15 @@ class TrainingData:
         base_held = list(base.info.get("validation_clips") or []) if base is not None and data.mix else []
         if data.mix:
             sampler = MixedSampler.of(sampler, data, dataset, sampled, cfg, exclude=base_held)
-        return cls(dataset, subjects, train_set, val_set, sampler, mcfg, base, base_held)
+        lengths = None
+        if cfg.model.proportions == "canonical":  # the median bones of the frames sampled; a fine-tune keeps its base's
+            frames = [s.frames_all for s in (sampler.samplers if data.mix else [sampler])]
+            lengths = base.bone_lengths if base is not None else dataset.skeleton.median_bone_lengths(frames)
+        return cls(dataset, subjects, train_set, val_set, sampler, mcfg, base, base_held, lengths)
 
 
 def _check_base(cfg: TrainConfig, base: Checkpoint, mcfg: ModelConfig) -> None:
-    """A fine-tune's base must be a teacher of this configuration's model, target and heading."""
+    """A fine-tune's base must be a teacher of this configuration's model, target, heading and proportions."""
     if base.info.get("distilled_by"):
         raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} is a distilled one-step student "
                           f"(trainer distill, from {base.info.get('teacher')}): fine-tune its teacher (for the "
@@ -220,6 +231,9 @@ def _check_base(cfg: TrainConfig, base: Checkpoint, mcfg: ModelConfig) -> None:
     if base.target != target or base.heading != heading:
         raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} was trained with target "
                           f"{base.target!r} and heading {base.heading!r}, not {target!r} and {heading!r}")
+    if base.proportions != cfg.model.proportions:
+        raise ConfigError(cfg.source_file, "run.init_from", f"{cfg.run.init_from} was trained with proportions "
+                          f"{base.proportions!r}, not {cfg.model.proportions!r}")
 
 
 @dataclass
@@ -272,8 +286,7 @@ def _checkpoint_info(cfg: TrainConfig, data: TrainingData, it: int, elapsed: flo
             "train_subjects": data.subjects, "dataset": str(cfg.data.path), "parameters": parameters,
             "config_values": asdict(cfg), "mix": [asdict(m) for m in cfg.data.mix],
             "metrics": dict(metrics),
-            "sampling": asdict(cfg.sampling), "augment": {"rotate": cfg.optim.rotate, "mirror": cfg.optim.mirror,
-                                                       "scale": cfg.optim.scale, "speed": cfg.optim.speed},
+            "sampling": asdict(cfg.sampling), "augment": cfg.optim.augmentation(),
             "validation_clips": sorted(f"{s}/{c}" for s, v in val_clips.items() for c in v),
             "mix_validation_clips": sorted(data.base_held)}
     if provenance is not None:
@@ -298,7 +311,7 @@ def _saver(cfg: TrainConfig, data: TrainingData, m: _Model, out: Path, world: in
         info = _checkpoint_info(cfg, data, it, elapsed, parameters, loop.metrics, m.provenance)
         ckpt = Checkpoint(data.mcfg, data.dataset.skeleton, data.dataset.rate, cfg.model.coordinates, m.norm,
                           {k: v.cpu() for k, v in m.ema.model.state_dict().items()}, info, cfg.model.heading,
-                          cfg.model.target, m.cond_norm)
+                          cfg.model.target, m.cond_norm, data.lengths)
         save_checkpoint(out / "model.safetensors", ckpt)
         norms = {"norm_mean": torch.as_tensor(m.norm.mean), "norm_std": torch.as_tensor(m.norm.std),
                  "cond_mean": torch.as_tensor(m.cond_norm.mean), "cond_std": torch.as_tensor(m.cond_norm.std)}
@@ -332,7 +345,8 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     data = TrainingData.load(cfg)
     mcfg, skeleton, o = data.mcfg, data.dataset.skeleton, cfg.optim
     rng = np.random.default_rng(cfg.run.seed)
-    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, cfg.model.heading, skeleton, cfg.model.target, c)
+    make = lambda n, c: BatchMaker(mcfg, cfg.model.coordinates, n, cfg.model.heading, skeleton, cfg.model.target, c,
+                                   data.lengths)
     norm, cond_norm = compute_normalisation(make(Normalisation.identity(mcfg.features), None), data.sampler, cfg,
                                             skeleton, mcfg.features, rng)
     schedule = NoiseSchedule(mcfg.diffusion_steps, mcfg.schedule)
@@ -359,8 +373,8 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
 
     def batch_loss(it: int) -> torch.Tensor:
         m.net.train()
-        windows = augment(data.sampler.sample(o.batch_size, rng), skeleton, rng, o.rotate, o.mirror, o.scale,
-                          o.speed, mcfg.frames)
+        windows = augment(data.sampler.sample(o.batch_size, rng), skeleton, rng, frames=mcfg.frames,
+                          observed=mcfg.observed, **o.augmentation())
         x0, obs = maker(windows)
         return diffusion_loss(model, schedule, x0.to(device), obs.to(device), mcfg.prediction, o.condition_drop,
                               generator=gen)

@@ -29,7 +29,9 @@ def prediction_message(result: PredictionResult, joint_names: list[str], step_s:
         step=messages.duration(step_s), hypotheses=k, horizon=f,
         positions=np.ascontiguousarray(result.hypotheses, np.float32).reshape(-1),
         mean=np.ascontiguousarray(result.mean, np.float32).reshape(-1),
-        radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1), model=model_id, envelope=envelope)
+        radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1),
+        centre_share=np.ones(f, np.float32) if result.centre_share is None else
+        np.ascontiguousarray(result.centre_share, np.float32), model=model_id, envelope=envelope)
 
 
 def status_message(s: dict, t: float, frame_id: str):
@@ -63,9 +65,11 @@ def _scores(s: dict, num) -> dict:
     minute, session, tracks = live["last_window"], live["session"], live["tracks"]
     out = {"envelope_mode": env["mode"], "coverage_target": num(env["coverage_target"]),
            "envelope_multiplier": np.array(list(env["multiplier"].values()), np.float32),
+           "envelope_model_share": np.array(list((env.get("model_share") or {}).values()), np.float32),
            "predictions_scored": session.get("scored", 0), "predictions_unscored": live["unscored"],
            "scored_tracks": list(tracks)}
-    for field in ("coverage", "body_coverage", "ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde"):
+    for field in ("coverage", "body_coverage", "still_coverage", "ade", "fde", "ade_median", "zero_velocity_ade",
+                  "zero_velocity_fde"):
         out[f"{field}_last_minute"] = num(minute.get(field))
     for field in ("coverage", "ade", "ade_median", "zero_velocity_ade"):
         out[f"{field}_session"] = num(session.get(field))

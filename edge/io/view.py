@@ -110,12 +110,14 @@ def status_series(snap: dict) -> dict[str, float]:
     """The status snapshot's plottable numbers (None where nothing was measured yet is left out)."""
     out = {k: float(snap[k]) for k in STATUS_SERIES if isinstance(snap.get(k), (int, float))}
     live = (snap.get("live_scores") or {}).get("last_window") or {}
-    for k in ("ade", "zero_velocity_ade", "coverage", "body_coverage"):
+    for k in ("ade", "zero_velocity_ade", "coverage", "body_coverage", "still_coverage"):
         if isinstance(live.get(k), (int, float)):
             out[f"live_{k}"] = float(live[k])
     mult = (snap.get("envelope") or {}).get("multiplier") or {}
     for h, v in mult.items():
         out[f"envelope_multiplier_{h}"] = float(v)
+    for h, v in ((snap.get("envelope") or {}).get("model_share") or {}).items():
+        out[f"envelope_model_share_{h}"] = float(v)
     return out
 
 

@@ -1,8 +1,8 @@
 """One-file checkpoints: safetensors weights + JSON metadata. Loading never executes pickled code.
 
 The file holds the model configuration, the skeleton, the data rate, the coordinate mode, the
-normalisation and the (EMA) weights, plus free-form ``info`` (how it was trained, the sampling
-it was made for).
+normalisation, the canonical proportions' bone lengths (if any) and the (EMA) weights, plus free-form
+``info`` (how it was trained, the sampling it was made for).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from safetensors.torch import load_file, save
 
 from ..files import atomic_write
 from .codec import TARGETS
-from .motion import COORDINATES, HEADINGS, Normalisation, Skeleton, feature_count
+from .motion import COORDINATES, HEADINGS, PROPORTIONS, Normalisation, Skeleton, feature_count
 from .network import ModelConfig, TransFusion
 
 FORMAT = "transfusion-edge/1"
@@ -40,6 +40,13 @@ class Checkpoint:
     heading: str = "none"  # "canonical": windows are turned to face a fixed way before the model sees them
     target: str = "window"  # "residual": the diffusion runs on the departure from the padded observation
     condition_normalisation: Normalisation | None = None  # default: the same as ``normalisation``
+    # proportions "canonical": the bone lengths [J - 1] every window is retargeted to before the model sees it
+    # (the training data's medians); None: proportions "own", windows as they come
+    bone_lengths: np.ndarray | None = None
+
+    @property
+    def proportions(self) -> str:
+        return "own" if self.bone_lengths is None else "canonical"
 
     def build(self) -> TransFusion:
         net = TransFusion(self.model)
@@ -55,6 +62,8 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     cond = ckpt.condition_normalisation or ckpt.normalisation
     tensors["condition_normalisation.mean"] = torch.tensor(np.asarray(cond.mean, np.float32))
     tensors["condition_normalisation.std"] = torch.tensor(np.asarray(cond.std, np.float32))
+    if ckpt.bone_lengths is not None:
+        tensors["proportions.bone_lengths"] = torch.tensor(np.asarray(ckpt.bone_lengths, np.float32))
     meta = {
         "format": FORMAT,
         "model": json.dumps(ckpt.model.to_dict()),
@@ -63,6 +72,7 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
         "coordinates": ckpt.coordinates,
         "heading": ckpt.heading,
         "target": ckpt.target,
+        "proportions": ckpt.proportions,
         "info": json.dumps(ckpt.info),
     }
     atomic_write(path, save(tensors, metadata=meta))
@@ -89,6 +99,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         coordinates = meta["coordinates"]
         heading = meta.get("heading", "none")
         target = meta.get("target", "window")
+        proportions = meta.get("proportions", "own")
         info = json.loads(meta.get("info", "{}"))
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad metadata: {exc}") from exc
@@ -98,6 +109,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: heading {heading!r} not one of {HEADINGS}")
     if target not in TARGETS:
         raise CheckpointError(f"{path}: target {target!r} not one of {TARGETS}")
+    if proportions not in PROPORTIONS:
+        raise CheckpointError(f"{path}: proportions {proportions!r} not one of {PROPORTIONS}")
     expected = feature_count(skeleton.joints, coordinates)
     if model.features != expected:
         raise CheckpointError(f"{path}: model has {model.features} features but a {skeleton.joints}-joint skeleton "
@@ -128,4 +141,16 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             raise CheckpointError(f"{path}: {name} must be means and positive deviations of shape {shapes[0]} "
                                   f"or {shapes[1]}, got {norm.mean.shape} and {norm.std.shape}")
         norms.append(norm)
-    return Checkpoint(model, skeleton, rate, coordinates, norms[0], state, info, heading, target, norms[1])
+    lengths = _bone_lengths(path, tensors, skeleton) if proportions == "canonical" else None
+    return Checkpoint(model, skeleton, rate, coordinates, norms[0], state, info, heading, target, norms[1], lengths)
+
+
+def _bone_lengths(path: Path, tensors: dict, skeleton: Skeleton) -> np.ndarray:
+    """The canonical proportions' bone lengths, checked: one finite length of at least 0 per bone."""
+    if "proportions.bone_lengths" not in tensors:
+        raise CheckpointError(f"{path}: proportions canonical but no tensor proportions.bone_lengths")
+    lengths = tensors["proportions.bone_lengths"].numpy()
+    if lengths.shape != (skeleton.joints - 1,) or not (np.isfinite(lengths) & (lengths >= 0)).all():
+        raise CheckpointError(f"{path}: proportions.bone_lengths must be {skeleton.joints - 1} finite lengths of "
+                              f"at least 0 (one per bone), got shape {lengths.shape}")
+    return lengths

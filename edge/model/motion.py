@@ -14,6 +14,7 @@ import numpy as np
 
 COORDINATES = ("root_relative", "global")
 HEADINGS = ("none", "canonical")
+PROPORTIONS = ("own", "canonical")
 AXES = "xyz"
 
 
@@ -105,6 +106,10 @@ class Skeleton:
         child = np.arange(1, self.joints)
         parent = np.asarray(self.parents[1:])
         return np.linalg.norm(positions[..., child, :] - positions[..., parent, :], axis=-1)
+
+    def median_bone_lengths(self, clips) -> np.ndarray:
+        """Each bone's median length ``[J - 1]`` over every frame of ``clips`` (``[T, J, 3]`` arrays), float32."""
+        return np.median(np.concatenate([self.bone_lengths(c) for c in clips]), axis=0).astype(np.float32)
 
     def to_dict(self) -> dict:
         return {"joint_names": list(self.joint_names), "parents": list(self.parents), "up_axis": self.up_axis}
@@ -273,6 +278,17 @@ def keep_bone_lengths(positions: torch.Tensor, lengths: torch.Tensor, parents) -
     # axis of three is ~10x slower)
     laid = _paths(parents).to(bones.dtype) @ bones.reshape(len(parents) - 1, -1)
     return laid.view(positions.shape).add_(positions[:1])
+
+
+def retarget(positions: torch.Tensor, lengths, parents) -> torch.Tensor:
+    """Give ``positions`` ``[..., J, 3]`` the bones ``lengths`` ``[..., J - 1]`` (broadcast against the leading
+    axes: ``[J - 1]`` gives every pose one skeleton): each bone keeps its direction and each pose is rebuilt from
+    its root along the tree (:func:`keep_bone_lengths`); the root stays where it is. A new tensor."""
+    import torch
+
+    lengths = torch.as_tensor(lengths).broadcast_to(*positions.shape[:-2], positions.shape[-2] - 1)
+    laid = keep_bone_lengths(positions.movedim((-2, -1), (0, 1)), lengths.movedim(-1, 0), parents)
+    return laid.movedim((0, 1), (-2, -1)).contiguous()
 
 
 def resample_at(times: np.ndarray, frames: np.ndarray, query: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from .backend import FasterNetwork, OnnxRuntimeNetwork
 from .checkpoint import Checkpoint
 from .codec import MotionCodec
 from .diffusion import Guidance, NoiseSchedule, denoise, make_scheduler
-from .motion import anchor_start, canonicalise, from_features, keep_bone_lengths, to_features
+from .motion import anchor_start, canonicalise, from_features, keep_bone_lengths, retarget, to_features
 from .sampling import SamplingConfig, SamplingOverrides  # noqa: F401  (re-exported: the predictor's settings)
 
 log = logging.getLogger(__name__)
@@ -37,6 +37,8 @@ class MotionPredictor:
         self.net = Chunked(_prepare(ckpt.build(), self.sampling.precision, self.sampling.backend, onnx,
                                      start_backend))
         self.codec = MotionCodec(self.cfg, ckpt.normalisation, ckpt.target, ckpt.condition_normalisation)
+        # canonical proportions: the bones [J - 1] the model sees every window with (None: the person's own)
+        self.bone_lengths = None if ckpt.bone_lengths is None else torch.as_tensor(ckpt.bone_lengths)
         self.schedule = NoiseSchedule(self.cfg.diffusion_steps, self.cfg.schedule)
         self.guidance = Guidance(self.codec, self.cfg.observed) if self.sampling.guidance else None
         self.scheduler = make_scheduler(self.sampling.sampler, self.schedule, self.cfg.prediction,
@@ -73,10 +75,15 @@ class MotionPredictor:
 
         ``previous`` (the last prediction for the same tracks, [B, K, F, J, 3]) and ``shift`` (frames
         elapsed since it, one per window or one for all) enable the streaming warm start when ``warm_start_step > 0``.
+        With canonical proportions the observation (and ``previous``) is retargeted to the checkpoint's bones first
+        and the hypotheses are given the person's own (:meth:`_continue_observed`).
         """
         obs = given = torch.as_tensor(np.asarray(observed, np.float32))
         if obs.dim() != 4 or obs.shape[1] != self.cfg.observed or obs.shape[-1] != 3:
             raise ValueError(f"observed must be [B, {self.cfg.observed}, J, 3], got {tuple(obs.shape)}")
+        parents = self.ckpt.skeleton.parents
+        if self.bone_lengths is not None:
+            obs = retarget(obs, self.bone_lengths, parents)
         R = None
         if self.ckpt.heading == "canonical":
             obs, R = canonicalise(obs, self.cfg.observed, self.ckpt.skeleton)
@@ -85,6 +92,8 @@ class MotionPredictor:
         init, start = None, None
         if previous is not None and self.sampling.warm_start_step > 0:
             prev = torch.as_tensor(np.asarray(previous, np.float32))
+            if self.bone_lengths is not None:
+                prev = retarget(prev, self.bone_lengths, parents)
             if R is not None:
                 prev = prev @ R.transpose(-1, -2)[:, None, None]
             init, start = self._warm_init(obs, prev, shift), self.sampling.warm_start_step
@@ -121,13 +130,22 @@ class MotionPredictor:
 
     def _continue_observed(self, future: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
         """No jump at the start (in place), and the person's own bones (a new tensor), on the joint-major
-        ``future`` ``[J, 3, B, K, F]`` (``anchor_frames``, ``keep_bones``); ``observed`` ``[B, H, J, 3]``."""
+        ``future`` ``[J, 3, B, K, F]`` (``anchor_frames``, ``keep_bones``); ``observed`` ``[B, H, J, 3]``. With
+        canonical proportions the person's bones come first, whatever ``keep_bones``: the hypotheses are in the
+        checkpoint's proportions, and the start then continues the person's own last pose."""
+        canonical = self.bone_lengths is not None
+        if canonical:
+            future = self._own_bones(future, observed)
         future = anchor_start(future, observed, self.sampling.anchor_frames)
-        if self.sampling.keep_bones:
-            lengths = np.median(self.ckpt.skeleton.bone_lengths(observed.numpy()), axis=1)  # [B, J - 1]
-            lengths = torch.from_numpy(lengths.T[:, :, None, None])  # [J - 1, B, 1, 1]
-            future = keep_bone_lengths(future, lengths, self.ckpt.skeleton.parents)
+        if self.sampling.keep_bones and not canonical:
+            future = self._own_bones(future, observed)
         return future
+
+    def _own_bones(self, future: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+        """``future`` ``[J, 3, B, K, F]`` given each window's median bone lengths over its ``observed`` frames."""
+        lengths = np.median(self.ckpt.skeleton.bone_lengths(observed.numpy()), axis=1)  # [B, J - 1]
+        lengths = torch.from_numpy(lengths.T[:, :, None, None])  # [J - 1, B, 1, 1]
+        return keep_bone_lengths(future, lengths, self.ckpt.skeleton.parents)
 
     def _warm_init(self, obs: torch.Tensor, prev: torch.Tensor, shift) -> torch.Tensor:
         """Previous hypotheses moved forward by ``shift`` frames (one per window), joined to the new observation."""

@@ -11,8 +11,17 @@ control", NeurIPS 2023): whatever the cell's distribution, the long-run miss rat
 ``1 - coverage``. Without a calibration the radius is the one holding 90% of the hypotheses (no
 guarantee about the truth), and no adaptation runs.
 
-The multiplier is this object's state, behind its own lock: the predict stage reads it, the scorer
-feeds it, neither writes into the other.
+The safety net (``safety_net``): the published centre is ``share * mean + (1 - share) * last``, the
+hypotheses' mean pulled toward the person's last observed pose (standing still), with one ``share`` in
+[0, 1] per future frame learned from the scored predictions: the least-squares weight of the model's move
+``mean - last`` against the true move ``truth - last``, over exponentially forgotten sums (``memory``
+scored predictions). Where the model's mean has been further from the truth than the last pose, the share
+falls and the centre moves toward that pose; the radius is then recalibrated around the centre that was
+published, since the multiplier above adapts to the misses of that centre. Until ``min_scored``
+predictions are scored the share is 1 (the model's mean).
+
+The multiplier and the share are this object's state, behind its own lock: the predict stage reads them,
+the scorer feeds them, neither writes into the other.
 """
 
 from __future__ import annotations
@@ -24,17 +33,24 @@ import numpy as np
 from edge.model.calibration import Calibration, spread
 
 MAX_LOG_MULTIPLIER = np.log(20.0)  # the adaptation never takes the radius beyond 20x or below 1/20 of its fit
+SHARE_HORIZONS_S = (0.5, 1.0, 1.5, 2.0)  # where the status reads the multiplier and the model's share
 
 
 class Envelope:
     def __init__(self, calibration: Calibration | None, frames: int, mode: str = "joint", online: bool = True,
-                 rate: float = 0.03, initial_scale: float = 1.0):
+                 rate: float = 0.03, initial_scale: float = 1.0, safety_net: bool = True, memory: int = 300,
+                 min_scored: int = 20):
         self.calibration, self.mode, self.rate = calibration, mode, rate
         self.online = online and calibration is not None
         self.coverage = calibration.coverage if calibration else None
         self._log = np.full(frames, np.log(initial_scale), np.float64)
         self._lock = threading.Lock()
         self.updates = 0
+        self.safety_net, self.min_scored = safety_net, min_scored
+        self._forget = 1.0 - 1.0 / memory
+        self._moves = np.zeros((2, frames), np.float64)  # forgotten sums of <model move, true move>, |model move|^2
+        self._share = np.ones(frames, np.float32)
+        self.centre_updates = 0
 
     @property
     def guarantee(self) -> str:
@@ -49,19 +65,48 @@ class Envelope:
         with self._lock:
             return np.exp(self._log)
 
+    def share(self) -> np.ndarray:
+        """``[F]`` how much of the published centre is the model's mean (1: all; 0: the last observed pose)."""
+        with self._lock:
+            return self._share.copy()
+
     def __call__(self, hypotheses: np.ndarray, observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``[B, K, F, J, 3]`` (and the ``[B, H, J, 3]`` observed windows) -> (mean ``[B, F, J, 3]``, radius
+        """``[B, K, F, J, 3]`` (and the ``[B, H, J, 3]`` observed windows) -> (centre ``[B, F, J, 3]``, radius
         ``[B, F, J]``)."""
         return self.of_spread(*spread(hypotheses), observed)
 
-    def of_spread(self, mean: np.ndarray, spread_: np.ndarray,
-                  observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def of_spread(self, mean: np.ndarray, spread_: np.ndarray, observed: np.ndarray | None = None,
+                  last: np.ndarray | None = None, share: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The same from the hypotheses' mean and spread (:func:`~edge.model.calibration.spread`), computed where
         the hypotheses were (the model's process), and the observed windows (the calibration's motion term;
-        without them, none)."""
+        without them, none). ``last`` ``[B, J, 3]``: the newest observed poses in the frame of ``mean`` (default:
+        the observed windows' last frames); ``share`` ``[F]``: the model's share of the centre (default: this
+        envelope's now). Without the safety net, or without a last pose, the centre is the mean."""
+        if last is None and observed is not None:
+            last = observed[:, -1]
+        centre = mean
+        if self.safety_net and last is not None:
+            w = (self.share() if share is None else np.asarray(share, np.float32))[:, None, None]
+            centre = w * mean + (1.0 - w) * np.asarray(last, mean.dtype)[:, None]
         if self.calibration is None:
-            return mean, spread_
-        return mean, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32), observed)
+            return centre, spread_
+        return centre, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32), observed)
+
+    def learn_centre(self, mean: np.ndarray, last: np.ndarray, truth: np.ndarray) -> None:
+        """One scored prediction: its hypotheses' mean ``[F, J, 3]``, the last observed pose ``[J, 3]`` and the
+        truth ``[F, J, 3]``, all in one frame (see the module's docstring)."""
+        if not self.safety_net:
+            return
+        move = np.asarray(mean, np.float64) - last
+        true_move = np.asarray(truth, np.float64) - last
+        sums = np.stack([(move * true_move).sum((-1, -2)), (move * move).sum((-1, -2))])
+        with self._lock:
+            self._moves *= self._forget
+            self._moves += sums
+            self.centre_updates += 1
+            if self.centre_updates >= self.min_scored:
+                fit = self._moves[0] / np.maximum(self._moves[1], 1e-12)
+                self._share = np.clip(fit, 0.0, 1.0).astype(np.float32)
 
     def inside(self, mean: np.ndarray, radius: np.ndarray, truth: np.ndarray) -> np.ndarray:
         """``[F, J]``: which true joint positions lie in the ball."""
@@ -81,9 +126,13 @@ class Envelope:
             self.updates += 1
 
     def state(self, step_s: float) -> dict:
-        """For the status: the mode, the promise and the multiplier at 0.5/1/1.5/2 s."""
-        m = self.multiplier()
-        at = {s: int(round(s / step_s)) - 1 for s in (0.5, 1.0, 1.5, 2.0)}
+        """For the status: the mode, the promise, the multiplier and the model's share of the centre at
+        0.5/1/1.5/2 s."""
+        m, w = self.multiplier(), self.share()
+        at = {f"{s:g}s": int(round(s / step_s)) - 1 for s in SHARE_HORIZONS_S}
+        at = {s: i for s, i in at.items() if 0 <= i < len(m)}
         return {"mode": self.mode if self.calibration else "hypotheses", "coverage_target": self.coverage,
                 "online": self.online, "updates": self.updates,
-                "multiplier": {f"{s:g}s": round(float(m[i]), 4) for s, i in at.items() if 0 <= i < len(m)}}
+                "multiplier": {s: round(float(m[i]), 4) for s, i in at.items()},
+                "safety_net": self.safety_net, "centre_updates": self.centre_updates,
+                "model_share": {s: round(float(w[i]), 4) for s, i in at.items()}}

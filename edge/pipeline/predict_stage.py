@@ -75,6 +75,7 @@ class PredictionResult:
     radius90: np.ndarray  # [F, J] the envelope's radius (see edge.pipeline.envelope)
     compute_s: float
     observed_last: np.ndarray | None = None  # [J, 3] model frame: the newest observed pose
+    centre_share: np.ndarray | None = None  # [F] the model's share of ``mean`` (the rest: ``observed_last``)
 
 
 class PredictStage:
@@ -141,7 +142,7 @@ class PredictStage:
             raise
         try:
             envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
-                                p.envelope_scale)
+                                p.envelope_scale, p.safety_net, p.safety_net_memory)
             stage = cls(ckpt, sampling, model, p.hypotheses,
                         CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), model_id,
                         min(p.max_batch_tracks, cfg.filter.max_tracks), envelope, own)
@@ -184,11 +185,13 @@ class PredictStage:
         shift = np.array([j.shift for j in jobs]) if warm else 0
         hyps, mean, spread_ = self.model(observed, self.hypotheses, previous, shift)
         cell = self.rotation.to_cell(hyps)
+        share = self.envelope.share()  # the one the scorer is told, whatever the envelope learns meanwhile
         # distances (and the observed speed) do not turn
-        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed)
+        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed,
+                                               self.rotation.to_cell(observed[:, -1]), share)
         dt = time.perf_counter() - t0
-        return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1])
-                for i, j in enumerate(jobs)]
+        return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1],
+                                 share) for i, j in enumerate(jobs)]
 
     def close(self) -> None:
         """Unload the model (and end its process if it was this stage's own); the envelope and the metadata

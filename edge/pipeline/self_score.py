@@ -3,9 +3,11 @@
 The predict loop hands each prediction over (:meth:`SelfScorer.submit`); once its track's filtered
 frames cover the whole horizon, the scorer resamples them at the prediction's future frame times and
 scores it as ``trainer eval`` scores a window: ADE, FDE and ADE-M (median of K) of the root-relative
-pose, zero velocity's ADE and FDE on the same window, and the coverage of the true joint positions by
-the envelope that was published (each joint, and the whole body at once). Each scored prediction also
-feeds the envelope's online recalibration. Figures are kept per track and for the cell, over the last
+pose, zero velocity's ADE and FDE on the same window, the coverage of the true joint positions by
+the envelope that was published (each joint, and the whole body at once; over the whole horizon and at
+0.5, 1 and 2 s), and the coverage by a ball of the same radii around the last observed pose (standing
+still), with the distance of the published centre and of that pose from the truth. Each scored
+prediction also feeds the envelope's online recalibration and its safety net. Figures are kept per track and for the cell, over the last
 ``window_s`` seconds and the whole session; a prediction whose track resets or expires before its
 truth is complete is counted as unscored. The truth is the filtered motion, not the raw frames.
 """
@@ -23,7 +25,9 @@ import torch
 from edge.pipeline.envelope import Envelope
 from edge.model.motion import pose_features
 
-FIELDS = ("ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde", "coverage", "body_coverage")
+COVERAGE_HORIZONS_S = (0.5, 1.0, 2.0)  # those within the model's horizon get fields of their own
+FIELDS = ("ade", "fde", "ade_median", "zero_velocity_ade", "zero_velocity_fde", "coverage", "body_coverage",
+          "still_coverage", "centre_error", "still_error")
 MAX_PENDING_PER_TRACK = 256  # 25 s of predictions at 10/s: beyond that the input has stalled
 
 TruthFn = Callable[[str, np.ndarray], "np.ndarray | None"]  # (track, capture times [F]) -> [F, J, 3] or None
@@ -36,6 +40,7 @@ class _Pending:
     # torch converts ~40x faster than numpy, which took ~1.7 ms per person in the predict thread)
     radius: np.ndarray  # [F, J] as published
     last: np.ndarray  # [J, 3] the newest observed pose (zero velocity's prediction)
+    share: np.ndarray | None  # [F] the model's share of the published centre (None: all of it)
 
 
 class SelfScorer:
@@ -44,6 +49,10 @@ class SelfScorer:
         self.horizon, self.step, self.window_s = horizon, step_s, window_s
         self._envelope = (lambda: envelope) if isinstance(envelope, Envelope) else envelope
         self._offsets = (np.arange(horizon) + 1) * step_s
+        at = {f"{s:g}s": int(round(s / step_s)) - 1 for s in COVERAGE_HORIZONS_S}
+        at = {s: i for s, i in at.items() if 0 <= i < horizon}
+        self._at = list(at.values())
+        self.fields = FIELDS + tuple(f"{name}_{s}" for name in ("coverage", "still_coverage") for s in at)
         self._pending: dict[str, collections.deque[_Pending]] = {}
         self._recent: collections.deque[tuple[float, str, np.ndarray]] = collections.deque()
         self._session: dict[str, list] = {}  # track (or "" for the cell) -> [sum of FIELDS, count]
@@ -59,7 +68,7 @@ class SelfScorer:
                     q.popleft()
                     self.unscored += 1
                 half = torch.from_numpy(np.ascontiguousarray(r.model_frame, np.float32)).to(torch.float16)
-                q.append(_Pending(r.stamp, half, r.radius90, r.observed_last))
+                q.append(_Pending(r.stamp, half, r.radius90, r.observed_last, r.centre_share))
 
     def on_track_event(self, event: str, track_id: str) -> None:
         if event in ("reset", "expired"):  # the truth of what is pending will never be complete
@@ -91,7 +100,7 @@ class SelfScorer:
                 k, values = row
                 self._recent.append((wall, k, values))
                 for key in (k, ""):
-                    acc = self._session.setdefault(key, [np.zeros(len(FIELDS)), 0])
+                    acc = self._session.setdefault(key, [np.zeros(len(self.fields)), 0])
                     acc[0] += values
                     acc[1] += 1
             while self._recent and self._recent[0][0] < wall - self.window_s:
@@ -108,10 +117,20 @@ class SelfScorer:
         final = dist[:, -1].numpy()
         zero = np.linalg.norm(pose_features(p.last) - true_pose, axis=-1)  # [F]
         envelope = self.envelope
-        inside = envelope.inside(hyps.mean(0).numpy(), p.radius, future)  # [F, J]
+        mean = hyps.mean(0).numpy()
+        centre = mean
+        if p.share is not None:  # the centre that was published (the safety net's share of the model's mean)
+            w = p.share[:, None, None]
+            centre = w * mean + (1.0 - w) * p.last
+        inside = envelope.inside(centre, p.radius, future)  # [F, J]
         envelope.update(envelope.miss(inside))
+        envelope.learn_centre(mean, p.last, future)
+        still = np.linalg.norm(future - p.last, axis=-1)  # [F, J]
+        still_inside = still <= p.radius
         return np.array([ade_k.min(), final.min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),
-                         zero[-1], inside.mean(), inside.all(-1).mean()])
+                         zero[-1], inside.mean(), inside.all(-1).mean(), still_inside.mean(),
+                         np.linalg.norm(future - centre, axis=-1).mean(), still.mean(),
+                         *inside[self._at].mean(-1), *still_inside[self._at].mean(-1)])
 
     @property
     def envelope(self) -> Envelope:
@@ -122,7 +141,7 @@ class SelfScorer:
         def figures(values: np.ndarray | None, n: int) -> dict:
             out = {"scored": n}
             out |= {f: (None if values is None else round(float(v), 4)) for f, v in
-                    zip(FIELDS, values if values is not None else [None] * len(FIELDS))}
+                    zip(self.fields, values if values is not None else [None] * len(self.fields))}
             return out
 
         with self._lock:

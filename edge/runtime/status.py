@@ -181,9 +181,11 @@ class Status:
         if not live.get("scored"):
             return ""
         ade, zero, cover = live["ade"], live["zero_velocity_ade"], live["coverage"]
-        target = (s.get("envelope") or {}).get("coverage_target")
+        envelope = s.get("envelope") or {}
+        target, share = envelope.get("coverage_target"), (envelope.get("model_share") or {}).get("1s")
         return (f"ADE {ade:.3f} vs still {zero:.3f} ({(ade / zero - 1) * 100:+.0f}%) | cover {cover:.2f}"
-                f"{f'/{target:.2f}' if target else ''} | ")
+                f"{f'/{target:.2f}' if target else ''} (still {live['still_coverage']:.2f})"
+                f"{f' model {share:.0%} at 1 s' if envelope.get('safety_net') and share is not None else ''} | ")
 
 
 class EscapingFormatter(logging.Formatter):

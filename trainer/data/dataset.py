@@ -7,6 +7,7 @@ An ``.npz`` whose ``positions_3d`` maps subject -> clip -> ``[T, J, 3]`` metres,
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from dataclasses import dataclass, field
@@ -171,12 +172,111 @@ def change_speed(windows: np.ndarray, frames: int, rng: np.random.Generator, spe
     return (1 - w) * windows[rows, i] + w * windows[rows, i + 1]
 
 
+NOISE_FRAMES = 3.0  # time constant (frames) of the observation noise's smoothing
+
+
+@functools.lru_cache(maxsize=16)
+def _bone_paths(parents: tuple[int, ...]) -> np.ndarray:
+    """``[J, J - 1]``: 1 where bone ``i`` (to joint ``i + 1``) lies on the path from the root to joint ``j``."""
+    paths = np.zeros((len(parents), len(parents) - 1), np.float32)
+    for j in range(1, len(parents)):
+        i = j
+        while i > 0:
+            paths[j, i - 1] = 1.0
+            i = parents[i]
+    return paths
+
+
+def scale_bones(windows: np.ndarray, skeleton: Skeleton, factor: np.ndarray) -> np.ndarray:
+    """``[B, N, J, 3]`` windows with the bone to each non-root joint scaled by ``factor`` ``[B, J - 1]``, each bone
+    keeping its direction: every frame rebuilt from its root along the tree (one product with the tree's path
+    matrix); the root trajectory is unchanged."""
+    parents = skeleton.parents
+    bones = (windows[..., 1:, :] - windows[..., list(parents[1:]), :]) * factor[:, None, :, None]
+    return windows[..., :1, :] + _bone_paths(parents) @ bones
+
+
+def bone_factors(skeleton: Skeleton, rng: np.random.Generator, windows: int, bones: float) -> np.ndarray:
+    """``[windows, J - 1]`` random factors in ``[1 - bones, 1 + bones]``, one per bone, a left/right twin's the
+    same as its twin's."""
+    drawn = rng.uniform(1 - bones, 1 + bones, (windows, skeleton.joints - 1)).astype(np.float32)
+    twin = skeleton.mirror_permutation()
+    return drawn[:, np.minimum(np.arange(1, skeleton.joints), twin[1:]) - 1]
+
+
+def tilt_windows(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, tilt: float) -> np.ndarray:
+    """Each window rotated by a random angle in ``[-tilt, tilt]`` degrees about a random horizontal axis through
+    its first frame's root (Rodrigues' formula)."""
+    b = len(windows)
+    angle = np.deg2rad(rng.uniform(-tilt, tilt, b))
+    azimuth = rng.uniform(0, 2 * np.pi, b)
+    up = skeleton.up_index
+    h1, h2 = [a for a in range(3) if a != up]
+    u = np.zeros((b, 3))
+    u[:, h1], u[:, h2] = np.cos(azimuth), np.sin(azimuth)
+    cross = np.zeros((b, 3, 3))  # [u]_x
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
+    cross -= cross.transpose(0, 2, 1)
+    c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
+    R = (c * np.eye(3) + s * cross + (1 - c) * u[:, :, None] * u[:, None, :]).astype(np.float32)
+    root = windows[:, :1, :1]
+    return root + ((windows - root).reshape(b, -1, 3) @ R.transpose(0, 2, 1)).reshape(windows.shape)
+
+
+def smoothed_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> np.ndarray:
+    """``[B, H, J, 3]`` noise smoothed in time as a filter's residual: per coordinate a stationary first-order
+    autoregressive process ``e[t] = a e[t - 1] + sqrt(1 - a^2) sigma w[t]``, ``a = exp(-1 / NOISE_FRAMES)``,
+    ``e[0] = sigma w[0]``, ``w`` white unit gaussian (exponentially smoothed white noise, rescaled): standard
+    deviation ``sigma`` at every frame, correlation ``a^k`` between frames ``k`` apart."""
+    b, h = shape[:2]
+    a = np.exp(-1.0 / NOISE_FRAMES)
+    t = np.arange(h)
+    lag = t[:, None] - t[None]
+    gain = np.where(t == 0, 1.0, np.sqrt(1 - a * a))[None]
+    kernel = np.where(lag >= 0, a ** np.maximum(lag, 0), 0.0) * gain  # [H, H], e = kernel @ w
+    w = rng.standard_normal((b, h, int(np.prod(shape[2:]))))
+    return (sigma * kernel @ w).astype(np.float32).reshape(shape)
+
+
+def drop_joints_window(windows: np.ndarray, rng: np.random.Generator, observed: int, drop: float) -> np.ndarray:
+    """With probability ``drop`` per window, one random non-root joint is missing for its last ``n`` observed
+    frames (``n`` uniform in ``1 .. observed // 2``), filled as the edge's filter coasts: on at the velocity of
+    its last two seen frames. In place; returns ``windows``."""
+    b, _, joints = windows.shape[:3]
+    hit = rng.random(b) < drop
+    joint = rng.integers(1, joints, b)
+    n = rng.integers(1, observed // 2 + 1, b)
+    rows = np.flatnonzero(hit)
+    if not len(rows):
+        return windows
+    joint, seen = joint[rows], observed - n[rows] - 1  # the last seen frame
+    last = windows[rows, seen, joint]  # [R, 3]
+    velocity = last - windows[rows, seen - 1, joint]
+    t = np.arange(observed)
+    k = t[None] - seen[:, None]  # [R, observed] frames since the last seen one
+    track = windows[rows[:, None], t[None], joint[:, None]]  # [R, observed, 3]
+    fill = last[:, None] + k[..., None].astype(np.float32) * velocity[:, None]
+    windows[rows[:, None], t[None], joint[:, None]] = np.where((k > 0)[..., None], fill, track)
+    return windows
+
+
 def augment(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, rotate: bool = True,
-            mirror: bool = True, scale: float = 0.0, speed: float = 0.0, frames: int | None = None) -> np.ndarray:
+            mirror: bool = True, scale: float = 0.0, speed: float = 0.0, frames: int | None = None, *,
+            bones: float = 0.0, tilt: float = 0.0, observation_noise: float = 0.0, drop_joints: float = 0.0,
+            observed: int | None = None) -> np.ndarray:
     """Per window: a random playback speed in ``[1 - speed, 1 + speed]`` (then cut to ``frames``), body size
     scaled by a random factor in ``[1 - scale, 1 + scale]`` about the first frame's root (taller or smaller
     people, every bone and step in proportion), left-right mirroring and rotation about the up axis;
-    ``[B, N, J, 3]``."""
+    ``[B, N, J, 3]``.
+
+    Then, each off at 0 (no random numbers drawn, the above unchanged): ``bones``, every bone's length scaled by
+    its own factor in ``[1 - bones, 1 + bones]`` (left/right twins alike, directions and the root trajectory
+    kept: other proportions); ``tilt``, a rotation by an angle in ``[-tilt, tilt]`` degrees about a random
+    horizontal axis through the first frame's root (a tilted camera or floor); ``observation_noise``, a filter's
+    residual of that standard deviation in metres on the first ``observed`` frames only (:func:`smoothed_noise`:
+    white noise smoothed over ``NOISE_FRAMES`` frames); ``drop_joints``, the probability that one non-root joint
+    coasts at constant velocity over its last observed frames (:func:`drop_joints_window`).
+    """
     frames = frames or windows.shape[1]
     out = change_speed(windows, frames, rng, speed) if speed > 0 or windows.shape[1] != frames else windows.copy()
     b = len(out)
@@ -199,6 +299,16 @@ def augment(windows: np.ndarray, skeleton: Skeleton, rng: np.random.Generator, r
         a, bb = out[..., h1].copy(), out[..., h2].copy()
         out[..., h1] = c * a - s * bb
         out[..., h2] = s * a + c * bb
+    if (observation_noise > 0 or drop_joints > 0) and not (observed and 3 <= observed <= frames):
+        raise ValueError(f"observation_noise and drop_joints need observed in [3, {frames}], got {observed}")
+    if bones > 0:
+        out = scale_bones(out, skeleton, bone_factors(skeleton, rng, b, bones))
+    if tilt > 0:
+        out = tilt_windows(out, skeleton, rng, tilt)
+    if observation_noise > 0:
+        out[:, :observed] += smoothed_noise(rng, out[:, :observed].shape, observation_noise)
+    if drop_joints > 0:
+        out = drop_joints_window(out, rng, observed, drop_joints)
     return out
 
 

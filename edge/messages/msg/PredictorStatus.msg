@@ -24,8 +24,11 @@ uint32 recording_channels     # MCAP channels of the open segment
 string envelope_mode          # joint, body, or hypotheses (uncalibrated)
 float32 coverage_target       # the probability radius90 promises (NaN: uncalibrated)
 float32[] envelope_multiplier # the online recalibration's factor at 0.5, 1, 1.5 and 2 s
+float32[] envelope_model_share # the safety net: the model's share of the envelope's centre at 0.5, 1,
+                              # 1.5 and 2 s (1: the hypotheses' mean; 0: the last observed pose)
 float32 coverage_last_minute  # fraction of true joint positions inside radius90, predictions scored in the last minute
 float32 body_coverage_last_minute  # fraction of future frames with every joint inside
+float32 still_coverage_last_minute  # the same radii around the last observed pose (standing still)
 float32 ade_last_minute       # best of K
 float32 fde_last_minute
 float32 ade_median_last_minute  # median of K: a typical hypothesis

@@ -1,0 +1,115 @@
+"""The envelope's safety net alone, with plain arrays: where the model's mean has been further from the truth
+than the last observed pose, the published centre moves toward that pose."""
+
+import numpy as np
+import pytest
+
+from edge.config import ConfigError, load_config
+from edge.pipeline.envelope import Envelope
+from edge.pipeline.predict_stage import PredictionResult
+from edge.pipeline.self_score import SelfScorer
+from tests.test_calibration import fit, synthetic
+
+F, J, K, STEP = 10, 4, 8, 0.1
+
+
+def stream(rng, n, model_gain):
+    """``n`` windows whose true move from the last pose grows with the frame; the model's mean moves
+    ``model_gain[f]`` times as far in the same direction, plus a little noise."""
+    last = rng.normal(0, 1, (n, J, 3))
+    direction = rng.normal(0, 1, (n, 1, J, 3))
+    ramp = np.linspace(0.1, 1.0, F)[None, :, None, None]
+    truth = last[:, None] + ramp * direction + 0.05 * rng.normal(0, 1, (n, F, J, 3))
+    mean = last[:, None] + np.asarray(model_gain)[None, :, None, None] * ramp * direction
+    return mean.astype(np.float32), last.astype(np.float32), truth.astype(np.float32)
+
+
+def test_the_share_is_the_least_squares_weight_of_the_model_move():
+    rng = np.random.default_rng(0)
+    gain = np.linspace(1.0, 4.0, F)  # right at first, four times too far at the end of the horizon
+    env = Envelope(None, F, memory=200, min_scored=20)
+    assert np.all(env.share() == 1.0)
+    mean, last, truth = stream(rng, 400, gain)
+    for m, lst, t in zip(mean, last, truth):
+        env.learn_centre(m, lst, t)
+    share = env.share()
+    np.testing.assert_allclose(share, 1.0 / gain, atol=0.03)  # the weight that puts the centre on the truth
+    assert env.centre_updates == 400
+    # the published centre is that share of the mean, the rest the last pose
+    centre, _ = env.of_spread(mean[:2], np.ones((2, F, J), np.float32), last=last[:2])
+    w = share[None, :, None, None]
+    np.testing.assert_allclose(centre, w * mean[:2] + (1 - w) * last[:2, None], atol=1e-6)
+    far = np.linalg.norm(mean[-50:] - truth[-50:], axis=-1).mean()
+    near = np.linalg.norm(w * mean[-50:] + (1 - w) * last[-50:, None] - truth[-50:], axis=-1).mean()
+    assert near < 0.5 * far
+
+
+@pytest.mark.parametrize("gain, expected", [(-1.0, 0.0), (2.0, 0.5)])
+def test_a_model_worse_than_standing_still_hands_the_centre_to_the_last_pose(gain, expected):
+    rng = np.random.default_rng(1)
+    env = Envelope(None, F)
+    for m, lst, t in zip(*stream(rng, 300, np.full(F, gain))):
+        env.learn_centre(m, lst, t)
+    np.testing.assert_allclose(env.share(), expected, atol=0.05)
+
+
+def test_the_share_waits_for_enough_scored_predictions_and_forgets_old_ones():
+    rng = np.random.default_rng(2)
+    env = Envelope(None, F, memory=50, min_scored=20)
+    for m, lst, t in zip(*stream(rng, 19, np.full(F, -1.0))):
+        env.learn_centre(m, lst, t)
+    assert np.all(env.share() == 1.0)  # 19 scored: not yet
+    for m, lst, t in zip(*stream(rng, 100, np.full(F, -1.0))):
+        env.learn_centre(m, lst, t)
+    assert env.share().max() < 0.05
+    for m, lst, t in zip(*stream(rng, 400, np.ones(F))):  # the cell changed: the model is right again
+        env.learn_centre(m, lst, t)
+    assert env.share().min() > 0.95
+
+
+def test_without_the_safety_net_the_centre_is_the_mean():
+    rng = np.random.default_rng(3)
+    env = Envelope(None, F, safety_net=False)
+    mean, last, truth = stream(rng, 100, np.full(F, -1.0))
+    for m, lst, t in zip(mean, last, truth):
+        env.learn_centre(m, lst, t)
+    assert np.all(env.share() == 1.0) and env.centre_updates == 0
+    centre, _ = env.of_spread(mean[:3], np.ones((3, F, J), np.float32), last=last[:3])
+    assert np.array_equal(centre, mean[:3])
+    state = env.state(STEP)
+    assert state["safety_net"] is False and state["model_share"]["0.5s"] == 1.0
+
+
+def test_the_scorer_judges_the_centre_it_published_and_compares_with_standing_still():
+    """The scorer scores the centre that was published (the share at the time), teaches the envelope, and
+    reports the coverage of a ball of the same radii around the last pose, over the horizon and at 0.5 s."""
+    rng = np.random.default_rng(4)
+    cal = fit(*synthetic(rng, 500, frames=F, joints=J, k=K))
+    env = Envelope(cal, F, min_scored=1)
+    scorer = SelfScorer(F, STEP, env)
+    assert "coverage_0.5s" in scorer.fields and "still_coverage_0.5s" in scorer.fields
+    assert "coverage_2s" not in scorer.fields  # beyond this model's horizon of 1 s
+    mean, last, truth = stream(rng, 1, np.full(F, -1.0))
+    hyps = mean + 0.01 * rng.normal(0, 1, (1, K, F, J, 3)).astype(np.float32)
+    radius = np.full((F, J), 0.3, np.float32)
+    share = np.full(F, 0.25, np.float32)
+    scorer.submit([PredictionResult("a", 1.0, hyps[0], hyps[0], mean[0], radius, 0.01, last[0], share)])
+    assert scorer.score(lambda track, times: truth[0], {"a": 3.0}, wall=10.0) == 1
+    published = 0.25 * hyps[0].mean(0) + 0.75 * last[0]
+    row = scorer.snapshot(10.0)["last_window"]
+    close = lambda x: pytest.approx(float(x), abs=3e-3)  # noqa: E731  (pending hypotheses are kept in float16)
+    assert row["coverage"] == close((np.linalg.norm(truth[0] - published, axis=-1) <= radius).mean())
+    still = np.linalg.norm(truth[0] - last[0], axis=-1)
+    assert row["still_coverage"] == close((still <= radius).mean())
+    assert row["still_coverage_0.5s"] == close((still[4] <= radius[4]).mean())
+    assert row["centre_error"] == close(np.linalg.norm(truth[0] - published, axis=-1).mean())
+    assert row["still_error"] == close(still.mean())
+    assert env.centre_updates == 1 and env.share().max() < 0.1  # it learned from the model's own mean
+
+
+def test_the_cell_config_checks_the_safety_net_memory(tmp_path):
+    cfg = tmp_path / "cell.yaml"
+    cfg.write_text("predictor: {safety_net_memory: 3}\n")
+    with pytest.raises(ConfigError, match="safety_net_memory") as err:
+        load_config(cfg)
+    assert str(cfg) in str(err.value) or cfg.name in str(err.value)
