@@ -35,10 +35,10 @@ import yaml
 from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port
 
 PY = sys.executable
-# The student the adaptation starts from and is gated against: the leave-subjects-out one (fold 0), whose
-# teacher held out the CMU people the gate's CMU part is scored on (the shipped default trained on them).
-SHIPPED = ROOT / "edge" / "assets" / "crossfit" / "fold0-student-2block.safetensors"
-TEACHER = ROOT / "edge" / "assets" / "crossfit" / "fold0-teacher.safetensors"
+# The student the adaptation starts from and is gated against: the shipped default, whose teacher held out the
+# CMU people the gate's CMU part is scored on (leave-subjects-out).
+SHIPPED = ROOT / "edge" / "assets" / "transfusion-cmu.safetensors"
+TEACHER = ROOT / "edge" / "assets" / "transfusion-cmu-teacher.safetensors"
 
 
 def step(name: str, done: Path, fresh: bool) -> bool:

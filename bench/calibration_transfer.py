@@ -1,7 +1,7 @@
 """Does a calibration fitted on some people hold on others? The choice of the envelope's motion term and of
 how the calibration people are weighed.
 
-    .venv/bin/python -m bench.calibration_transfer [--checkpoint edge/assets/crossfit/fold0-student-2block.safetensors]
+    .venv/bin/python -m bench.calibration_transfer [--checkpoint edge/assets/transfusion-cmu.safetensors]
         [--cross-fit runs/fold1/student-shallow/model.safetensors ...] [--data ../shared/data/cmu/clips.npz]
         [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--leave-one-out] [--json out.json]
 
@@ -53,8 +53,8 @@ def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray, people: np.nd
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/crossfit/fold0-student-2block.safetensors"),
-                   help="a model that held people out (the shipped default held nobody out: fold 0's student)")
+    p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"),
+                   help="a model that held people out (the shipped default holds out S08, S16 and S60)")
     p.add_argument("--cross-fit", nargs="*", default=[], metavar="CHECKPOINT",
                    help="the same recipe with other people held out: their people, scored by that model, join")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))

@@ -3,6 +3,8 @@ processes of their own."""
 
 from __future__ import annotations
 
+import os
+import platform
 import socket
 import subprocess
 import sys
@@ -41,3 +43,16 @@ def wait_alive(session, key: str, timeout: float = 120.0) -> bool:
         if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
             return True
     return False
+
+
+def machine() -> dict:
+    """The commit (and whether the work tree differs from it) and the machine the numbers come from."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], check=False, cwd=ROOT, capture_output=True, text=True).stdout.strip()
+
+    info = Path("/proc/cpuinfo")
+    names = [line.split(":", 1)[1].strip() for line in (info.read_text().splitlines() if info.exists() else [])
+             if line.startswith("model name")]
+    return {"commit": git("rev-parse", "--short", "HEAD"), "uncommitted_changes": bool(git("status", "--porcelain")),
+            "cpu": names[0] if names else platform.processor(), "cpu_count": os.cpu_count(),
+            "platform": platform.platform()}

@@ -4,7 +4,7 @@ held-out people (leave-subjects-out: whole training subjects held out by ``data.
 ``trainer eval --subjects validation``) and another lab's motion (``--other``, evaluation only, never
 trained on), each beside zero velocity and constant velocity on the same windows, at each sampling
 temperature. A choice that helps one lab and hurts the other is not a win: each variant gets a verdict on
-both against the baseline run of the same length (and, for those built on the residual target, against it).
+both against the baseline run of the same length.
 Existing checkpoints (``--checkpoints NAME=PATH``) are scored the same way without training.
 
     .venv/bin/python -m bench.generalisation --iterations 3000 --temperatures 0.8 0.5 \
@@ -20,8 +20,6 @@ import argparse
 import hashlib
 import json
 import logging
-import os
-import platform
 import re
 import subprocess
 import sys
@@ -30,7 +28,8 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench.cells import ROOT, machine
+
 SHARED = ROOT.parent / "shared" / "data"
 PY = sys.executable
 log = logging.getLogger("bench.generalisation")
@@ -40,8 +39,7 @@ log = logging.getLogger("bench.generalisation")
 VALIDATION_SUBJECTS = ["S08", "S16", "S60"]
 EXTRA_SUBJECTS = ["S10", "S11", "S14"]  # cmu-extra's training subjects (its test subject S13 is CMU's too)
 EXTRA = "extra"  # data.mix: the cmu-extra mix (its path is --extra)
-RESIDUAL = {"model": {"target": "residual"}}
-BONES = {"optim": {"bones": 0.3}}
+BONES = {"optim": {"bones": 0.3}, "model": {"proportions": "own"}}  # canonical proportions would undo them
 NOISE = {"optim": {"observation_noise": 0.01, "drop_joints": 0.3}}
 MIX = {"data": {"mix": EXTRA}}
 
@@ -55,31 +53,27 @@ def stack(*parts: dict) -> dict:
     return out
 
 
-# each variant is the shipped recipe with these data / model / optim keys changed: the augmentations, the
-# recipe's own choices one at a time (its ablation, on validation subjects, not test windows), then the
-# residual target and what is tried on top of it
+# each variant is the shipped recipe (the residual target, canonical proportions) with these data / model /
+# optim keys changed: the recipe's own choices one at a time (its ablation, on validation subjects, not
+# test windows), then what is tried on top of it
 VARIANTS = {
     "baseline": {},
-    "scale 0.1": {"optim": {"scale": 0.1}},
-    "speed 0.2": {"optim": {"speed": 0.2}},
-    "scale 0.1 + speed 0.2": {"optim": {"scale": 0.1, "speed": 0.2}},
+    "target window": {"model": {"target": "window"}},
+    "proportions own": {"model": {"proportions": "own"}},
+    "target window, proportions own": {"model": {"target": "window", "proportions": "own"}},
     "eps prediction": {"model": {"prediction": "eps"}},
     "heading none": {"model": {"heading": "none"}},
-    "target window": {"model": {"target": "window"}},
     "no condition rows": {"model": {"condition_rows": False}},
     "root-relative": {"model": {"coordinates": "root_relative"}},
-    "residual": RESIDUAL,
-    "+extra": stack(RESIDUAL, MIX),
-    "+bones 0.3": stack(RESIDUAL, BONES),
-    "+tilt 5": stack(RESIDUAL, {"optim": {"tilt": 5}}),
-    "+noise": stack(RESIDUAL, NOISE),
-    "+canonical proportions": stack(RESIDUAL, {"model": {"proportions": "canonical"}}),
-    "+scale/speed": stack(RESIDUAL, {"optim": {"scale": 0.1, "speed": 0.2}}),
-    "+depth 2": stack(RESIDUAL, {"model": {"depth": 2}}),
-    "+width 192": stack(RESIDUAL, {"model": {"width": 192}}),
-    "residual+extra+bones+noise": stack(RESIDUAL, MIX, BONES, NOISE),
+    "+extra": MIX,
+    "+bones 0.3": BONES,
+    "+tilt 5": {"optim": {"tilt": 5}},
+    "+noise": NOISE,
+    "+scale/speed": {"optim": {"scale": 0.1, "speed": 0.2}},
+    "+depth 2": {"model": {"depth": 2}},
+    "+width 192": {"model": {"width": 192}},
+    "+extra+noise": stack(MIX, NOISE),
 }
-ON_RESIDUAL = [n for n in VARIANTS if n.startswith(("+", "residual+"))]  # also judged against "residual"
 LABS = ("cmu", "other")
 TABLE = ("ADE", "FDE", "ADE-M", "FDE-M", "E@0.5s-median", "E@1s-median", "E@2s-median")
 KEPT = TABLE + ("MMADE", "MMFDE", "APD", "E@0.5s", "E@1s", "E@2s")  # what the JSON summary keeps of each eval
@@ -289,32 +283,18 @@ def judge(row: dict, ref: dict, temperature: str, tie: float) -> str:
 
 
 def verdicts(rows: dict, args) -> dict:
-    """Each trained variant against the baseline run (and those on the residual target against it too)."""
+    """Each trained variant against the baseline run of the same length."""
     out: dict = {}
     for name in args.variants:
         row = rows.get(name)
         if name == "baseline" or row is None or "error" in row:
             continue
-        for ref_name in ("baseline", "residual") if name in ON_RESIDUAL else ("baseline",):
-            ref = rows.get(ref_name)
-            if ref is None or "error" in ref:
-                continue
-            out.setdefault(name, {})[ref_name] = {t: judge(row, ref, t, args.tie) for t in map("{:g}".format,
-                                                                                             args.temperatures)}
+        ref = rows.get("baseline")
+        if ref is None or "error" in ref:
+            continue
+        out.setdefault(name, {})["baseline"] = {t: judge(row, ref, t, args.tie) for t in map("{:g}".format,
+                                                                                        args.temperatures)}
     return out
-
-
-def machine() -> dict:
-    """The commit (and whether the work tree differs from it) and the machine the numbers come from."""
-    def git(*a: str) -> str:
-        return subprocess.run(["git", *a], check=False, cwd=ROOT, capture_output=True, text=True).stdout.strip()
-
-    info = Path("/proc/cpuinfo")
-    names = [line.split(":", 1)[1].strip() for line in (info.read_text().splitlines() if info.exists() else [])
-             if line.startswith("model name")]
-    return {"commit": git("rev-parse", "--short", "HEAD"), "uncommitted_changes": bool(git("status", "--porcelain")),
-            "cpu": names[0] if names else platform.processor(), "cpu_count": os.cpu_count(),
-            "platform": platform.platform()}
 
 
 def report(rows: dict, judged: dict, args, where: dict) -> None:

@@ -6,11 +6,11 @@ person's last observed pose (standing still).
 
 Each case is one ``edge-predict`` (a subprocess: Zenoh on loopback, the checkpoint, 50 hypotheses at 10/s,
 recording on) with this process as the mocap source, streaming the dataset's clips (its test subjects, in
-the metadata's order, the first ``--minutes`` of them) one after another as one person, 1 s of silence
-between clips (each starts a fresh track). The cases run in turn (``--order``), on the same clips. From
-the live self-score over the whole session it reports, at 0.5, 1 and 2 s and over the horizon: the
-coverage of the truth by the published envelope and by the stand-still ball of the same radii, the
-distance of the published centre and of the last pose from the truth, and the model's share of the
+the metadata's order, every n-th so that ``--minutes`` of them span the dataset) one after another as one
+person, 1 s of silence between clips (each starts a fresh track). The cases run in turn (``--order``), on
+the same clips. From the live self-score over the whole session it reports, at 0.5, 1 and 2 s and over
+the horizon: the coverage of the truth by the published envelope and by the stand-still ball of the same
+radii, the mean radius published, the distance of the published centre and of the last pose from the truth, and the model's share of the
 centre at the end. The truth the live score uses is the filtered frames.
 """
 
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from bench.calibration import stream
-from bench.cells import ROOT, edge_predict, free_port, open_client, wait_alive
+from bench.cells import ROOT, edge_predict, free_port, machine, open_client, wait_alive
 
 HORIZONS = ("0.5s", "1s", "2s")
 
@@ -40,7 +40,7 @@ def run_case(args, safety_net: bool, clips, joints: list[str], rate: float) -> d
 zenoh: {{listen: ["tcp/127.0.0.1:{port}"], cell: net}}
 source: {{kind: zenoh}}
 predictor: {{checkpoint: {Path(args.checkpoint).resolve()}, hypotheses: {args.hypotheses}, rate_hz: 10,
-             safety_net: {str(safety_net).lower()}}}
+             threads: {args.threads}, safety_net: {str(safety_net).lower()}}}
 recording: {{folder: {tmp / 'rec'}}}
 log: {{status_line: false}}
 """)
@@ -66,6 +66,7 @@ log: {{status_line: false}}
             "unscored": health["live_scores"]["unscored"],
             "coverage": {h: s.get(f"coverage_{h}") for h in HORIZONS} | {"all": s["coverage"]},
             "still_coverage": {h: s.get(f"still_coverage_{h}") for h in HORIZONS} | {"all": s["still_coverage"]},
+            "radius": {h: s.get(f"radius_{h}") for h in HORIZONS},
             "centre_error": s["centre_error"], "still_error": s["still_error"],
             "ade": s["ade"], "ade_median": s["ade_median"], "zero_velocity_ade": s["zero_velocity_ade"],
             "model_share_end": health["envelope"]["model_share"],
@@ -74,18 +75,19 @@ log: {{status_line: false}}
 
 
 def pick_clips(path: str, minutes: float):
-    """The dataset's test clips long enough for a scored prediction (2.5 s), in order, up to ``minutes``."""
+    """The dataset's test clips long enough for a scored prediction (2.5 s), every n-th of them in order so that
+    they span the dataset (its subjects and styles alike) and last about ``minutes``."""
     from trainer.data.dataset import load_dataset
 
     data = load_dataset(path)
+    clips = [clip for _, _, clip in data.sequences(data.subjects("test")) if len(clip) >= 125]
+    every = max(1, int(sum(map(len, clips)) / data.rate // (minutes * 60)))
     picked, total = [], 0.0
-    for _, _, clip in data.sequences(data.subjects("test")):
-        if len(clip) < 125:
-            continue
-        picked.append(clip)
-        total += len(clip) / data.rate
+    for clip in clips[::every]:
         if total >= minutes * 60:
             break
+        picked.append(clip)
+        total += len(clip) / data.rate
     return picked, list(data.skeleton.joint_names), data.rate, total
 
 
@@ -95,6 +97,7 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
     p.add_argument("--minutes", type=float, default=5.0, help="of the dataset's test clips, streamed per case")
     p.add_argument("--hypotheses", type=int, default=50)
+    p.add_argument("--threads", type=int, default=2, help="predictor.threads of edge-predict")
     p.add_argument("--order", choices=("on-off", "off-on"), default="off-on")
     p.add_argument("--json")
     args = p.parse_args(argv)
@@ -102,24 +105,24 @@ def main(argv=None) -> int:
     print(f"{len(clips)} clips, {total / 60:.1f} min per case, one person", flush=True)
     cases = [run_case(args, on, clips, joints, rate) for on in ((True, False) if args.order == "on-off"
                                                                  else (False, True))]
-    machine = subprocess.run(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo"], capture_output=True,
-                             text=True).stdout.strip()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip()
-    print(f"\n{Path(args.data).parent.name}, {Path(args.checkpoint).name}, K = {args.hypotheses}, commit {commit}, "
-          f"{machine}")
-    print("| safety net | coverage 0.5 s / 1 s / 2 s / all | stand-still ball, same radii | centre error | "
-          "last pose error | model share 0.5 / 1 / 2 s | scored |")
-    print("|---|---|---|---:|---:|---|---:|")
+    where = machine()
+    print(f"\n{Path(args.data).parent.name}, {Path(args.checkpoint).name}, K = {args.hypotheses}, commit "
+          f"{where['commit']}{' with uncommitted changes' if where['uncommitted_changes'] else ''}, {where['cpu']}, "
+          f"{where['cpu_count']} CPUs")
+    print("| safety net | coverage 0.5 s / 1 s / 2 s / all | stand-still ball, same radii | mean radius (m) | "
+          "centre error | last pose error | model share 0.5 / 1 / 2 s | scored |")
+    print("|---|---|---|---|---:|---:|---|---:|")
     for c in cases:
-        fmt = lambda d: " / ".join("-" if d.get(h) is None else f"{d[h]:.3f}" for h in (*HORIZONS, "all"))  # noqa: E731
+        fmt = lambda d: " / ".join("-" if d.get(h) is None else f"{d[h]:.3f}" for h in (*HORIZONS, "all"))
         share = " / ".join(f"{c['model_share_end'].get(h, float('nan')):.2f}" for h in HORIZONS)
+        radius = " / ".join("-" if c["radius"].get(h) is None else f"{c['radius'][h]:.3f}" for h in HORIZONS)
         print(f"| {'on' if c['safety_net'] else 'off'} | {fmt(c['coverage'])} | {fmt(c['still_coverage'])} | "
+              f"{radius} | "
               f"{c['centre_error']:.3f} | {c['still_error']:.3f} | {share if c['safety_net'] else '-'} | "
               f"{c['scored']} |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"cases": cases, "machine": machine, "commit": commit,
-                                               "data": args.data, "checkpoint": args.checkpoint}, indent=2))
+        Path(args.json).write_text(json.dumps({"cases": cases, "machine": where, "data": args.data,
+                                               "checkpoint": args.checkpoint}, indent=2))
     return 0
 
 

@@ -1,4 +1,4 @@
-# A one-block one-step student (issue 11: a cheaper network for cells with several people):
+# A one-block one-step student  (a cheaper network for cells with several people):
 # trainer distill --config configs/distill-cmu-oneblock.yaml. The teacher's pairs as for the shipped
 # student (configs/distill-cmu.yaml); the student starts from the middle block of the shipped two-block student.
 # Relative paths are relative to this file, except `out`, which is relative to the current directory.

@@ -1,9 +1,10 @@
 # A two-block one-step student for cells with several people (half the network's cost per hypothesis):
-# trainer distill --config configs/distill-cmu-shallow.yaml. The teacher's pairs as for the shipped
-# student (configs/distill-cmu.yaml); the student starts from the shipped student's outer blocks.
+# trainer distill --config configs/distill-cmu-shallow.yaml. The teacher's pairs as for the four-block
+# student (configs/distill-cmu.yaml: copy runs/student/pairs.pt into runs/student-shallow/ first); the
+# student starts from the four-block student's outer blocks.
 # Relative paths are relative to this file, except `out`, which is relative to the current directory.
-teacher: ../edge/assets/crossfit/fold0-teacher.safetensors
-student_init: ../edge/assets/crossfit/fold0-student-4block.safetensors
+teacher: ../runs/cmu/model.safetensors
+student_init: ../runs/student/model.safetensors
 student_depth: 2
 data: ../../shared/data/cmu/clips.npz
 teacher_sampling:

@@ -27,7 +27,8 @@ model:                             # the shipped teacher's shape (configs/train-
   prediction: x0
   coordinates: global
   heading: canonical
-  target: window
+  target: residual
+  proportions: canonical     # the teacher's: a fine-tune keeps its bones
   normalise: features
   condition_normalise: dct
   condition_rows: true

@@ -1,9 +1,9 @@
-# The shipped CMU model: trains on 2 CPU cores in about 46 minutes (19,000 iterations of batch 64 at ~6.9 it/s).
+# The teacher of the leave-subjects-out chain (fold 0): 15,000 iterations of batch 64, about 42 minutes on one core.
 # The data is the shared CMU motion capture in the benchmark layout (clips.npz + meta.json); point
 # data.path at your own copy. Relative paths are relative to this file.
 data:
   path: ../../shared/data/cmu/clips.npz
-  # leave-subjects-out (issue 9): these training subjects are held out whole; the temperature, the
+  # leave-subjects-out: these training subjects are held out whole; the temperature, the
   # recipe's choices, the distillation's stopping and the calibration are all fitted on them, never on the
   # test subjects, and no student trains on them
   validation_subjects: [S08, S16, S60]
@@ -19,13 +19,17 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: window             # diffuse the window itself, as the paper does (beat the residual on the validation subjects)
+  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
+                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
+                             # (bench/generalisation.py, docs/generalisation.md)
+  proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
+                             # skeleton differs): lower error on both labs
   normalise: features
   condition_normalise: dct
   condition_rows: true       # each observation DCT row is added to its motion token as well
 optim:
   batch_size: 64
-  iterations: 19000
+  iterations: 15000
   lr: 3.0e-4
   lr_schedule: cosine
   warmup: 200

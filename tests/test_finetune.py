@@ -120,6 +120,6 @@ def test_the_shipped_recipe_fits_the_shipped_teacher():
     mine = ModelConfig.of(cfg.model, feature_count(len(teacher.skeleton.joint_names), cfg.model.coordinates))
     assert {k: v for k, v in mine.to_dict().items() if k != "dropout"} == \
         {k: v for k, v in teacher.model.to_dict().items() if k != "dropout"}
-    assert (cfg.model.target, cfg.model.heading, cfg.model.coordinates) == (teacher.target, teacher.heading,
-                                                                            teacher.coordinates)
+    assert (cfg.model.target, cfg.model.heading, cfg.model.coordinates, cfg.model.proportions) == \
+        (teacher.target, teacher.heading, teacher.coordinates, teacher.proportions)
     assert [m.weight for m in cfg.data.mix] == [0.75]  # the recipe bench/adaptation.py chose on validation data

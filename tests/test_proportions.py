@@ -116,10 +116,13 @@ def test_canonical_checkpoint_round_trip_and_an_existing_checkpoint_loads_as_own
     assert back.proportions == "canonical" and np.array_equal(back.bone_lengths, CANONICAL)
     save_checkpoint(path, checkpoint(None))
     assert load_checkpoint(path).proportions == "own" and load_checkpoint(path).bone_lengths is None
-    with safe_open(str(SHIPPED_CHECKPOINT), framework="pt") as f:
+    older = SHIPPED_CHECKPOINT.with_name("transfusion-cmu-1block.safetensors")  # the previous recipe's
+    with safe_open(str(older), framework="pt") as f:
         assert "proportions" not in f.metadata()  # written before the option: loads as own
-    shipped = load_checkpoint(SHIPPED_CHECKPOINT)
-    assert shipped.proportions == "own" and shipped.bone_lengths is None
+    old = load_checkpoint(older)
+    assert old.proportions == "own" and old.bone_lengths is None
+    shipped = load_checkpoint(SHIPPED_CHECKPOINT)  # the edge default retargets to the training data's bones
+    assert shipped.proportions == "canonical" and shipped.bone_lengths.shape == (16,)
 
 
 @pytest.mark.parametrize("change, message", [

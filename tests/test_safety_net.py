@@ -17,62 +17,68 @@ def stream(rng, n, model_gain):
     """``n`` windows whose true move from the last pose grows with the frame; the model's mean moves
     ``model_gain[f]`` times as far in the same direction, plus a little noise."""
     last = rng.normal(0, 1, (n, J, 3))
-    direction = rng.normal(0, 1, (n, 1, J, 3))
+    direction = rng.normal(0, 0.1, (n, 1, J, 3))  # moves of a few radii at the end of the horizon
     ramp = np.linspace(0.1, 1.0, F)[None, :, None, None]
-    truth = last[:, None] + ramp * direction + 0.05 * rng.normal(0, 1, (n, F, J, 3))
+    truth = last[:, None] + ramp * direction + 0.02 * rng.normal(0, 1, (n, F, J, 3))
     mean = last[:, None] + np.asarray(model_gain)[None, :, None, None] * ramp * direction
     return mean.astype(np.float32), last.astype(np.float32), truth.astype(np.float32)
 
 
-def test_the_share_is_the_least_squares_weight_of_the_model_move():
+RADIUS = np.full((F, J), 0.06, np.float32)
+
+
+def learn(env, mean, last, truth, radius=RADIUS):
+    for m, lst, t in zip(mean, last, truth):
+        env.learn_centre(m, lst, t, radius)
+
+
+def test_the_share_is_the_centre_that_held_the_truth_most_often():
     rng = np.random.default_rng(0)
     gain = np.linspace(1.0, 4.0, F)  # right at first, four times too far at the end of the horizon
     env = Envelope(None, F, memory=200, min_scored=20)
     assert np.all(env.share() == 1.0)
     mean, last, truth = stream(rng, 400, gain)
-    for m, lst, t in zip(mean, last, truth):
-        env.learn_centre(m, lst, t)
+    learn(env, mean, last, truth)
     share = env.share()
-    np.testing.assert_allclose(share, 1.0 / gain, atol=0.03)  # the weight that puts the centre on the truth
+    assert share[0] == 1.0 and np.all(np.diff(share) <= 0)  # the model's mean where it is right, less further on
+    # the centre nearest the truth holds it most often; where the centres hold it about as often (small moves
+    # early in the horizon), the model's share is kept
+    np.testing.assert_allclose(share[3:], 1.0 / gain[3:], atol=0.1)
+    assert np.all(share >= 1.0 / gain - 0.1) and np.all(share <= 1.0 / gain + 0.2)
     assert env.centre_updates == 400
     # the published centre is that share of the mean, the rest the last pose
     centre, _ = env.of_spread(mean[:2], np.ones((2, F, J), np.float32), last=last[:2])
     w = share[None, :, None, None]
     np.testing.assert_allclose(centre, w * mean[:2] + (1 - w) * last[:2, None], atol=1e-6)
-    far = np.linalg.norm(mean[-50:] - truth[-50:], axis=-1).mean()
-    near = np.linalg.norm(w * mean[-50:] + (1 - w) * last[-50:, None] - truth[-50:], axis=-1).mean()
-    assert near < 0.5 * far
+    held = lambda c: (np.linalg.norm(c - truth[-100:], axis=-1) <= RADIUS).mean()  # noqa: E731
+    assert held(w * mean[-100:] + (1 - w) * last[-100:, None]) > held(mean[-100:]) + 0.2
 
 
-@pytest.mark.parametrize("gain, expected", [(-1.0, 0.0), (2.0, 0.5)])
+@pytest.mark.parametrize("gain, expected", [(-1.0, 0.0), (2.0, 0.5), (1.0, 1.0)])
 def test_a_model_worse_than_standing_still_hands_the_centre_to_the_last_pose(gain, expected):
     rng = np.random.default_rng(1)
     env = Envelope(None, F)
-    for m, lst, t in zip(*stream(rng, 300, np.full(F, gain))):
-        env.learn_centre(m, lst, t)
-    np.testing.assert_allclose(env.share(), expected, atol=0.05)
+    learn(env, *stream(rng, 300, np.full(F, gain)))
+    share = env.share()
+    assert abs(share[-1] - expected) <= 0.1, share  # where the moves are large enough to tell the centres apart
 
 
 def test_the_share_waits_for_enough_scored_predictions_and_forgets_old_ones():
     rng = np.random.default_rng(2)
     env = Envelope(None, F, memory=50, min_scored=20)
-    for m, lst, t in zip(*stream(rng, 19, np.full(F, -1.0))):
-        env.learn_centre(m, lst, t)
+    learn(env, *stream(rng, 19, np.full(F, -1.0)))
     assert np.all(env.share() == 1.0)  # 19 scored: not yet
-    for m, lst, t in zip(*stream(rng, 100, np.full(F, -1.0))):
-        env.learn_centre(m, lst, t)
-    assert env.share().max() < 0.05
-    for m, lst, t in zip(*stream(rng, 400, np.ones(F))):  # the cell changed: the model is right again
-        env.learn_centre(m, lst, t)
-    assert env.share().min() > 0.95
+    learn(env, *stream(rng, 100, np.full(F, -1.0)))
+    assert env.share()[-1] == 0.0
+    learn(env, *stream(rng, 400, np.ones(F)))  # the cell changed: the model is right again
+    assert env.share().min() == 1.0
 
 
 def test_without_the_safety_net_the_centre_is_the_mean():
     rng = np.random.default_rng(3)
     env = Envelope(None, F, safety_net=False)
     mean, last, truth = stream(rng, 100, np.full(F, -1.0))
-    for m, lst, t in zip(mean, last, truth):
-        env.learn_centre(m, lst, t)
+    learn(env, mean, last, truth)
     assert np.all(env.share() == 1.0) and env.centre_updates == 0
     centre, _ = env.of_spread(mean[:3], np.ones((3, F, J), np.float32), last=last[:3])
     assert np.array_equal(centre, mean[:3])
@@ -104,7 +110,7 @@ def test_the_scorer_judges_the_centre_it_published_and_compares_with_standing_st
     assert row["still_coverage_0.5s"] == close((still[4] <= radius[4]).mean())
     assert row["centre_error"] == close(np.linalg.norm(truth[0] - published, axis=-1).mean())
     assert row["still_error"] == close(still.mean())
-    assert env.centre_updates == 1 and env.share().max() < 0.1  # it learned from the model's own mean
+    assert env.centre_updates == 1 and env.share()[-1] < 0.5  # it learned from the model's own mean
 
 
 def test_the_cell_config_checks_the_safety_net_memory(tmp_path):

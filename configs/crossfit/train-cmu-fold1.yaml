@@ -1,4 +1,4 @@
-# Cross-fitting fold 1 (issue 9): the teacher's recipe (configs/train-cmu.yaml) with other people held out, so
+# Cross-fitting fold 1: the teacher's recipe (configs/train-cmu.yaml) with other people held out, so
 # that the shipped envelope is calibrated on more people than the shipped teacher leaves out (bench and README:
 # "An envelope a planner can trust"). The held-out people were drawn by a rule, not chosen: the 14 subjects the
 # shipped teacher trains on, shuffled by numpy's default_rng(1), taken in that order until they hold 20% of the
@@ -20,13 +20,17 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: window             # diffuse the window itself, as the paper does (beat the residual on the validation subjects)
+  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
+                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
+                             # (bench/generalisation.py, docs/generalisation.md)
+  proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
+                             # skeleton differs): lower error on both labs
   normalise: features
   condition_normalise: dct
   condition_rows: true       # each observation DCT row is added to its motion token as well
 optim:
   batch_size: 64
-  iterations: 19000
+  iterations: 15000
   lr: 3.0e-4
   lr_schedule: cosine
   warmup: 200

@@ -1,4 +1,4 @@
-# Cross-fitting fold 2 (issue 9): the teacher's recipe (configs/train-cmu.yaml) with the remaining training people
+# Cross-fitting fold 2: the teacher's recipe (configs/train-cmu.yaml) with the remaining training people
 # held out: the nine that neither fold 0 (S08, S16, S60) nor fold 1 (S03, S14, S38, S43, S61) holds out, so that
 # with the three folds every training person is scored by a model that never saw them (a full cross-conformal
 # partition, decided by that rule, not chosen). They hold 35% of the training frames, most of it S01's varied
@@ -20,13 +20,17 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: window             # diffuse the window itself, as the paper does (beat the residual on the validation subjects)
+  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
+                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
+                             # (bench/generalisation.py, docs/generalisation.md)
+  proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
+                             # skeleton differs): lower error on both labs
   normalise: features
   condition_normalise: dct
   condition_rows: true       # each observation DCT row is added to its motion token as well
 optim:
   batch_size: 64
-  iterations: 19000
+  iterations: 15000
   lr: 3.0e-4
   lr_schedule: cosine
   warmup: 200

@@ -1,4 +1,4 @@
-# The final model (issue 9): the teacher's recipe (configs/train-cmu.yaml: every choice in it made on held-out
+# The final model: the teacher's recipe (configs/train-cmu.yaml: every choice in it made on held-out
 # people) trained on all 17 training subjects, none held out, so that no training motion is given up for
 # the calibration. Its envelope is calibrated cross-conformally by the two folds, whose models held people
 # out (trainer calibrate --cross-fit: fold 0, the leave-subjects-out chain of configs/train-cmu.yaml, and
@@ -20,13 +20,17 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: window             # diffuse the window itself, as the paper does (beat the residual on the validation subjects)
+  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
+                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
+                             # (bench/generalisation.py, docs/generalisation.md)
+  proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
+                             # skeleton differs): lower error on both labs
   normalise: features
   condition_normalise: dct
   condition_rows: true       # each observation DCT row is added to its motion token as well
 optim:
   batch_size: 64
-  iterations: 19000
+  iterations: 15000
   lr: 3.0e-4
   lr_schedule: cosine
   warmup: 200

@@ -12,13 +12,15 @@ control", NeurIPS 2023): whatever the cell's distribution, the long-run miss rat
 guarantee about the truth), and no adaptation runs.
 
 The safety net (``safety_net``): the published centre is ``share * mean + (1 - share) * last``, the
-hypotheses' mean pulled toward the person's last observed pose (standing still), with one ``share`` in
-[0, 1] per future frame learned from the scored predictions: the least-squares weight of the model's move
-``mean - last`` against the true move ``truth - last``, over exponentially forgotten sums (``memory``
-scored predictions). Where the model's mean has been further from the truth than the last pose, the share
-falls and the centre moves toward that pose; the radius is then recalibrated around the centre that was
-published, since the multiplier above adapts to the misses of that centre. Until ``min_scored``
-predictions are scored the share is 1 (the model's mean).
+hypotheses' mean pulled toward the person's last observed pose (standing still), with one ``share`` per
+future frame learned from the scored predictions. For each share on a grid from 0 to 1 it counts, over
+exponentially forgotten sums (``memory`` scored predictions), how often the truth fell inside the ball
+of the published radius around the centre that share gives; the share is the largest one whose count is
+within ``tolerance`` of the best (the model's mean unless a centre nearer the last pose held the truth
+more often). Where the model's mean has been the worse centre, the share falls and the centre moves
+toward that pose; the radius is then recalibrated around the centre that was published, since the
+multiplier above adapts to the misses of that centre. Until ``min_scored`` predictions are scored the
+share is 1 (the model's mean).
 
 The multiplier and the share are this object's state, behind its own lock: the predict stage reads them,
 the scorer feeds them, neither writes into the other.
@@ -34,21 +36,23 @@ from edge.model.calibration import Calibration, spread
 
 MAX_LOG_MULTIPLIER = np.log(20.0)  # the adaptation never takes the radius beyond 20x or below 1/20 of its fit
 SHARE_HORIZONS_S = (0.5, 1.0, 1.5, 2.0)  # where the status reads the multiplier and the model's share
+SHARES = np.linspace(0.0, 1.0, 11)  # the safety net's candidate shares of the model's mean in the centre
 
 
 class Envelope:
     def __init__(self, calibration: Calibration | None, frames: int, mode: str = "joint", online: bool = True,
                  rate: float = 0.03, initial_scale: float = 1.0, safety_net: bool = True, memory: int = 300,
-                 min_scored: int = 20):
+                 min_scored: int = 20, tolerance: float = 0.005):
         self.calibration, self.mode, self.rate = calibration, mode, rate
         self.online = online and calibration is not None
         self.coverage = calibration.coverage if calibration else None
         self._log = np.full(frames, np.log(initial_scale), np.float64)
         self._lock = threading.Lock()
         self.updates = 0
-        self.safety_net, self.min_scored = safety_net, min_scored
+        self.safety_net, self.min_scored, self.tolerance = safety_net, min_scored, tolerance
         self._forget = 1.0 - 1.0 / memory
-        self._moves = np.zeros((2, frames), np.float64)  # forgotten sums of <model move, true move>, |model move|^2
+        self._hits = np.zeros((len(SHARES), frames), np.float64)  # forgotten sums of each share's coverage
+        self._weight = 0.0  # the forgotten count of scored predictions in them
         self._share = np.ones(frames, np.float32)
         self.centre_updates = 0
 
@@ -92,21 +96,23 @@ class Envelope:
             return centre, spread_
         return centre, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32), observed)
 
-    def learn_centre(self, mean: np.ndarray, last: np.ndarray, truth: np.ndarray) -> None:
-        """One scored prediction: its hypotheses' mean ``[F, J, 3]``, the last observed pose ``[J, 3]`` and the
-        truth ``[F, J, 3]``, all in one frame (see the module's docstring)."""
+    def learn_centre(self, mean: np.ndarray, last: np.ndarray, truth: np.ndarray, radius: np.ndarray) -> None:
+        """One scored prediction: its hypotheses' mean ``[F, J, 3]``, the last observed pose ``[J, 3]``, the truth
+        ``[F, J, 3]`` (all in one frame) and the radius published ``[F, J]`` (see the module's docstring)."""
         if not self.safety_net:
             return
-        move = np.asarray(mean, np.float64) - last
-        true_move = np.asarray(truth, np.float64) - last
-        sums = np.stack([(move * true_move).sum((-1, -2)), (move * move).sum((-1, -2))])
+        w = SHARES[:, None, None, None]
+        centres = w * np.asarray(mean, np.float64) + (1.0 - w) * np.asarray(last, np.float64)  # [S, F, J, 3]
+        inside = np.linalg.norm(np.asarray(truth, np.float64) - centres, axis=-1) <= radius  # [S, F, J]
+        hits = inside.all(-1) if self.mode == "body" else inside.mean(-1)  # [S, F]
         with self._lock:
-            self._moves *= self._forget
-            self._moves += sums
+            self._hits *= self._forget
+            self._hits += hits
+            self._weight = self._weight * self._forget + 1.0
             self.centre_updates += 1
             if self.centre_updates >= self.min_scored:
-                fit = self._moves[0] / np.maximum(self._moves[1], 1e-12)
-                self._share = np.clip(fit, 0.0, 1.0).astype(np.float32)
+                good = self._hits >= self._hits.max(0) - self.tolerance * self._weight  # [S, F]
+                self._share = SHARES[len(SHARES) - 1 - np.argmax(good[::-1], axis=0)].astype(np.float32)
 
     def inside(self, mean: np.ndarray, radius: np.ndarray, truth: np.ndarray) -> np.ndarray:
         """``[F, J]``: which true joint positions lie in the ball."""

@@ -3,13 +3,14 @@
 The predict loop hands each prediction over (:meth:`SelfScorer.submit`); once its track's filtered
 frames cover the whole horizon, the scorer resamples them at the prediction's future frame times and
 scores it as ``trainer eval`` scores a window: ADE, FDE and ADE-M (median of K) of the root-relative
-pose, zero velocity's ADE and FDE on the same window, the coverage of the true joint positions by
-the envelope that was published (each joint, and the whole body at once; over the whole horizon and at
-0.5, 1 and 2 s), and the coverage by a ball of the same radii around the last observed pose (standing
-still), with the distance of the published centre and of that pose from the truth. Each scored
-prediction also feeds the envelope's online recalibration and its safety net. Figures are kept per track and for the cell, over the last
-``window_s`` seconds and the whole session; a prediction whose track resets or expires before its
-truth is complete is counted as unscored. The truth is the filtered motion, not the raw frames.
+pose, zero velocity's ADE and FDE on the same window, the coverage of the true joint positions by the
+envelope that was published (each joint, and the whole body at once; over the whole horizon and at 0.5,
+1 and 2 s, with the mean radius there), and the coverage by a ball of the same radii around the last
+observed pose (standing still), with the distance of the published centre and of that pose from the
+truth. Each scored prediction also feeds the envelope's online recalibration and its safety net. Figures
+are kept per track and for the cell, over the last ``window_s`` seconds and the whole session; a
+prediction whose track resets or expires before its truth is complete is counted as unscored. The truth
+is the filtered motion, not the raw frames.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class SelfScorer:
         at = {f"{s:g}s": int(round(s / step_s)) - 1 for s in COVERAGE_HORIZONS_S}
         at = {s: i for s, i in at.items() if 0 <= i < horizon}
         self._at = list(at.values())
-        self.fields = FIELDS + tuple(f"{name}_{s}" for name in ("coverage", "still_coverage") for s in at)
+        self.fields = FIELDS + tuple(f"{name}_{s}" for name in ("coverage", "still_coverage", "radius") for s in at)
         self._pending: dict[str, collections.deque[_Pending]] = {}
         self._recent: collections.deque[tuple[float, str, np.ndarray]] = collections.deque()
         self._session: dict[str, list] = {}  # track (or "" for the cell) -> [sum of FIELDS, count]
@@ -124,13 +125,13 @@ class SelfScorer:
             centre = w * mean + (1.0 - w) * p.last
         inside = envelope.inside(centre, p.radius, future)  # [F, J]
         envelope.update(envelope.miss(inside))
-        envelope.learn_centre(mean, p.last, future)
+        envelope.learn_centre(mean, p.last, future, p.radius)
         still = np.linalg.norm(future - p.last, axis=-1)  # [F, J]
         still_inside = still <= p.radius
         return np.array([ade_k.min(), final.min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),
                          zero[-1], inside.mean(), inside.all(-1).mean(), still_inside.mean(),
                          np.linalg.norm(future - centre, axis=-1).mean(), still.mean(),
-                         *inside[self._at].mean(-1), *still_inside[self._at].mean(-1)])
+                         *inside[self._at].mean(-1), *still_inside[self._at].mean(-1), *p.radius[self._at].mean(-1)])
 
     @property
     def envelope(self) -> Envelope:
