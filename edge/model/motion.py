@@ -250,17 +250,25 @@ def anchor_start(positions: torch.Tensor, observed: torch.Tensor, frames: int) -
 
 
 @functools.lru_cache(maxsize=16)
-def _paths(parents: tuple[int, ...]):
-    """``[J, J - 1]``: 1 where bone ``i`` (to joint ``i + 1``) lies on the path from the root to joint ``j``."""
-    import torch
-
-    paths = torch.zeros(len(parents), len(parents) - 1)
+def bone_paths(parents: tuple[int, ...]) -> np.ndarray:
+    """``[J, J - 1]`` float32: 1 where bone ``i`` (to joint ``i + 1``) lies on the path from the root to joint
+    ``j`` (each joint is the root plus this row's bones). Cached: do not write into it."""
+    paths = np.zeros((len(parents), len(parents) - 1), np.float32)
     for j in range(1, len(parents)):
         i = j
         while i > 0:
             paths[j, i - 1] = 1.0
             i = parents[i]
+    paths.flags.writeable = False
     return paths
+
+
+@functools.lru_cache(maxsize=16)
+def _paths(parents: tuple[int, ...]):
+    """:func:`bone_paths` as a torch tensor."""
+    import torch
+
+    return torch.from_numpy(bone_paths(parents).copy())
 
 
 def keep_bone_lengths(positions: torch.Tensor, lengths: torch.Tensor, parents) -> torch.Tensor:

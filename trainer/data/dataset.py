@@ -7,7 +7,6 @@ An ``.npz`` whose ``positions_3d`` maps subject -> clip -> ``[T, J, 3]`` metres,
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 from dataclasses import dataclass, field
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.files import atomic_write, dataset_meta_path
-from edge.model.motion import Skeleton, resample
+from edge.model.motion import Skeleton, bone_paths, resample
 
 log = logging.getLogger(__name__)
 
@@ -175,25 +174,13 @@ def change_speed(windows: np.ndarray, frames: int, rng: np.random.Generator, spe
 NOISE_FRAMES = 3.0  # time constant (frames) of the observation noise's smoothing
 
 
-@functools.lru_cache(maxsize=16)
-def _bone_paths(parents: tuple[int, ...]) -> np.ndarray:
-    """``[J, J - 1]``: 1 where bone ``i`` (to joint ``i + 1``) lies on the path from the root to joint ``j``."""
-    paths = np.zeros((len(parents), len(parents) - 1), np.float32)
-    for j in range(1, len(parents)):
-        i = j
-        while i > 0:
-            paths[j, i - 1] = 1.0
-            i = parents[i]
-    return paths
-
-
 def scale_bones(windows: np.ndarray, skeleton: Skeleton, factor: np.ndarray) -> np.ndarray:
     """``[B, N, J, 3]`` windows with the bone to each non-root joint scaled by ``factor`` ``[B, J - 1]``, each bone
     keeping its direction: every frame rebuilt from its root along the tree (one product with the tree's path
     matrix); the root trajectory is unchanged."""
     parents = skeleton.parents
     bones = (windows[..., 1:, :] - windows[..., list(parents[1:]), :]) * factor[:, None, :, None]
-    return windows[..., :1, :] + _bone_paths(parents) @ bones
+    return windows[..., :1, :] + bone_paths(parents) @ bones
 
 
 def bone_factors(skeleton: Skeleton, rng: np.random.Generator, windows: int, bones: float) -> np.ndarray:
