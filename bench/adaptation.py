@@ -15,7 +15,7 @@ validation session and on the shipped teacher's CMU validation clips (which no f
 distillation samples); the one within ``--cmu-tolerance`` on CMU with the best ADE on the cell's
 validation session goes on to the test comparisons and the swap.
 
-    .venv/bin/python -m bench.adaptation --cmu ../shared/data/cmu/clips.npz --work runs/adaptation
+    .venv/bin/python -m bench.adaptation --cmu ../shared/data/cmu/clips.npz --work runs/adaptation [--json out.json]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, save
 
 PY = sys.executable
 # The student the adaptation starts from and is gated against: the shipped default, whose teacher held out the
@@ -56,12 +56,12 @@ def sh(*cmd, **kw) -> subprocess.CompletedProcess:
     return r
 
 
-# Candidate recipes, decided before any of them was measured: the shipped fine-tune recipe
-# (configs/finetune-cell.yaml), and a gentler one (half its learning rate, three quarters of every batch
-# from CMU). Both are distilled into the serving student (student_init), not into a fresh one.
+# Candidate recipes, fixed before either is measured: a stronger fine-tune (lr 1e-4, half of every batch from
+# CMU) and configs/finetune-cell.yaml's (half that learning rate, three quarters of every batch from CMU). Both
+# are distilled into the serving student (student_init), not into a fresh one.
 RECIPES = {
-    "finetune-cell": {"lr": 1.0e-4, "cmu_weight": 0.5},
-    "gentle": {"lr": 5.0e-5, "cmu_weight": 0.75},
+    "lr1e-4-cmu0.5": {"lr": 1.0e-4, "cmu_weight": 0.5},
+    "lr5e-5-cmu0.75": {"lr": 5.0e-5, "cmu_weight": 0.75},
 }
 
 
@@ -70,8 +70,8 @@ SESSION_OF_CLIP = ("train", "train", "train", "validation", "heldout")  # by cli
 
 def sessions(cmu: Path, subject: str, work: Path) -> dict[str, Path]:
     """The subject's clips dealt, in name order, three to the training session, one to the validation session
-    and one to the held-out session, repeating (whole clips: cutting each clip in three left most pieces
-    shorter than a window)."""
+    and one to the held-out session, repeating (whole clips: a clip cut in three would leave pieces shorter
+    than a window)."""
     with np.load(cmu, allow_pickle=True) as d:
         clips = d["positions_3d"].item()[subject]
     meta = json.loads((cmu.parent / "meta.json").read_text())
@@ -261,6 +261,7 @@ def main(argv=None) -> int:
                    help="how much worse than the serving student a candidate may be on CMU's validation clips")
     p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     p.add_argument("--fresh", action="store_true")
+    p.add_argument("--json", help="write the choice, the comparisons and the swap here")
     args = p.parse_args(argv)
 
     work = (ROOT / args.work).resolve()
@@ -296,7 +297,7 @@ def main(argv=None) -> int:
     others = [s for s in json.loads((cmu.parent / "meta.json").read_text())["split"]["test"] if s != args.subject]
     for name, data, extra in (("the cell's held-out session", cell, []),
                               (f"the CMU test subjects but {args.subject}", cmu, [
-                                  "--subjects", *others, "--require",  # the issue's bar: within 2% on CMU
+                                  "--subjects", *others, "--require",  # within --cmu-tolerance on CMU
                                   *(f"{m}={args.cmu_tolerance:.0%}" for m in ("ADE", "FDE", "MMADE", "MMFDE"))])):
         out = work / f"compare-{'cell' if data == cell else 'cmu'}.json"
         if step(f"compare on {name}", out, args.fresh):
@@ -319,7 +320,22 @@ def main(argv=None) -> int:
                           f"  {m['verdict']}")
                 for refusal in r["refusals"]:
                     print(f"  refused: {refusal}")
+    save(args.json, summary(work, args), "bench.adaptation", argv)
     return 0
+
+
+def summary(work: Path, args) -> dict:
+    """What the walk-through's files in ``work`` say: the cell's data, the choice of recipe, the comparisons on
+    the held-out session and on CMU, and the swap."""
+    def read(name: str):
+        path = work / name
+        return json.loads(path.read_text()) if path.exists() else None
+
+    return {"subject": args.subject, "finetune_iterations": args.finetune_iterations,
+            "distill_iterations": args.distill_iterations, "seeds": args.seeds, "cmu_tolerance": args.cmu_tolerance,
+            "recipes": {name: RECIPES[name] for name in args.recipes}, "quality": read("quality.json"),
+            "choice": read("choice.json"), "compare_cell": read("compare-cell.json"),
+            "compare_cmu": read("compare-cmu.json"), "swap": read("swap.json")}
 
 
 if __name__ == "__main__":

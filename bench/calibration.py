@@ -1,15 +1,17 @@
 """Online recalibration and live self-scoring, through the real pipeline, from a deliberately wrong start.
 
     .venv/bin/python -m bench.calibration [--data ../shared/data/cmu/clips.npz] [--scales 0.5 2] [--tracks 2]
+        [--minutes M] [--json out.json]
 
 For each start scale: ``edge-predict`` (a subprocess: Zenoh on loopback, the shipped model, 50
 hypotheses at 10/s per track, recording on) with ``predictor.envelope_scale`` set to it, and this
 process as the mocap source, streaming the dataset's test clips in real time at their own rate (the
 clips split between ``--tracks`` people, one after another, 1 s apart, so each clip starts a fresh
-track), while it asks ``health`` every 5 s. It reports the envelope's coverage of the truth over the
-last 60 s as streaming goes on, and, over the whole session, the live self-score against ``trainer
-eval`` on the same clips (the paper's windows, one every 25 frames; the live ones are one every
-prediction, 0.1 s). The truth the live score uses is the filtered frames.
+track; with ``--minutes``, every n-th clip so that they span the test clips and stream for about that
+long), while it asks ``health`` every 5 s. It reports the envelope's coverage of the truth over the
+last 60 s as streaming goes on, and, when every test clip was streamed, the live self-score over the
+whole session against ``trainer eval`` on the same clips (the paper's windows, one every 25 frames; the
+live ones are one every prediction, 0.1 s). The truth the live score uses is the filtered frames.
 """
 
 from __future__ import annotations
@@ -26,7 +28,22 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.cells import ROOT, edge_predict, free_port, open_client, wait_alive
+from bench.cells import ROOT, edge_predict, free_port, open_client, save, wait_alive
+
+SCORED_S = 2.5  # a clip shorter than the observed window and the horizon gives no scored prediction
+
+
+def spread(clips: list[np.ndarray], rate: float, minutes: float) -> list[np.ndarray]:
+    """Every n-th of ``clips``, in order, so that they span all of them (subjects and styles alike) and last
+    about ``minutes`` of motion together."""
+    every = max(1, int(sum(map(len, clips)) / rate // (minutes * 60)))
+    picked, total = [], 0.0
+    for clip in clips[::every]:
+        if total >= minutes * 60:
+            break
+        picked.append(clip)
+        total += len(clip) / rate
+    return picked
 
 
 def stream(session, base: str, joints: list[str], playlists: list[list[np.ndarray]], rate: float,
@@ -122,6 +139,7 @@ def main(argv=None) -> int:
     p.add_argument("--scales", type=float, nargs="+", default=[0.5, 2.0])
     p.add_argument("--tracks", type=int, default=2)
     p.add_argument("--hypotheses", type=int, default=50)
+    p.add_argument("--minutes", type=float, help="stream about this long per scale (default: every test clip)")
     p.add_argument("--eval-json", help="reuse this trainer eval result of the same checkpoint and clips")
     p.add_argument("--json")
     p.add_argument("--verbose", action="store_true")
@@ -129,19 +147,22 @@ def main(argv=None) -> int:
 
     data = load_dataset(args.data)
     seqs = data.sequences(data.subjects("test"))
-    clips = [c for _, _, c in seqs if len(c) >= 125]  # the windows trainer eval scores need 2.5 s
+    every_clip = [c for _, _, c in seqs if len(c) >= SCORED_S * data.rate]
+    clips = every_clip if args.minutes is None else spread(every_clip, data.rate, args.minutes * args.tracks)
+    whole = len(clips) == len(every_clip)
     joints = list(data.skeleton.joint_names)
-    print(f"{len(clips)} test clips, {sum(map(len, clips)) / data.rate / 60:.1f} min, over {args.tracks} tracks",
-          flush=True)
-    if args.eval_json:
+    print(f"{len(clips)} of {len(every_clip)} test clips, {sum(map(len, clips)) / data.rate / 60:.1f} min, over "
+          f"{args.tracks} tracks", flush=True)
+    offline = None
+    if whole and args.eval_json:
         offline = json.loads(Path(args.eval_json).read_text())
-    else:
+    elif whole:
         offline = evaluate(args.checkpoint, args.data, samples=args.hypotheses, seed=0, progress=False)
     cases = [run_case(args, s, clips, joints, data.rate) for s in args.scales]
     names = {"ade": "ADE", "fde": "FDE", "ade_median": "ADE-M", "zero_velocity_ade": ("baseline", "ADE"),
              "zero_velocity_fde": ("baseline", "FDE")}
     agreement = []
-    for c in cases:
+    for c in cases if offline else []:
         row = {"scale": c["scale"]}
         for live, off in names.items():
             part, key = off if isinstance(off, tuple) else ("model", off)
@@ -149,9 +170,10 @@ def main(argv=None) -> int:
             row[live] = {"live": c["session"][live], "trainer_eval": round(ref, 4),
                          "difference": f"{(c['session'][live] / ref - 1) * 100:+.1f}%"}
         agreement.append(row)
-    result = {"cases": cases, "agreement": agreement,
-              "machine": subprocess.run(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo"], capture_output=True,
-                                        text=True).stdout.strip()}
+    result = {"checkpoint": args.checkpoint, "data": args.data, "tracks": args.tracks, "hypotheses": args.hypotheses,
+              "clips": len(clips), "test_clips": len(every_clip),
+              "minutes_of_motion": sum(map(len, clips)) / data.rate / 60,
+              "cases": cases, "agreement": agreement}
     for c in cases:
         print(f"start scale {c['scale']:g}: coverage over the last 60 s at 60/90/120/150/180/240 s = "
               f"{list(c['coverage_60s_at'].values())}; first in 0.88-0.92 at {c['first_in_band_s']} s; after 2 min "
@@ -160,8 +182,7 @@ def main(argv=None) -> int:
     for row in agreement:
         print(f"scale {row['scale']:g}: " + "; ".join(f"{k} live {v['live']} eval {v['trainer_eval']} "
                                                        f"({v['difference']})" for k, v in row.items() if k != "scale"))
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+    save(args.json, result, "bench.calibration", argv)
     return 0
 
 

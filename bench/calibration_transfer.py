@@ -27,11 +27,11 @@ Zero velocity is scored the same way (a ball around the last observed pose with 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
+from bench.cells import save
 from edge.model.calibration import FLOOR_M, Calibration
 from trainer.calibrate import held_out
 
@@ -51,7 +51,7 @@ def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray, people: np.nd
     return share if unit is None else (share, (scale * unit[held]).mean(axis=(0, 2)))
 
 
-def main() -> None:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"),
                    help="a model that held people out (the shipped default holds out S08, S16 and S60)")
@@ -66,7 +66,7 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--json")
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     sets = [held_out(c, args.data, samples=args.samples, seed=i, stride=args.stride, batch_windows=16)
             for i, c in enumerate([args.checkpoint, *args.cross_fit])]
@@ -131,9 +131,11 @@ def main() -> None:
     print(f"\nsmallest {key.replace('_', ' ')} of the model's envelope: weight {best['weight']:g}, joint's own "
           f"speed {best['joint_speed']:g}"
           + (f", every {best['balance']} alike" if args.leave_one_out else "") + f" ({best[key]:.3f})")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"checkpoint": args.checkpoint, "cross_fit": args.cross_fit,
-                                               "windows": len(people), "people": names, "rows": rows}, indent=1))
+    save(args.json, {"checkpoint": args.checkpoint, "cross_fit": args.cross_fit, "windows": len(people),
+                     "people": names,
+                     "best": {k: best[k] for k in ("weight", "joint_speed", "envelope", key)}
+                     | ({"balance": best["balance"]} if args.leave_one_out else {}), "rows": rows},
+         "bench.calibration_transfer", argv)
 
 
 if __name__ == "__main__":

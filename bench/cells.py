@@ -1,10 +1,12 @@
 """Cells on loopback for the benchmarks: a free port, a client session, ``edge-predict`` and ``edge-replay`` as
-processes of their own."""
+processes of their own; and what every result file records (the command, the commit, the machine)."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+import shlex
 import socket
 import subprocess
 import sys
@@ -55,4 +57,15 @@ def machine() -> dict:
              if line.startswith("model name")]
     return {"commit": git("rev-parse", "--short", "HEAD"), "uncommitted_changes": bool(git("status", "--porcelain")),
             "cpu": names[0] if names else platform.processor(), "cpu_count": os.cpu_count(),
-            "platform": platform.platform()}
+            "cores_usable": len(os.sched_getaffinity(0)), "platform": platform.platform()}
+
+
+def save(path: str | None, result: dict, module: str, argv: list[str] | None = None) -> None:
+    """``result`` as JSON in ``path`` (nothing when None; its folder made), after the command that made it
+    (``python -m <module>`` and ``argv``, by default this process's arguments) and :func:`machine`."""
+    if not path:
+        return
+    args = sys.argv[1:] if argv is None else argv
+    head = {"command": " ".join(["python", "-m", module, *map(shlex.quote, args)]), "machine": machine()}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(head | result, indent=2) + "\n")

@@ -2,14 +2,14 @@
 (``predictor.adapt_threads``, edge.runtime.threads.ThreadTuner), and one process of one thread per core sharing each
 call (``predictor.workers``, edge.runtime.pool.ModelPool, the default).
 
-    .venv/bin/python -m bench.contention [--seconds 8] [--tracks 1 4] [--hypotheses 50]
+    .venv/bin/python -m bench.contention [--seconds 8] [--tracks 1 4] [--hypotheses 50] [--json out.json]
 
 For each batch (tracks x hypotheses of the shipped model), in one run and alternating: the model called back
 to back in its processes, quiet and with a busy loop in another process (the cell PC's other software): one
 process with ``predictor.threads`` = the cores this process may use, fixed; the same, adapted; and the pool of
 one single-thread process per core (``edge.runtime.pool.ModelPool``). Prints per row the call's p50/p99, the share
-of calls made at one thread (a process's ThreadTuner) or by one process (the pool's, the same rule), and the p50 as a ratio of the quiet fixed
-row's: a ratio, because this machine's speed moves between runs.
+of calls made at one thread (a process's ThreadTuner) or by one process (the pool's, the same rule), and the p50
+as a ratio of the quiet fixed row's: a ratio, because a machine's speed moves between runs.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.cells import save
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,13 +49,14 @@ def measure(pool, model, window, hypotheses, seconds):
     return np.percentile(ms, 50), np.percentile(ms, 99), single / len(times), len(times)
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="measured seconds per row")
     ap.add_argument("--tracks", type=int, nargs="+", default=[1, 4])
     ap.add_argument("--hypotheses", type=int, default=50)
     ap.add_argument("--checkpoint", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"))
-    args = ap.parse_args()
+    ap.add_argument("--json", help="write the table's numbers here")
+    args = ap.parse_args(argv)
 
     from edge.model.checkpoint import load_checkpoint
     from edge.model.predictor import SamplingConfig
@@ -71,6 +74,7 @@ def main() -> None:
     print(f"{cores} cores; {Path(args.checkpoint).name}, {args.hypotheses} hypotheses, {args.seconds:g} s per row")
     print("| tracks | load beside | model | call p50 / p99 ms | calls at 1 thread or by 1 process | p50 vs quiet fixed |")
     print("|---|---|---|---|---|---|")
+    rows = []
     try:
         for tracks in args.tracks:
             window = np.random.default_rng(0).normal(0, 0.3, (tracks, ckpt.model.observed, ckpt.skeleton.joints, 3))
@@ -89,6 +93,9 @@ def main() -> None:
                         p50, p99, single, n = measure(hosts[name], models[name], window, args.hypotheses,
                                                       args.seconds)
                         base = p50 if base is None else base
+                        rows.append({"tracks": tracks, "load_beside": "busy loop" if busy else "none", "model": name,
+                                     "p50_ms": p50, "p99_ms": p99, "reduced_share": single, "calls": n,
+                                     "p50_vs_quiet_fixed": p50 / base})
                         print(f"| {tracks} | {'a busy loop' if busy else 'none'} | {name} | {p50:.1f} / {p99:.1f} | "
                               f"{single:.0%} of {n} | {p50 / base:.2f}x |", flush=True)
                 finally:
@@ -101,6 +108,8 @@ def main() -> None:
     finally:
         for host in hosts.values():
             host.close()
+    save(args.json, {"cores": cores, "checkpoint": args.checkpoint, "hypotheses": args.hypotheses,
+                     "seconds_per_row": args.seconds, "rows": rows}, "bench.contention", argv)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import yaml
 
-from bench.cells import ROOT, machine
+from bench.cells import ROOT, machine, save
 
 SHARED = ROOT.parent / "shared" / "data"
 PY = sys.executable
@@ -342,13 +342,11 @@ def main(argv=None) -> int:
     judged = verdicts(rows, args)
     where = machine()
     report(rows, judged, args, where)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({
-            "iterations": args.iterations, "validation_subjects": args.validation_subjects, "data": args.data,
-            "other": args.other, "other_subjects": args.other_subjects, "temperatures": args.temperatures,
-            "max_windows": args.max_windows, "samples": args.samples, "train_threads": args.train_threads,
-            "tie": args.tie, "machine": where, "runs": rows, "verdicts": judged}, indent=2) + "\n")
+    save(args.json, {
+        "iterations": args.iterations, "validation_subjects": args.validation_subjects, "data": args.data,
+        "other": args.other, "other_subjects": args.other_subjects, "temperatures": args.temperatures,
+        "max_windows": args.max_windows, "samples": args.samples, "train_threads": args.train_threads,
+        "tie": args.tie, "runs": rows, "verdicts": judged}, "bench.generalisation", argv)
     return 1 if any("error" in r for r in rows.values()) else 0
 
 

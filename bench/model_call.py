@@ -1,6 +1,7 @@
 """Latency, memory and accuracy of one prediction (50 hypotheses x 100 frames) per sampling configuration.
 
     .venv/bin/python -m bench.model_call --data ../shared/data/cmu/clips.npz [--reference-json runs/eval-100.json]
+        [--configs NAME ...] [--no-accuracy] [--json out.json]
 
 For each configuration: p50/p99 latency of one whole prediction (features, DCT, sampling, IDCT,
 positions) for one observed window, peak resident memory (each configuration runs in its own
@@ -8,7 +9,7 @@ process), and accuracy on the dataset's test subjects (ADE, FDE, MMADE, MMFDE, b
 50). In the same run it times a baseline, this project's network at the paper's Human3.6M size
 (9 layers, width 512, untrained: only its speed matters) sampled the paper's way (100 DDIM steps,
 fp32, eager); speed is reported as a ratio to it, accuracy as a difference from the best model
-sampled with 100 steps. Noisy shared machine: compare ratios from one run, not numbers across runs.
+sampled with 100 steps. A machine's speed moves between runs: compare rows of one run, not numbers across runs.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from bench.cells import save
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -121,7 +124,7 @@ def main(argv=None) -> int:
     p.add_argument("--edge", default=str(ROOT / "edge/assets/transfusion-cmu.safetensors"),
                    help="the shipped edge default checkpoint")
     p.add_argument("--four-block", default=str(ROOT / "edge/assets/transfusion-cmu-4block.safetensors"),
-                   help="the previous edge default: the four-block student (configs/distill-cmu.yaml)")
+                   help="the four-block student (configs/distill-cmu.yaml)")
     p.add_argument("--one-block", default=str(ROOT / "edge/assets/transfusion-cmu-1block.safetensors"),
                    help="the one-block student (configs/distill-cmu-oneblock.yaml), an option for more people")
     p.add_argument("--data", default=str(ROOT.parent / "shared/data/cmu/clips.npz"))
@@ -132,7 +135,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=100)
     p.add_argument("--no-accuracy", action="store_true")
-    p.add_argument("--configs", nargs="*", help="names of the configurations to run (default all)")
+    p.add_argument("--configs", nargs="*", help="run the configurations whose names contain one of these (default all)")
     p.add_argument("--json", help="write the table's numbers here")
     args = p.parse_args(argv)
     if args.worker:
@@ -161,7 +164,7 @@ def main(argv=None) -> int:
                                         teacher(10, sampler="dpmsolver")),
         "best model, 5 DPM-Solver++": (spec(T, teacher(5, sampler="dpmsolver")),
                                        teacher(5, sampler="dpmsolver")),
-        "four-block student (distilled, 1 step; the previous edge default)": (spec(E, {}), {}),
+        "four-block student (distilled, 1 step)": (spec(E, {}), {}),
         "four-block student, 1 thread": (spec(E, {}) | {"threads": 1}, None),
         "four-block student, int8 dynamic": (spec(E, {"precision": "int8"}), None),
         "four-block student, bf16 autocast": (spec(E, {"precision": "bf16"}), None),
@@ -229,8 +232,8 @@ def main(argv=None) -> int:
     print(f"\n{args.samples} hypotheses x 100 frames, {args.threads} threads, {os.cpu_count()} CPUs; "
           f"p99 over up to {args.repeats} predictions per configuration; best model's temperature "
           f"{'as its checkpoint records' if tau is None else tau}.")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+    save(args.json, {"samples": args.samples, "threads": args.threads, "repeats": args.repeats,
+                     "temperature": tau, "rows": rows}, "bench.model_call", argv)
     return 0
 
 

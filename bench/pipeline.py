@@ -1,6 +1,6 @@
 """The whole edge pipeline under 120 Hz input per person from an independent publisher process.
 
-    .venv/bin/python -m bench.pipeline [--seconds 20] [--tracks 1 2 4 8] [--hypotheses 50] [--rate 10]
+    .venv/bin/python -m bench.pipeline [--seconds 20] [--tracks 1 2 4 8] [--hypotheses 50] [--rate 10] [--json out.json]
 
 For each track count, in one run: starts ``edge-predict`` (Zenoh source, the shipped model) and
 ``edge-replay`` (the shipped clips at 120 Hz, N people) as separate processes, and subscribes from this
@@ -19,8 +19,8 @@ one, like a robot would. Reports per track count:
 - the model call's time inside the pipeline (p50, and tracks per call) against the same call with the
   same batch made alone in this process after the pipeline runs (``PredictStage.run``, same config),
   back to back and at the pipeline's own call rate (the calls per second the row made while its people
-  were tracked, the idle between them kept: on the machines measured a call after ~80 ms of idle took
-  1.2-1.6x a back-to-back one, with nothing else running);
+  were tracked, the idle between them kept: on some machines a call after an idle spell is slower than a
+  back-to-back one, with nothing else running);
 - the CPU each of the predictor's threads used over the measured seconds (% of one core), beside it the
   replay's and this process's (the subscriber) and how busy the whole machine was (% of all its cores), its resident
   memory and peak (with its model process: the sum of each process's), and whether any valid frame was lost
@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, wait_alive
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, save, wait_alive
 from bench.procs import cpu_by_thread, machine_cpu, machine_shares, memory_mb, process_cpu, thread_cpu
 
 
@@ -291,8 +291,10 @@ def main(argv=None) -> int:
     print(f"\n{args.hypotheses} hypotheses x 2 s, {args.rate:g} predictions/s per track asked, {args.input_rate:g} Hz "
           f"per person in, {args.seconds:g} s measured per row after {args.warmup:g} s, {os.cpu_count()} CPUs; "
           f"{'extra: ' + args.extra if args.extra else 'the shipped config'}.")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "alone_ms": alone}, indent=2))
+    save(args.json, {"checkpoint": args.checkpoint, "hypotheses": args.hypotheses, "rate_hz": args.rate,
+                     "input_rate_hz": args.input_rate, "seconds": args.seconds, "warmup": args.warmup,
+                     "extra": args.extra, "recording": not args.no_recording, "rows": rows, "alone_ms": alone},
+         "bench.pipeline", argv)
     return 0
 
 

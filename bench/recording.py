@@ -11,14 +11,13 @@ and prints MB per hour per person, split by channel kind, from the MCAP files ea
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
 from collections import defaultdict
 from pathlib import Path
 
-from bench.cells import EDGE_PREDICT, ROOT, free_port
+from bench.cells import EDGE_PREDICT, ROOT, free_port, save
 
 
 def kind(topic: str) -> str:
@@ -31,7 +30,7 @@ def kind(topic: str) -> str:
 
 VARIANTS = {  # name -> recording keys over the cell's
     "cell default": {},
-    "every 10th prediction as published (the previous default)": {"full_predictions": True, "prediction_every": 10},
+    "every 10th prediction as published": {"full_predictions": True, "prediction_every": 10},
     "every prediction as published": {"full_predictions": True, "prediction_every": 1},
 }
 
@@ -43,12 +42,12 @@ def run(config: Path, seconds: float, tracks: int, name: str, tmp: Path) -> dict
 
     rec = tmp / f"rec{list(VARIANTS).index(name)}"
     # the cell's file with its relative paths resolved from its own folder, the people asked for, no live view
-    data = yaml.safe_load(config.read_text().replace("../edge/assets/", str(ROOT / "edge" / "assets") + "/"))
-    data["source"]["replay"]["tracks"] = tracks
-    data["recording"] |= VARIANTS[name]
+    data = yaml.safe_load(config.read_text().replace("../edge/assets/", str(ROOT / "edge" / "assets") + "/")) or {}
+    data.setdefault("source", {}).setdefault("replay", {})["tracks"] = tracks
+    data["recording"] = {**(data.get("recording") or {}), **VARIANTS[name]}
     data["view"] = {"backend": "none"}
     data["log"] = {"status_line": False}
-    data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+    data.setdefault("zenoh", {})["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     overrides = tmp / f"{rec.name}.yaml"
     overrides.write_text(yaml.safe_dump(data))
     subprocess.run([*EDGE_PREDICT, "--config", str(overrides), "--duration", str(seconds),
@@ -87,9 +86,7 @@ def main(argv=None) -> int:
     base = out["variants"]["cell default"]["mb_per_hour_per_person"]
     for name, r in out["variants"].items():
         print(f"{r['mb_per_hour_per_person'] / base:6.1f}x  {name}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    save(args.json, out, "bench.recording", argv)
     return 0
 
 

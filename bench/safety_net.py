@@ -2,7 +2,7 @@
 ``predictor.safety_net`` on and off, each session's envelope against a ball of the same radii around the
 person's last observed pose (standing still).
 
-    .venv/bin/python -m bench.safety_net --data ../shared/data/bandai-eval/clips.npz --minutes 5
+    .venv/bin/python -m bench.safety_net --data ../shared/data/bandai-eval/clips.npz --minutes 5 [--json out.json]
 
 Each case is one ``edge-predict`` (a subprocess: Zenoh on loopback, the checkpoint, 50 hypotheses at 10/s,
 recording on) with this process as the mocap source, streaming the dataset's clips (its test subjects, in
@@ -26,8 +26,8 @@ import threading
 import time
 from pathlib import Path
 
-from bench.calibration import stream
-from bench.cells import ROOT, edge_predict, free_port, machine, open_client, wait_alive
+from bench.calibration import SCORED_S, spread, stream
+from bench.cells import ROOT, edge_predict, free_port, machine, open_client, save, wait_alive
 
 HORIZONS = ("0.5s", "1s", "2s")
 
@@ -80,15 +80,9 @@ def pick_clips(path: str, minutes: float):
     from trainer.data.dataset import load_dataset
 
     data = load_dataset(path)
-    clips = [clip for _, _, clip in data.sequences(data.subjects("test")) if len(clip) >= 125]
-    every = max(1, int(sum(map(len, clips)) / data.rate // (minutes * 60)))
-    picked, total = [], 0.0
-    for clip in clips[::every]:
-        if total >= minutes * 60:
-            break
-        picked.append(clip)
-        total += len(clip) / data.rate
-    return picked, list(data.skeleton.joint_names), data.rate, total
+    clips = [clip for _, _, clip in data.sequences(data.subjects("test")) if len(clip) >= SCORED_S * data.rate]
+    picked = spread(clips, data.rate, minutes)
+    return picked, list(data.skeleton.joint_names), data.rate, sum(map(len, picked)) / data.rate
 
 
 def main(argv=None) -> int:
@@ -120,9 +114,9 @@ def main(argv=None) -> int:
               f"{radius} | "
               f"{c['centre_error']:.3f} | {c['still_error']:.3f} | {share if c['safety_net'] else '-'} | "
               f"{c['scored']} |")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"cases": cases, "machine": where, "data": args.data,
-                                               "checkpoint": args.checkpoint}, indent=2))
+    save(args.json, {"data": args.data, "checkpoint": args.checkpoint, "hypotheses": args.hypotheses,
+                     "threads": args.threads, "clips": len(clips), "minutes_per_case": total / 60, "cases": cases},
+         "bench.safety_net", argv)
     return 0
 
 

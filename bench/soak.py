@@ -1,6 +1,6 @@
 """Soak: a long session with people coming and going, faults and attacks, watched for leaks and loss.
 
-    .venv/bin/python -m bench.soak [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60]
+    .venv/bin/python -m bench.soak [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60] [--json out.json]
 
 Separate processes, as in a cell: ``edge-predict`` (Zenoh source, the shipped model, 50 hypotheses at
 10/s per track, recording on), ``edge-replay`` (the shipped clips at 120 Hz, ``--tracks`` people who
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, open_client, wait_alive
+from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, open_client, save, wait_alive
 from bench.procs import rss_mb
 
 ATTACKER = r"""
@@ -219,8 +219,8 @@ log: {{status_line: false}}
     result["rss_change_streaming"] = f"{change * 100:+.1f}%"
     for k, v in result.items():
         print(f"{k:34s} {v}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+    save(args.json, {"hypotheses": args.hypotheses, "rate_hz": args.rate, "track_period_s": args.track_period,
+                     "attack_every_s": args.attack_every} | result, "bench.soak", argv)
     return 0
 
 

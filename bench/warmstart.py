@@ -1,6 +1,6 @@
 """The streaming warm start: accuracy and consistency of consecutive predictions, against starting afresh.
 
-    .venv/bin/python -m bench.warmstart --data ../shared/data/cmu/clips.npz [--every 5] [--clips 12]
+    .venv/bin/python -m bench.warmstart --data ../shared/data/cmu/clips.npz [--every 5] [--clips 12] [--json out.json]
 
 In a live stream consecutive windows overlap almost entirely. Each test clip is streamed: a window
 every ``--every`` frames (5 frames = 10 predictions/s at 50 Hz), each predicted either afresh or from
@@ -14,12 +14,13 @@ share (lower is steadier), with the same for the ground truth's own windows as a
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.cells import save
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,8 +104,8 @@ def main(argv=None) -> int:
     first = next(iter(rows.values()))
     print(f"\n{first['windows']} streamed windows (one every {args.every} frames) of the {len(seqs)} longest test clips; "
           f"K = {args.samples}; consistency = mean distance of consecutive envelope means over shared frames.")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+    save(args.json, {"every": args.every, "clips": len(seqs), "max_seconds": args.max_seconds, "samples": args.samples,
+                     "threads": args.threads, "rows": rows}, "bench.warmstart", argv)
     return 0
 
 

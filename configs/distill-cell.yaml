@@ -3,7 +3,7 @@
 # on: CMU's training subjects (`data`, `train_subjects`) and the cell's training session (`extra_data`: the
 # train split of trainer import-recordings' output); the validation clips of the teacher and of its base
 # stay out. The student starts from the serving student (`student_init`), not from scratch. Then
-# `trainer calibrate` and `trainer compare` (README, "Adapting to a cell"). Relative paths are relative to
+# `trainer calibrate` and `trainer compare` (docs/training.md). Relative paths are relative to
 # this file, except `out`, which is relative to the current directory.
 teacher: ../runs/cell-teacher/model.safetensors
 student_init: ../edge/assets/transfusion-cmu.safetensors

@@ -1,8 +1,7 @@
-# Fine-tune the shipped teacher on a cell's own recordings, without forgetting CMU (the recipe; see the
-# README's "Adapting to a cell": lr 5e-5 and CMU at 0.75 were chosen over lr 1e-4 and 0.5 on validation
-# data by bench/adaptation.py). Then distil it (configs/distill-cell.yaml), calibrate, `trainer compare`
-# against the serving model, and deploy by replacing the configured checkpoint file (edge-predict swaps it
-# in without a restart).
+# Fine-tune the shipped teacher on a cell's own recordings, without forgetting CMU (the recipe, docs/training.md:
+# lr 5e-5 and CMU at 0.75, chosen over lr 1e-4 and 0.5 on validation data by `python -m bench.adaptation`).
+# Then distil it (configs/distill-cell.yaml), calibrate, `trainer compare` against the serving model, and
+# deploy by replacing the configured checkpoint file (edge-predict swaps it in without a restart).
 #
 #   trainer import-recordings recordings/ --out runs/cell.npz --report runs/cell-quality.json
 #   trainer train --config configs/finetune-cell.yaml

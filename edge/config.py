@@ -1,6 +1,7 @@
 """The cell configuration (``configs/cell.yaml``): YAML -> typed dataclasses, validated up front.
 
-Relative paths in the file are relative to the file's own folder. Errors name the file and the key.
+Relative paths in the file are relative to the file's own folder; ``shipped:NAME`` names a file shipped with the
+package (:data:`edge.files.SHIPPED`). Errors name the file and the key.
 """
 
 from __future__ import annotations
@@ -19,20 +20,20 @@ KEY_CHUNK = re.compile(r"[A-Za-z0-9_\-]+")  # with fullmatch
 @dataclass
 class ZenohSection:
     """The session (layered by :mod:`edge.io.zenoh_session`: ``config_file`` first, then the keys set here over
-    it) and the key space. ``None``: the file's value, or without a file the default in ``DEFAULTS``."""
+    it) and the key space. A key left null: the file's value, or without a file the cell's default."""
 
     DEFAULTS: ClassVar[dict] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [],
                                 "multicast_scouting": False, "shared_memory": False}
-    mode: Literal["peer", "client", "router"] | None = None
-    listen: list[str] | None = None
-    connect: list[str] | None = None
-    multicast_scouting: bool | None = None
+    mode: Literal["peer", "client", "router"] | None = None  # peer: to peers directly; client: through a router
+    listen: list[str] | None = None  # endpoints this session listens on (tcp/0.0.0.0:7447: from other machines)
+    connect: list[str] | None = None  # endpoints this session connects to: a Zenoh router, or the mocap's peer
+    multicast_scouting: bool | None = None  # find peers by UDP multicast on the local network
     # Zenoh's shared-memory transport (on in Zenoh 1.x by default): off unless set or a config_file decides
     # (Zenoh's default when the file leaves it out); it leaves its segments in /dev/shm after the session
     shared_memory: bool | None = None
     config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL); the keys above go over it
-    prefix: str = "hrc"
-    cell: str = "cell1"
+    prefix: str = "hrc"  # keys: <prefix>/<cell>/skeleton/<track> in, <prefix>/<cell>/prediction/<track> out
+    cell: str = "cell1"  # this cell's part of every key, after prefix
 
     def __post_init__(self):
         for name in ("prefix", "cell"):
@@ -60,14 +61,14 @@ class ZenohSection:
 class ReplaySection:
     """The embedded source: a dataset clip (npz) or a recording (mcap) published through Zenoh in-process.
 
-    The npz-only keys are null unless the file sets them (their npz defaults are in brackets), so that
-    :func:`load_config` can refuse them for a .mcap recording, which replays once what it recorded."""
+    The npz-only keys are null unless the file sets them (their npz defaults are in brackets); they are refused
+    for a .mcap recording, which replays once what it recorded."""
 
-    path: str = "../edge/assets/demo_clips.npz"
+    path: str = "shipped:demo-clips"  # .npz or .mcap; shipped:demo-clips: the shipped CMU clips (edge/files.py SHIPPED)
     subject: str | None = None  # npz: [the first subject]
     clip: str | None = None  # npz: [every clip of the subject, one after another]
     rate_hz: float | None = None  # npz: publish rate (interpolated) [the clip's own]
-    speed: float = 1.0
+    speed: float = 1.0  # playback speed (1.0: as recorded)
     loop: bool | None = None  # npz: [true]
     tracks: int | None = None  # npz: publish this many people (the same clip, shifted in space and time) [1]
 
@@ -92,28 +93,35 @@ class ReplaySection:
 
 @dataclass
 class SourceSection:
-    kind: Literal["zenoh", "replay"] = "replay"  # replay: ReplaySection's file, published in-process
+    """Where the skeleton frames come from: a mocap system publishing on Zenoh, or the embedded replay."""
+
+    kind: Literal["zenoh", "replay"] = "replay"  # zenoh: a mocap publisher; replay: source.replay, in-process
     replay: ReplaySection = field(default_factory=ReplaySection)
 
 
 @dataclass
 class SkeletonSection:
+    """The input's skeleton: its joints, how they map onto the model's, and the cell's frame."""
+
     joint_names: list[str] | None = None  # the input's joints, in order; default: the model's
     mapping: dict[str, str] = field(default_factory=dict)  # input joint name -> model joint name
     up_axis: Literal["x", "y", "z"] = "y"  # the cell frame's up axis
-    frame_id: str = "cell"
+    frame_id: str = "cell"  # the coordinate frame every published message names (its header's frame_id)
 
 
 @dataclass
 class FilterSection:
+    """Each track's Kalman filter, and the timing and plausibility checks on the frames it is given."""
+
+    # each joint coordinate is a constant-velocity process (position, velocity) or a constant-acceleration one
     motion_model: Literal["constant_velocity", "constant_acceleration"] = "constant_velocity"
-    measurement_std: float = 0.01  # m, per axis
+    measurement_std: float = 0.01  # the mocap's measurement noise (standard deviation), m per axis
     process_std: float = 30.0  # white-noise acceleration (cv, m/s^2) or jerk (ca, m/s^3) density
     gate_sigma: float = 6.0  # Mahalanobis distance beyond which a joint measurement is an outlier
     reinit_after: int = 5  # consecutive rejections of a joint after which it is re-initialised on its measurement
     max_gap_s: float = 0.5  # a longer gap in a track's capture times resets the track
     track_timeout_s: float = 3.0  # a track with no frame for this long (receive time) expires
-    max_tracks: int = 16
+    max_tracks: int = 16  # people tracked at once; a further track's frames are refused (see evict_silent_s)
     # with max_tracks reached, a track that never filled a window and has sent nothing for this long
     # (receive time, at the newcomer's arrival) gives its place to a new one: ids that sent a frame or two
     # cannot keep a person out for longer than this
@@ -137,11 +145,12 @@ class SwapGateSection:
     dataset's held-out split). Off while ``data`` is empty."""
 
     data: list[str] = field(default_factory=list)  # datasets (.npz), relative to the cell YAML
+    # METRIC=TOLERANCE: by how much each metric of the new checkpoint may be worse than the serving one's
     require: list[str] = field(default_factory=lambda: ["ADE=1%", "FDE=1%", "ADE-M=1%", "FDE-M=1%"])
-    seeds: int = 2
-    samples: int = 50
+    seeds: int = 2  # sampling seeds per checkpoint; differences within their spread are ties
+    samples: int = 50  # hypotheses per window in the comparison
     max_windows: int | None = 200  # per dataset (null: all of its test windows)
-    timeout_s: float = 1800.0
+    timeout_s: float = 1800.0  # a comparison not finished by then refuses the swap
 
     def __post_init__(self):
         require(self.seeds >= 1 and self.samples >= 2, "seeds", "seeds must be at least 1 and samples at least 2")
@@ -152,17 +161,20 @@ class SwapGateSection:
 
 @dataclass
 class PredictorSection(SamplingOverrides):
-    """Besides these keys, SamplingOverrides' ``ddim_steps``, ``sampler``, ``guidance_scale``, ``temperature``,
-    ``precision``, ``backend`` and ``warm_start_step`` (each null: what the checkpoint records, torch for the
-    backend, which no checkpoint records; checked there).
-    ``backend: auto`` (the edge's default): the network on torch and on ONNX Runtime, the faster measured on
-    this machine serving (edge/model/backend.py); ``torch`` or ``onnxruntime`` name one."""
+    """The model and how it serves. The sampling keys (``ddim_steps``, ``sampler``, ``guidance_scale``,
+    ``temperature``, ``precision``, ``warm_start_step``, ``anchor_frames``, ``keep_bones``) change what the
+    checkpoint records; each null keeps the checkpoint's (or the sampler's default where it records none)."""
 
+    # auto: the network on torch and on ONNX Runtime, the faster measured on this machine serving
+    # (edge/model/backend.py); torch or onnxruntime: that one; null: torch
     backend: BackendName | None = "auto"
-    checkpoint: str = "../edge/assets/transfusion-cmu.safetensors"
-    hypotheses: int = 20
+    # a .safetensors file, or a shipped model by name: shipped:transfusion-cmu (a one-step two-block student),
+    # shipped:transfusion-cmu-4block (slower, more accurate), shipped:transfusion-cmu-1block (faster, less
+    # accurate), shipped:transfusion-cmu-teacher (the 100-step teacher; edge/files.py SHIPPED)
+    checkpoint: str = "shipped:transfusion-cmu"
+    hypotheses: int = 50  # futures per prediction (the shipped models are calibrated with 50)
     rate_hz: float = 10.0  # predictions per second per track
-    threads: int = 2
+    threads: int = 2  # torch threads of the model, all model processes together
     # the model process calls with one thread while another load holds a core and its calls are faster so
     # (edge/runtime/threads.py ThreadTuner); false: always `threads`
     adapt_threads: bool = True
@@ -178,7 +190,7 @@ class PredictorSection(SamplingOverrides):
     # costs about what 4 calls of one cost in the network (bench/model_call.py), and saves their Python overhead
     max_batch_tracks: int = 8
     swap_gate: SwapGateSection = field(default_factory=SwapGateSection)
-    seed: int | None = None
+    seed: int | None = None  # the model's random seed (null: a new one at each start)
     envelope: Literal["joint", "body"] = "joint"  # what radius90 promises: each joint inside, or the whole body
     recalibrate: bool = True  # adapt the calibrated radius online to the coverage this cell shows
     recalibration_rate: float = 0.03  # step of the online adaptation (log-radius per scored prediction)
@@ -186,6 +198,9 @@ class PredictorSection(SamplingOverrides):
     # the envelope's centre pulled toward the last observed pose where the model's mean has been further from the
     # truth, by a share per future frame learned from the scored predictions (edge/pipeline/envelope.py)
     safety_net: bool = True
+    # the published hypotheses move toward the last observed pose with the centre (their mean stays the centre);
+    # false: the model's own hypotheses are published around the moved centre
+    safety_net_hypotheses: bool = True
     safety_net_memory: int = 300  # scored predictions the share remembers (exponential forgetting)
 
     @property
@@ -220,23 +235,26 @@ class PredictorSection(SamplingOverrides):
 
 @dataclass
 class RecordingSection:
-    enabled: bool = True
-    folder: str = "../recordings"
-    segment_mb: float = 256.0  # start a new file beyond this size ...
-    segment_minutes: float = 10.0  # ... or this age
+    """The MCAP recording of what arrives and what is published: what it holds, its files, how much is kept.
+
+    Predictions are recorded compact unless ``full_predictions``: each one's envelope (mean, radius) at every
+    ``frame_every``-th future frame, and ``hypotheses`` of its hypotheses on every ``hypotheses_every``-th."""
+
+    enabled: bool = True  # record (to MCAP files in folder)
+    folder: str = "../recordings"  # where the recordings are written
+    segment_mb: float = 256.0  # a new file is started beyond this size, or at segment_minutes
+    segment_minutes: float = 10.0  # a new file is started at this age, or beyond segment_mb
     flush_s: float = 1.0  # a killed process loses at most this much
     filtered: bool = True  # record the filtered frames
-    # predictions: every one's envelope (mean, radius), at every n-th future frame; its hypotheses (as many as
-    # `hypotheses`) on every `hypotheses_every`-th prediction only. `full_predictions`: as published (~1 MB each)
     prediction_every: int = 1  # record every n-th prediction of a track
     frame_every: int = 10  # of its future frames, every n-th (the message's step says so: step x n)
-    hypotheses: int = 10
-    hypotheses_every: int = 10
-    full_predictions: bool = False
+    hypotheses: int = 10  # hypotheses kept in a compact prediction that keeps any (0: none)
+    hypotheses_every: int = 10  # a compact prediction keeps hypotheses on every n-th prediction only
+    full_predictions: bool = False  # record predictions as published: every hypothesis and future frame (large)
     max_total_gb: float | None = 50.0  # oldest segments of this folder deleted past this (null: keep everything)
     scene: bool = True  # a thinned foxglove.SceneUpdate channel (skeleton and hypotheses in 3D)
-    scene_rate_hz: float = 2.0
-    scene_hypotheses: int = 5
+    scene_rate_hz: float = 2.0  # scenes per second per track
+    scene_hypotheses: int = 5  # hypotheses drawn in each scene
 
     def __post_init__(self):
         require(self.segment_mb > 0, "segment_mb", "must be positive")
@@ -273,10 +291,10 @@ class Ros2Section:
     """ROS 2 native mode (:mod:`edge.io.ros2_keys`): the topics named and announced as rmw_zenoh does. A topic left
     null is ``/<prefix>/<cell>/<predictions|predictor_status|skeletons>``."""
 
-    enabled: bool = False
+    enabled: bool = False  # publish and subscribe as a ROS 2 node on rmw_zenoh does, beside the Zenoh keys
     domain_id: int = 0  # ROS_DOMAIN_ID of the robot's ROS 2 system
-    node: str = "transfusion_edge"
-    namespace: str = "/"
+    node: str = "transfusion_edge"  # the node name announced to the ROS 2 graph
+    namespace: str = "/"  # the node's namespace
     predictions_topic: str | None = None  # every track's predictions (transfusion_msgs/msg/Prediction)
     status_topic: str | None = None  # transfusion_msgs/msg/PredictorStatus
     skeletons_topic: str | None = None  # a ROS 2 mocap driver's transfusion_msgs/msg/SkeletonFrame, every track
@@ -313,8 +331,8 @@ class ViewSection:
     backend: Literal["none", "auto", "foxglove", "rerun"] = "none"  # auto: rerun if installed, else foxglove
     host: str = "127.0.0.1"  # foxglove: the address its WebSocket listens on
     port: int = 8765  # foxglove: the WebSocket
-    rerun_port: int = 9876  # rerun: its gRPC server (0: any free port) ...
-    web_port: int = 9090  # ... and its web viewer
+    rerun_port: int = 9876  # rerun: the port of its gRPC server (0: any free port)
+    web_port: int = 9090  # rerun: the port of its web viewer
     rate_hz: float = 5.0  # scenes per second per track
     hypotheses: int = 10  # drawn per scene
 
@@ -327,9 +345,11 @@ class ViewSection:
 
 @dataclass
 class LogSection:
-    level: Literal["debug", "info", "warning", "error"] = "info"
+    """What edge-predict logs, and its status: the message on <prefix>/<cell>/predictor/status and the line."""
+
+    level: Literal["debug", "info", "warning", "error"] = "info"  # the lowest level logged
     status_line: bool = True  # a compact live line on stderr
-    status_period_s: float = 1.0
+    status_period_s: float = 1.0  # seconds between status messages (and status lines)
 
 
 @dataclass
@@ -368,6 +388,6 @@ def load_config(path: str | Path) -> CellConfig:
         raise ConfigError(str(path), f"ros2.{bad_topic}", f"/{cfg.zenoh.base}/... is not a ROS 2 name (letters, "
                           "digits and '_' only, not starting with a digit); set the topic explicitly")
     for key, value in checks:
-        if not cfg.resolve(value).is_file():
-            raise ConfigError(str(path), key, f"file not found: {cfg.resolve(value)}")
+        if not cfg.resolve(value, key).is_file():
+            raise ConfigError(str(path), key, f"file not found: {cfg.resolve(value, key)}")
     return cfg

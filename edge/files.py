@@ -1,13 +1,16 @@
-"""Files, said once for edge and trainer: paths in configuration files, a dataset's metadata, atomic writes.
+"""Files, said once for edge and trainer: paths in configuration files and on command lines (shipped files by
+name), a dataset's metadata, atomic writes.
 
 No numpy, no torch: only the standard library.
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import os
 import tempfile
+from importlib import resources
 from pathlib import Path
 from typing import BinaryIO, Callable
 
@@ -23,10 +26,55 @@ def _new_file_mode() -> int:
 _NEW_FILE_MODE = _new_file_mode()
 
 
+SHIPPED_PREFIX = "shipped:"
+# what ``shipped:NAME`` names: files of the installed package's edge/assets (from a wheel as from the repository)
+SHIPPED = {
+    "transfusion-cmu": "transfusion-cmu.safetensors",  # the default: a one-step two-block student
+    "transfusion-cmu-4block": "transfusion-cmu-4block.safetensors",  # four blocks: slower, more accurate
+    "transfusion-cmu-1block": "transfusion-cmu-1block.safetensors",  # one block: faster, less accurate
+    "transfusion-cmu-teacher": "transfusion-cmu-teacher.safetensors",  # the 100-step teacher of the three
+    "demo-clips": "demo_clips.npz",  # CMU mocap clips (17 joints, 50 Hz), described by demo_clips.meta.json
+}
+
+
+DEMO_CELL = "cell.yaml"  # the demo cell configuration in edge/assets (``edge-predict --demo``; configs/cell.yaml)
+
+
+class ShippedNameError(ValueError):
+    """``shipped:NAME`` with a NAME that is not one of :data:`SHIPPED`; the message lists those that are."""
+
+
+def asset(filename: str) -> Path:
+    """The installed package's file ``edge/assets/<filename>`` (the package must be installed as files, as a
+    wheel is, not imported from a zip)."""
+    return Path(str(resources.files("edge") / "assets" / filename))
+
+
+def shipped_path(name: str) -> Path:
+    """The file that ``shipped:<name>`` names."""
+    if name not in SHIPPED:
+        raise ShippedNameError(f"no shipped file {SHIPPED_PREFIX}{name} (shipped: "
+                               f"{', '.join(SHIPPED_PREFIX + n for n in SHIPPED)})")
+    return asset(SHIPPED[name])
+
+
+def path_argument(value: str) -> str:
+    """A path on a command line (an argparse ``type``): ``shipped:NAME`` as :func:`shipped_path`, any other as given."""
+    if not value.startswith(SHIPPED_PREFIX):
+        return value
+    try:
+        return str(shipped_path(value[len(SHIPPED_PREFIX):]))
+    except ShippedNameError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def resolve_path(path: PathLike, relative_to_file: PathLike | None) -> Path:
-    """``path`` as written in the configuration file ``relative_to_file``: ``~`` expanded, and a relative
-    path taken relative to that file's folder (made absolute). With no file, a relative path stays
-    relative to the current directory."""
+    """``path`` as written in the configuration file ``relative_to_file``: ``shipped:NAME`` the shipped file
+    (:func:`shipped_path`; :class:`ShippedNameError` for an unknown NAME), else ``~`` expanded and a relative
+    path taken relative to that file's folder (made absolute). With no file, a relative path stays relative to
+    the current directory."""
+    if str(path).startswith(SHIPPED_PREFIX):
+        return shipped_path(str(path)[len(SHIPPED_PREFIX):])
     p = Path(path).expanduser()
     if p.is_absolute() or not relative_to_file:
         return p

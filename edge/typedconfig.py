@@ -17,7 +17,7 @@ from typing import Any, Literal, Union
 
 import yaml
 
-from edge.files import resolve_path
+from edge.files import ShippedNameError, resolve_path
 from edge.model.validate import Invalid, require  # noqa: F401  (re-exported: what sections raise)
 
 _YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
@@ -115,12 +115,17 @@ def _convert(value: Any, tp, source: str, key: str):
 @dataclasses.dataclass
 class ConfigFile:
     """Base of a configuration read from a file: :func:`load_yaml` records the file in ``source_file`` (not a
-    key), and :meth:`resolve` takes a path written in it relative to its folder (``~`` expanded)."""
+    key), and :meth:`resolve` takes a path written in it relative to its folder (``~`` expanded; ``shipped:NAME``
+    a shipped file, :data:`edge.files.SHIPPED`)."""
 
     source_file: str = dataclasses.field(default="", init=False)
 
-    def resolve(self, path: str) -> Path:
-        return resolve_path(path, self.source_file)
+    def resolve(self, path: str, key: str = "") -> Path:
+        """``path`` as :func:`edge.files.resolve_path`; an unknown shipped name is a ConfigError naming ``key``."""
+        try:
+            return resolve_path(path, self.source_file)
+        except ShippedNameError as exc:
+            raise ConfigError(self.source_file, key, str(exc)) from None
 
 
 def from_dict(cls, data: dict, source: str = "<config>", prefix: str = ""):

@@ -1,7 +1,7 @@
 """The adaptation loop end to end, small: sessions recorded through the real pipeline, imported with a
 session split, a teacher fine-tuned on them with the original data mixed in, distilled, compared, and the
 student swapped into a running predictor. Small models and short sessions: this checks that the steps
-compose, not that the result is better (the README's walk-through is about that)."""
+compose, not that the result is better (``python -m bench.adaptation`` measures that)."""
 
 from __future__ import annotations
 

@@ -105,20 +105,20 @@ def test_dropped_joint_coasts_at_its_last_velocity(demo):
     assert 0.2 < share < 0.4
 
 
-def test_new_keys_off_change_nothing_and_draw_after_the_old_ones(demo):
+def test_the_other_lab_augmentations_off_change_nothing_and_draw_after_the_basic_ones(demo):
     sk, w = demo
-    old = {"scale": 0.1, "speed": 0.2, "frames": 40}
+    basic = {"scale": 0.1, "speed": 0.2, "frames": 40}
     rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
-    a = augment(w, sk, rng_a, **old)
-    b = augment(w, sk, rng_b, **old, bones=0.0, tilt=0.0, observation_noise=0.0, drop_joints=0.0, observed=20)
+    a = augment(w, sk, rng_a, **basic)
+    b = augment(w, sk, rng_b, **basic, bones=0.0, tilt=0.0, observation_noise=0.0, drop_joints=0.0, observed=20)
     np.testing.assert_array_equal(a, b)
     assert rng_a.random() == rng_b.random()  # the random stream where it was
-    # switched on, the old augmentations still draw first: the same speeds, sizes, mirrors and rotations
-    bones = augment(w, sk, np.random.default_rng(5), **old, bones=0.2)
+    # switched on, the basic augmentations still draw first: the same speeds, sizes, mirrors and rotations
+    bones = augment(w, sk, np.random.default_rng(5), **basic, bones=0.2)
     np.testing.assert_array_equal(bones[:, :, 0], a[:, :, 0])
-    tilted = augment(w, sk, np.random.default_rng(5), **old, tilt=10.0)
+    tilted = augment(w, sk, np.random.default_rng(5), **basic, tilt=10.0)
     np.testing.assert_allclose(tilted[:, 0, 0], a[:, 0, 0], atol=1e-6)
-    noisy = augment(w, sk, np.random.default_rng(5), **old, observation_noise=0.01, drop_joints=0.5, observed=20)
+    noisy = augment(w, sk, np.random.default_rng(5), **basic, observation_noise=0.01, drop_joints=0.5, observed=20)
     np.testing.assert_array_equal(noisy[:, 20:], a[:, 20:])
     with pytest.raises(ValueError, match="observed"):
         augment(w, sk, np.random.default_rng(5), drop_joints=0.5)

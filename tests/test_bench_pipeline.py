@@ -1,4 +1,4 @@
-"""The rules by which bench/pipeline.py sorts and counts what it measured (its README table rests on them)."""
+"""The rules by which bench/pipeline.py sorts and counts what it measured (its results table rests on them)."""
 
 import os
 

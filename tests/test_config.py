@@ -19,7 +19,8 @@ def write(tmp_path: Path, text: str) -> Path:
 
 def test_shipped_default_loads_and_resolves_paths():
     cfg = load_config(CELL)
-    assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.zenoh.multicast_scouting is False
+    keys = cfg.zenoh.cell_keys()
+    assert keys["listen"] == ["tcp/127.0.0.1:7447"] and keys["multicast_scouting"] is False
     assert cfg.resolve(cfg.predictor.checkpoint).is_file()
     assert cfg.resolve(cfg.source.replay.path).is_file()
     p = cfg.predictor  # two model processes of one thread each by default; one process holds every thread
@@ -27,6 +28,73 @@ def test_shipped_default_loads_and_resolves_paths():
     assert (dataclasses.replace(p, workers=1).model_workers, dataclasses.replace(p, workers=1).worker_threads) == (1, 2)
     assert (dataclasses.replace(p, process=False).model_workers, dataclasses.replace(p, process=False).worker_threads) \
         == (1, 2)
+
+
+def _leaves(mapping: dict, prefix: str = ""):
+    for k, v in mapping.items():
+        yield from _leaves(v, f"{prefix}{k}.") if isinstance(v, dict) and v else [f"{prefix}{k}"]
+
+
+def test_the_demo_cell_is_the_packaged_one_and_sets_only_what_the_demo_changes():
+    """configs/cell.yaml is what ``edge-predict --demo`` loads from the package, and each value it sets differs
+    from the typed default (a default is said once, in edge/config.py)."""
+    import functools
+
+    import yaml
+
+    from edge.config import CellConfig
+    from edge.files import DEMO_CELL, asset
+
+    assert CELL.read_bytes() == asset(DEMO_CELL).read_bytes()
+    cfg, default = load_config(CELL), CellConfig()
+    for key in _leaves(yaml.safe_load(CELL.read_text())):
+        value, typed = (functools.reduce(getattr, key.split("."), c) for c in (cfg, default))
+        assert value != typed, f"{CELL}: {key}: {value!r} is the default in edge/config.py: leave it out"
+
+
+def test_the_default_hypotheses_are_those_the_default_model_is_calibrated_with():
+    from edge.config import PredictorSection
+    from edge.files import shipped_path
+    from edge.model.checkpoint import load_checkpoint
+
+    default = PredictorSection()
+    checkpoint = load_checkpoint(shipped_path(default.checkpoint.removeprefix("shipped:")))
+    assert default.hypotheses == checkpoint.info["calibration"]["fitted_on"]["hypotheses"] == 50
+
+
+def test_every_shipped_name_is_a_file_and_resolves_in_any_configuration(tmp_path):
+    from edge.files import SHIPPED, shipped_path
+
+    assert all(shipped_path(name).is_file() for name in SHIPPED)
+    cfg = load_config(write(tmp_path, "predictor:\n  checkpoint: shipped:transfusion-cmu-1block\nsource:\n  replay:\n"
+                                      "    path: shipped:demo-clips\n"))
+    assert cfg.resolve(cfg.predictor.checkpoint) == ROOT / "edge" / "assets" / "transfusion-cmu-1block.safetensors"
+    assert cfg.resolve(cfg.source.replay.path) == ROOT / "edge" / "assets" / "demo_clips.npz"
+
+
+@pytest.mark.parametrize("text, key", [("predictor:\n  checkpoint: shipped:transfusion-h36m\n", "predictor.checkpoint"),
+                                       ("source:\n  replay:\n    path: shipped:demo\n", "source.replay.path")])
+def test_an_unknown_shipped_name_names_the_key_the_file_and_the_names(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    msg = str(info.value)
+    assert str(path) in msg and f"'{key}'" in msg and "shipped:transfusion-cmu-4block" in msg, msg
+    assert "shipped:demo-clips" in msg, msg
+
+
+def test_trainer_commands_take_a_shipped_model_by_name(capsys):
+    from trainer.cli import build_parser
+
+    args = build_parser().parse_args(["eval", "--checkpoint", "shipped:transfusion-cmu-teacher", "--data", "x.npz"])
+    assert Path(args.checkpoint) == ROOT / "edge" / "assets" / "transfusion-cmu-teacher.safetensors"
+    args = build_parser().parse_args(["compare", "shipped:transfusion-cmu", "shipped:transfusion-cmu-4block",
+                                      "--data", "x.npz"])
+    assert Path(args.new).name == "transfusion-cmu-4block.safetensors"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["calibrate", "--checkpoint", "shipped:nope", "--data", "x.npz"])
+    err = capsys.readouterr().err
+    assert "--checkpoint" in err and "shipped:nope" in err and "shipped:transfusion-cmu-1block" in err, err
 
 
 @pytest.mark.parametrize("text, key, words", [

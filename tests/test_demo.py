@@ -48,16 +48,9 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
     hyps = msg.positions.reshape(50, 100, 17, 3)
     assert np.isfinite(hyps).all() and hyps.std(axis=0).mean() > 0.01  # 50 different futures, not one copied
-    share, centre = msg.centre_share, msg.mean.reshape(100, 17, 3)  # the envelope is theirs, and where the
-    assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()  # safety net moved it, the last pose's
-    w = share[:, None, None]
-    pose = (centre - w * hyps.mean(0)) / np.maximum(1 - w, 1e-6)  # the rest of the centre: one pose
-    np.testing.assert_allclose(w * hyps.mean(0) + (1 - w) * pose, centre, atol=1e-4)
-    if (share < 0.9).any():
-        moved = pose[share < 0.9]
-        np.testing.assert_allclose(moved, np.broadcast_to(moved[:1], moved.shape), atol=1e-3)
-    else:
-        np.testing.assert_allclose(hyps.mean(0), centre, atol=1e-4)
+    share, centre = msg.centre_share, msg.mean.reshape(100, 17, 3)  # the envelope is theirs: where the safety
+    assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()  # net moved it toward the last pose, the
+    np.testing.assert_allclose(hyps.mean(0), centre, atol=1e-4)  # hypotheses moved with it
     radius = msg.radius90.reshape(100, 17)
     inside = (np.linalg.norm(hyps - msg.mean.reshape(100, 17, 3), axis=-1) <= radius + 1e-5).mean()
     assert inside >= 0.85  # the calibrated radius holds the truth with 90%: wider than the hypotheses' own spread

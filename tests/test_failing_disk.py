@@ -63,7 +63,7 @@ def tmpfs(tmp_path):
     if mount.returncode:
         said = (mount.stderr.strip().splitlines() or [f"mount exited {mount.returncode}"])[0]
         pytest.skip(f"needs to mount a 6 MB tmpfs (root, or CAP_SYS_ADMIN in a container), refused here ({said}): "
-                    "an unprivileged CI runner never runs the full and read-only disk tests")
+                    "the full and read-only disk tests need one")
     yield mnt
     subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 

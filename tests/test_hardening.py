@@ -1,7 +1,7 @@
 """Hostile input against the real ``edge-predict`` (real Zenoh on loopback, the shipped model, real MCAP).
 
 One predictor runs for the module while a valid person, ``good``, streams at 120 Hz from an independent
-publisher, and an attacker on the same session sends what issue 7 found getting through: a track id
+publisher, and an attacker on the same session sends what a hostile publisher would try: a track id
 with a final newline, attachments with a negative source timestamp, keys that forge log lines, a flood
 of 20,000 frames on other keys, a 20 MB payload, and more tracks than allowed. Each test then checks
 one defence on what a robot would see (predictions, health), on the recording and on the log.
@@ -198,14 +198,13 @@ def test_a_flood_on_other_keys_costs_only_its_own_frames(attacked):
     during = [arrived - stamp for stamp, arrived in _good_predictions(attacked)
               if flood_start <= arrived <= flood_start + 4.0]
     assert len(during) >= 8, during  # good kept its rate (5/s) through the flood ...
-    # ... and its latency (before: 3-7 s); what remains is this process's GIL, shared with 20,000 callbacks.
-    # Bounds for a loaded 2-core CI machine: runs on 2026-12-15 saw a median of 0.29 s and a maximum of 1.53 s
-    # (at this commit and at the one before the multi-person scheduler alike)
+    # ... and its latency (a flood queued ahead of good's frames would add seconds); what remains is this
+    # process's GIL, shared with 20,000 callbacks. The bounds leave room for a loaded 2-core machine
     assert np.median(during) < 0.5 and max(during) < 2.0, f"good's latency during the flood: {during}"
     faults = _strict_json(attacked["late_health"].payload.to_string())["faults"]
     counted = sum(faults.values())
     # the flood was counted: what reached the predictor (the attacker's Zenoh drops part of its 20,000 under
-    # congestion, between a tenth and a half on this machine's runs) is refused or dropped, and counted
+    # congestion, more on a busier machine) is refused or dropped, and counted
     assert counted >= 5_000 and faults.get("unknown_track", 0) + faults.get("backlog", 0) >= 5_000, faults
 
 

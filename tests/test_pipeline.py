@@ -39,8 +39,8 @@ def run(tmp_path_factory):
     data = load_dataset(SAMPLE)
     joints = list(data.skeleton.joint_names)
     walk, other = data.clips["S35"]["35_02"], data.clips["S01"]["01_01"]
-    # every message sent is counted below: the flood must not be dropped by this client's own Zenoh (a CI run
-    # lost 22 of 4,450 there, before the predictor could see or count them)
+    # every message sent is counted below: the flood must not be dropped by this client's own Zenoh (on a loaded
+    # machine its default congestion control drops some there, before the predictor could see or count them)
     s = Streamer(client, BASE, joints, block=True)
     now = time.time
     bad = {  # frame index -> the bad input sent then (on the track "bad" or as the named fault)
@@ -101,17 +101,11 @@ def test_predictions_have_the_documented_shape(run):
     assert msg.radius90.shape == (100 * 17,) and (msg.radius90 >= 0).all()
     assert messages.seconds(msg.step) == pytest.approx(0.02)
     hyps = msg.positions.reshape(K, 100, 17, 3)
-    # the centre: the hypotheses' mean, and where the safety net took some of it, the newest observed pose
+    # the centre: the published hypotheses' mean (where the safety net moved it toward the newest observed pose,
+    # the hypotheses moved with it)
     share = msg.centre_share
     assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()
-    centre, mean = msg.mean.reshape(100, 17, 3), hyps.mean(0)
-    whole = share == 1
-    np.testing.assert_allclose(mean[whole], centre[whole], atol=1e-4)
-    part = share < 0.9
-    if part.any():  # the rest of the centre is one pose, the same at every future frame
-        w = share[part, None, None]
-        pose = (centre[part] - w * mean[part]) / (1 - w)
-        np.testing.assert_allclose(pose, np.broadcast_to(pose[:1], pose.shape), atol=1e-3)
+    np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)
     # the stamp is the capture time of a frame that was sent, and the prediction starts near it
     sent = {messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp): p
             for k, p, _ in run["sent"] if k.endswith("person1") and len(p) > 100}

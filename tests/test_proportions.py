@@ -116,7 +116,7 @@ def test_canonical_checkpoint_round_trip_and_an_existing_checkpoint_loads_as_own
     assert back.proportions == "canonical" and np.array_equal(back.bone_lengths, CANONICAL)
     save_checkpoint(path, checkpoint(None))
     assert load_checkpoint(path).proportions == "own" and load_checkpoint(path).bone_lengths is None
-    older = SHIPPED_CHECKPOINT.with_name("transfusion-cmu-1block.safetensors")  # the previous recipe's
+    older = SHIPPED_CHECKPOINT.with_name("transfusion-cmu-1block.safetensors")  # trained with its own proportions
     with safe_open(str(older), framework="pt") as f:
         assert "proportions" not in f.metadata()  # written before the option: loads as own
     old = load_checkpoint(older)

@@ -175,7 +175,7 @@ def _check_restamped(got, stamps, bad, key_prefix):
     assert len(good) >= 0.9 * len(stamps)  # a few at the very start may go before the route exists
     lag = np.array([arrival - stamp / 1e9 for _, _, stamp, arrival in good])
     # each frame's new capture stamp is its send time: it arrives a few ms after it, never before it
-    # (the bug: stamps 70-370 ms ahead, from a clock started before the first decode built the typestore)
+    # (a clock started before the first decode built the typestore would stamp them tens of ms ahead)
     assert np.median(np.abs(lag)) < 0.030 and np.abs(lag).max() < 0.060, (np.median(lag), lag.min(), lag.max())
     assert lag.min() > -0.005, lag.min()
     # and the recorded spacing of the capture stamps, exactly (computed, not measured)
@@ -187,7 +187,7 @@ def _check_restamped(got, stamps, bad, key_prefix):
 
 @pytest.mark.e2e
 def test_edge_replay_cli_restamps_a_recording_at_send_time(tmp_path, port):
-    """``edge-replay REC.mcap`` in its own process (a cold typestore, as in the field: issue 7, item 8)."""
+    """``edge-replay REC.mcap`` in its own process (a cold typestore, as in the field)."""
     path, stamps, bad, _ = _write_recording(tmp_path)
     rx = open_client(port + 1, listen_port=port)
     got = Collector(rx, "hrc/rt/skeleton/*")

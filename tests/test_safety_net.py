@@ -1,11 +1,14 @@
 """The envelope's safety net alone, with plain arrays: where the model's mean has been further from the truth
 than the last observed pose, the published centre moves toward that pose."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from edge.config import ConfigError, load_config
-from edge.pipeline.envelope import Envelope
+from edge.model.motion import pose_features
+from edge.pipeline.envelope import SHARES, Envelope, median_errors, toward
 from edge.pipeline.predict_stage import PredictionResult
 from edge.pipeline.self_score import SelfScorer
 from tests.test_calibration import fit, synthetic
@@ -119,3 +122,75 @@ def test_the_cell_config_checks_the_safety_net_memory(tmp_path):
     with pytest.raises(ConfigError, match="safety_net_memory") as err:
         load_config(cfg)
     assert str(cfg) in str(err.value) or cfg.name in str(err.value)
+
+
+def test_the_published_hypotheses_move_with_the_centre_and_are_scored_as_published():
+    """With the safety net's hypotheses on, each published hypothesis is ``share * h + (1 - share) * last``: their
+    mean is the published centre, and the scorer's ADE-M is the published set's while the share is learned from
+    the model's own mean."""
+    rng = np.random.default_rng(5)
+    env = Envelope(None, F, min_scored=1)
+    assert env.moves_hypotheses and not Envelope(None, F, hypotheses=False).moves_hypotheses
+    assert not Envelope(None, F, safety_net=False).moves_hypotheses
+    mean, last, truth = stream(rng, 1, np.full(F, -1.0))
+    hyps = mean + 0.05 * rng.normal(0, 1, (1, K, F, J, 3)).astype(np.float32)
+    share = np.linspace(1.0, 0.0, F).astype(np.float32)
+    moved = toward(hyps[0], last[0][None, None], share)
+    centre, _ = env.of_spread(hyps.mean(1), np.ones((1, F, J), np.float32), last=last, share=share)
+    np.testing.assert_allclose(moved.mean(0), centre[0], atol=1e-5)
+    np.testing.assert_allclose(moved[:, -1], np.broadcast_to(last[0], moved[:, -1].shape), atol=1e-6)
+    np.testing.assert_array_equal(moved[:, 0], hyps[0][:, 0])
+
+    radius = np.full((F, J), 0.3, np.float32)
+    scorer = SelfScorer(F, STEP, env)
+    scorer.submit([PredictionResult("a", 1.0, moved, hyps[0], centre[0], radius, 0.01, last[0], share, True)])
+    assert scorer.score(lambda track, times: truth[0], {"a": 3.0}, wall=10.0) == 1
+    ade = np.linalg.norm(pose_features(moved) - pose_features(truth[0])[None], axis=-1).mean(1)
+    row = scorer.snapshot(10.0)["last_window"]
+    assert row["ade_median"] == pytest.approx(float(np.sort(ade)[(K - 1) // 2]), abs=3e-3)
+    raw = np.linalg.norm(pose_features(hyps[0]) - pose_features(truth[0])[None], axis=-1).mean(1)
+    assert abs(np.sort(raw)[(K - 1) // 2] - row["ade_median"]) > 1e-2  # not the model's own set
+    again = Envelope(None, F, min_scored=1)  # the share learned from the model's own mean, not the moved one
+    again.learn_centre(hyps[0].mean(0), last[0], truth[0], radius, hyps[0])
+    np.testing.assert_array_equal(env.share(), again.share())
+
+
+def test_the_cell_config_can_keep_the_models_hypotheses(tmp_path):
+    cfg = tmp_path / "cell.yaml"
+    model = Path(__file__).parents[1] / "edge" / "assets" / "transfusion-cmu.safetensors"
+    cfg.write_text(f"predictor: {{checkpoint: {model}, safety_net_hypotheses: false}}\n")
+    assert load_config(cfg).predictor.safety_net_hypotheses is False
+    cfg.write_text(f"predictor: {{checkpoint: {model}}}\n")
+    assert load_config(cfg).predictor.safety_net_hypotheses is True
+
+
+def test_the_median_hypothesis_error_of_every_share_matches_brute_force():
+    rng = np.random.default_rng(6)
+    hyps = rng.normal(0, 0.3, (K, F, J, 3)).astype(np.float32)
+    last, truth = rng.normal(0, 0.3, (J, 3)).astype(np.float32), rng.normal(0, 0.3, (F, J, 3)).astype(np.float32)
+    got = median_errors(hyps, last, truth)
+    for i, s in enumerate(SHARES):
+        moved = s * hyps + (1 - s) * last
+        err = np.linalg.norm(pose_features(moved) - pose_features(truth)[None], axis=-1)  # [K, F]
+        np.testing.assert_allclose(got[i], np.sort(err, axis=0)[(K - 1) // 2], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("spread_m, gain, at_most", [(0.01, 1.0, None), (0.4, 1.0, 0.99), (0.01, -2.0, 0.99)])
+def test_a_typical_hypothesis_is_kept_no_worse_than_standing_still(spread_m, gain, at_most):
+    """Hypotheses scattered far wider than the motion (or a mean that goes the wrong way): the share falls until
+    the median hypothesis is no further from the truth than the last pose; tight, right hypotheses keep it at 1."""
+    rng = np.random.default_rng(7)
+    env = Envelope(None, F, memory=200, min_scored=20)
+    mean, last, truth = stream(rng, 300, np.full(F, gain))
+    hyps = mean[:, None] + spread_m * rng.normal(0, 1, (300, K, F, J, 3)).astype(np.float32)
+    for h, lst, t in zip(hyps[:250], last[:250], truth[:250]):
+        env.learn_centre(h.mean(0), lst, t, np.full((F, J), 1e3, np.float32), h)  # every centre covers: error rules
+    share = env.share()
+    if at_most is None:  # where the motion stands out of the truth's noise, the model's own hypotheses
+        assert np.all(share[-5:] == 1.0)
+        return
+    assert share[-1] <= at_most
+    moved = toward(hyps[250:], last[250:, None, None], share)
+    typical = np.median(np.linalg.norm(pose_features(moved) - pose_features(truth[250:])[:, None], axis=-1), axis=1)
+    still = np.linalg.norm(pose_features(last[250:])[:, None] - pose_features(truth[250:]), axis=-1)  # [N, F]
+    assert typical[:, -3:].mean() <= still[:, -3:].mean() * 1.02  # on predictions it did not learn from

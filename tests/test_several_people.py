@@ -61,7 +61,7 @@ def run_cell(tmp_path, people: int, hypotheses: int, rate_hz: float, seconds: fl
 @pytest.mark.e2e
 def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     # 4 people x 10/s x 300 hypotheses: several times what two cores compute with the shipped model (at 100
-    # hypotheses a fast moment of this machine kept up)
+    # hypotheses a fast two-core machine may keep up)
     health, snap, faults, times, lat, sent = run_cell(tmp_path, people=4, hypotheses=300, rate_hz=10, seconds=8.0)
     assert snap["frames_accepted"] == sent and not faults  # no valid frame lost while the model is saturated
     assert health["keeping_up"] is False, health
@@ -83,7 +83,7 @@ def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
 @pytest.mark.e2e
 def test_while_the_model_keeps_up_each_call_holds_one_track_per_model_process(tmp_path):
     # 3 x 5 predictions a second of 8 hypotheses: a fraction of two cores. A stall of the machine itself
-    # (this one's is shared: a CI run saw calls at 3x their time) is rightly reported as not keeping up, so
+    # (a shared one can run calls at several times their time) is rightly reported as not keeping up, so
     # the run is tried up to three times; a predictor that never keeps up, or batches beyond one track per
     # model process, fails. With two processes (the default on two cores) the three tracks are paired (the
     # scheduler's tests say how); with one, a call holds one track.

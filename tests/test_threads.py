@@ -130,6 +130,6 @@ def test_the_model_process_goes_to_one_thread_under_a_busy_loop():
             hog.join(5)
         assert 1 in busy, busy
         # the way back once the load ends is the fake clock's test above: here another load may outlast this
-        # one (a shared CI machine), and one thread is then rightly kept
+        # one (a shared machine), and one thread is then rightly kept
     finally:
         host.close()

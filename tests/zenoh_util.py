@@ -125,7 +125,7 @@ class Streamer:
 def start_cell(cell: str, predictor: dict, recording: dict, skeleton: dict | None = None):
     """A running ``EdgeApp`` with a Zenoh source on a free loopback port, and a client session connected to
     it: (app, client). ``predictor``, ``recording`` (and ``skeleton``) are those sections of the cell YAML (the
-    predictor must name its checkpoint). Tracks do not expire for 30 s: a loaded CI machine can leave the
+    predictor must name its checkpoint). Tracks do not expire for 30 s: a loaded machine can leave the
     ingest seconds behind during a flood."""
     from edge.runtime.app import EdgeApp
     from edge.config import CellConfig

@@ -9,6 +9,7 @@ import os
 import sys
 from pathlib import Path
 
+from edge.files import path_argument  # shipped:NAME (edge.files.SHIPPED) or a path; pure Python like the next
 from edge.model.sampling import BACKENDS, PRECISIONS  # pure Python: the parser imports no torch
 
 log = logging.getLogger("trainer")
@@ -45,7 +46,7 @@ def cmd_eval(args) -> int:
     result = evaluate(args.checkpoint, args.data, args.meta, args.subjects, samples=args.samples, seed=args.seed,
                       batch_windows=args.batch_windows, multimodal_threshold=args.multimodal_threshold,
                       progress=not args.no_progress, max_windows=args.max_windows, spread=args.spread,
-                      ddim_steps=args.ddim_steps, sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
+                      stream=args.stream, ddim_steps=args.ddim_steps, sampler=args.sampler, guidance_scale=args.guidance_scale, precision=args.precision,
                       backend=args.backend,
                       temperature=args.temperature, anchor_frames=args.anchor_frames,
                       keep_bones=None if args.keep_bones is None else args.keep_bones == "on",
@@ -144,7 +145,8 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
     """``trainer eval``: the checkpoint, the data, the sampling and what is written."""
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, type=path_argument, help="a file or a shipped model "
+                   "(shipped:transfusion-cmu)")
     p.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
     p.add_argument("--meta", help="metadata JSON (default: meta.json beside the npz)")
     p.add_argument("--subjects", nargs="+", help="default: the metadata's test subjects (all if none); "
@@ -167,6 +169,9 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-windows", type=int, help="evaluate only the first N windows (quick looks)")
     p.add_argument("--spread", action="store_true", help="with --max-windows: N windows evenly spaced over all "
                    "of them (every subject and clip in proportion), not the first N")
+    p.add_argument("--stream", action="store_true", help="score what a cell publishes: the windows in order through "
+                   "the edge's envelope, its online recalibration and safety net learning as it goes (needs a "
+                   "calibrated checkpoint)")
     p.add_argument("--threads", type=int)
     p.add_argument("--json", help="write every metric and the configuration used here")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures here (needs matplotlib: the 'plots' extra)")
@@ -176,8 +181,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 
 def _compare_arguments(p: argparse.ArgumentParser) -> None:
     """``trainer compare``: the two checkpoints, the data, the seeds and the promotion gate."""
-    p.add_argument("old")
-    p.add_argument("new")
+    p.add_argument("old", type=path_argument, help="a file or a shipped model (shipped:transfusion-cmu)")
+    p.add_argument("new", type=path_argument)
     p.add_argument("--data", nargs="+", required=True, help="datasets (each scored on its test split)")
     p.add_argument("--subjects", nargs="+", help="instead of each dataset's test split")
     p.add_argument("--seeds", type=int, default=3, help="seeds per model; differences within their spread are ties")
@@ -191,7 +196,8 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
 
 def _calibrate_arguments(p: argparse.ArgumentParser) -> None:
     """``trainer calibrate``: the checkpoint, the held-out data and the envelope's settings."""
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, type=path_argument, help="a file or a shipped model "
+                   "(shipped:transfusion-cmu)")
     p.add_argument("--data", required=True, help="dataset .npz (positions_3d layout)")
     p.add_argument("--meta")
     p.add_argument("--subjects", nargs="+", help="default: validation (the clips the checkpoint's training held out)")
@@ -206,7 +212,7 @@ def _calibrate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint-speed", type=float,
                    help="the share of the motion term from each joint's own speed, 0-1 (0: the mean joint speed for "
                         "every joint; default edge.model.calibration.JOINT_SPEED)")
-    p.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT",
+    p.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT", type=path_argument,
                    help="the same recipe trained with other people held out: each is scored on its own held-out "
                         "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
     p.add_argument("--balance", choices=["window", "person"], default="window",
@@ -246,7 +252,8 @@ def _subset_arguments(p: argparse.ArgumentParser) -> None:
 def _distill_arguments(p: argparse.ArgumentParser) -> None:
     """``trainer distill``: the configuration and what overrides it."""
     p.add_argument("--config", required=True)
-    p.add_argument("--teacher", help="override teacher (a path from the current directory)")
+    p.add_argument("--teacher", type=path_argument, help="override teacher (a path from the current directory, "
+                   "or shipped:transfusion-cmu-teacher)")
     p.add_argument("--out", help="override out")
     p.add_argument("--minutes", type=float,
                    help="override time_budget_minutes (a slower machine keeps the recipe's iterations)")

@@ -20,6 +20,7 @@ from edge.model.predictor import MotionPredictor, SamplingConfig
 
 from .data.dataset import DatasetError, MotionDataset, evaluation_windows, load_dataset
 from .metrics import METRICS, bone_stretch, coverage, jitter, multimodal_groups, window_metrics
+from .stream import StreamedCell
 
 log = logging.getLogger(__name__)
 
@@ -94,13 +95,17 @@ def horizon_curves(hyp_pose: np.ndarray, future: np.ndarray, last_obs: np.ndarra
     return out
 
 
-def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed: int) -> dict:
-    """One window's coverage and envelope radius at every predicted frame, for the model and zero velocity."""
+def envelope_curves(hyps: np.ndarray, window: np.ndarray, calibration, observed: int, published=None) -> dict:
+    """One window's coverage and envelope radius at every predicted frame, for the model and zero velocity.
+    ``published``: (centre, radius, mode) of the envelope a streamed cell published (only that mode), instead of
+    the calibration's around the hypotheses' mean."""
     truth, last, seen = window[observed:], window[observed - 1][None], window[:observed]
     mean, spread_ = spread(hyps)
     out = {}
-    for mode in ("joint", "body"):
-        r = calibration.radius(spread_, mode, observed=seen)  # [F, J]
+    for mode in (("joint", "body") if published is None else (published[2],)):
+        r = calibration.radius(spread_, mode, observed=seen) if published is None else published[1]  # [F, J]
+        if published is not None:
+            mean = published[0]
         inside = np.linalg.norm(truth - mean, axis=-1) <= r
         zr = calibration.zero_velocity_radius(mode, seen)  # [F], or [F, J] with a per-joint motion term
         zr = np.broadcast_to(zr if zr.ndim == 2 else zr[:, None], r.shape)
@@ -119,6 +124,8 @@ def envelope_extras(curves: dict, rate: float) -> dict:
     :func:`envelope_curves` (global positions, root included, as published) read at those horizons."""
     model, base = {}, {}
     for mode, suffix in (("joint", ""), ("body", "-body")):
+        if f"radius_{mode}_model" not in curves:
+            continue
         for s in HORIZON_SECONDS:
             i = int(round(s * rate)) - 1
             if i >= len(curves[f"radius_{mode}_model"]):
@@ -139,9 +146,10 @@ class _Scores:
         self.const, self.extras_const = [], []
 
     def add(self, hyps: np.ndarray, hyp_pose: np.ndarray, window: np.ndarray, future: np.ndarray,
-            obs_last: np.ndarray, multimodal: np.ndarray, obs_before_last: np.ndarray) -> None:
+            obs_last: np.ndarray, multimodal: np.ndarray, obs_before_last: np.ndarray, published=None) -> None:
         """One window: its hypotheses (positions and pose features), the window, its future, last and
-        before-last observed pose features, and the futures of its multimodal group."""
+        before-last observed pose features, the futures of its multimodal group, and (a streamed cell) the
+        envelope published (:func:`envelope_curves`)."""
         parents, rate = self.parents, self.rate
         self.model.append(window_metrics(hyp_pose, future, multimodal))
         self.extras_model.append(_extras(hyp_pose, future, obs_last, parents, rate))
@@ -154,7 +162,7 @@ class _Scores:
         self.gt_jitter.append(_extras(future[None], future, obs_last, parents, rate)["jitter"])
         self.curves.append(horizon_curves(hyp_pose, future, obs_last, const))
         if self.calibration is not None:
-            self.curves[-1] |= envelope_curves(hyps, window, self.calibration, self.observed)
+            self.curves[-1] |= envelope_curves(hyps, window, self.calibration, self.observed, published)
             env = envelope_extras(self.curves[-1], rate)
             self.extras_model[-1] |= env["model"]
             self.extras_base[-1] |= env["baseline"]
@@ -179,9 +187,10 @@ class _Scores:
 def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None = None,
              subjects: list[str] | None = None, samples: int = 50, seed: int = 0, batch_windows: int = 4,
              multimodal_threshold: float = 0.5, progress: bool = True, max_windows: int | None = None,
-             example_hypotheses: int = 0, spread: bool = False, **sampling_overrides) -> dict:
+             example_hypotheses: int = 0, spread: bool = False, stream: bool = False, **sampling_overrides) -> dict:
     """The paper's metrics of ``checkpoint`` on ``data`` beside zero velocity, with the error, coverage and
-    envelope radius at every predicted frame (``curves``, averaged over windows). With
+    envelope radius at every predicted frame (``curves``, averaged over windows). ``stream``: of what a cell
+    publishes, the windows played in order through the edge's envelope (:mod:`trainer.stream`). With
     ``example_hypotheses`` > 0, ``result["example"]`` holds the window whose future moves most, as
     positions: its observed frames, its truth and that many hypotheses (for :mod:`trainer.plots`)."""
     ckpt = load_checkpoint(checkpoint)
@@ -193,7 +202,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         pick = np.unique(np.linspace(0, len(windows) - 1, n).round().astype(int)) if spread else np.arange(n)
         windows, index = windows[pick], [index[i] for i in pick]
     calibration = checkpoint_calibration(ckpt)
+    if stream and calibration is None:
+        raise DatasetError(f"{checkpoint}: --stream needs a calibrated checkpoint (trainer calibrate)")
     h = ckpt.model.observed
+    cell = StreamedCell(calibration, ckpt.model.horizon, h) if stream else None
     pose = pose_features(windows)  # [W, N, D]
     obs_before_last, obs_last, future = pose[:, max(h - 2, 0)], pose[:, h - 1], pose[:, h:]  # one frame: no velocity
     groups = multimodal_groups(obs_last, multimodal_threshold)
@@ -215,7 +227,12 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         hyps = predictor.predict(windows[start:stop, :h], samples, generator=gen)  # [B, K, F, J, 3]
         hyp_pose = pose_features(hyps)
         for b, w in enumerate(range(start, stop)):
-            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]], obs_before_last[w])
+            published = None
+            if cell is not None:
+                moved, centre, radius = cell.publish(index[w][:2], index[w][2], hyps[b], windows[w])
+                hyps[b], hyp_pose[b], published = moved, pose_features(moved), (centre, radius, cell.envelope.mode)
+            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]], obs_before_last[w],
+                       published)
             if w == example_window:
                 example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),
                            "hypotheses": hyps[b, :example_hypotheses], "rate": ckpt.rate,
@@ -229,7 +246,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
     result = {
         "config": {
             "checkpoint": str(checkpoint), "data": str(data), "subjects": names, "windows": len(windows),
-            "window_pick": ("spread" if spread else "first") if max_windows else "all",
+            "window_pick": ("spread" if spread else "first") if max_windows else "all", "stream": stream,
             "samples": samples, "seed": seed, "sampling": asdict(sampling),
             "multimodal_threshold": multimodal_threshold,
             "multimodal_mean_size": float(np.mean([len(g) for g in groups])),
@@ -239,6 +256,8 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
             "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
         },
     } | scores.summary((np.arange(future.shape[1]) + 1) / ckpt.rate) | {"seconds": seconds}
+    if cell is not None:
+        result["stream"] = cell.summary(ckpt.rate)
     if example is not None:
         result["example"] = example
     return result

@@ -1,6 +1,6 @@
 # Cross-fitting fold 1: the teacher's recipe (configs/train-cmu.yaml) with other people held out, so
-# that the shipped envelope is calibrated on more people than the shipped teacher leaves out (bench and README:
-# "An envelope a planner can trust"). The held-out people were drawn by a rule, not chosen: the 14 subjects the
+# that the shipped envelope is calibrated on more people than the shipped teacher leaves out (docs/model-card.md;
+# `python -m bench.calibration_transfer`). The held-out people were drawn by a rule, not chosen: the 14 subjects the
 # shipped teacher trains on, shuffled by numpy's default_rng(1), taken in that order until they hold 20% of the
 # training frames or more (they hold 35%, most of it S61's salsa). Then configs/crossfit/distill-fold1.yaml and
 # distill-fold1-shallow.yaml make the fold's two-block student exactly as the shipped one is made.
@@ -20,9 +20,9 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
-                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
-                             # (bench/generalisation.py, docs/generalisation.md)
+  target: residual           # diffuse the departure from the last observed pose: lower error than the window target
+                             # on another lab's motion (bandai-eval), a little higher on CMU's held-out people
+                             # (python -m bench.generalisation; the figures are in docs/results/)
   proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
                              # skeleton differs): lower error on both labs
   normalise: features

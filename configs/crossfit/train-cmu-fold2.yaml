@@ -20,9 +20,9 @@ model:
   prediction: x0             # few-step sampling and distillation work better on x0 than on eps
   coordinates: global        # the root trajectory is predicted too, so hypotheses live in the cell's frame
   heading: canonical         # windows turned so the person faces +x at the last observed frame
-  target: residual           # diffuse the departure from the last observed pose: on another lab's motion (bandai-eval)
-                             # 20% lower ADE than the window target, 5% higher on CMU's held-out people
-                             # (bench/generalisation.py, docs/generalisation.md)
+  target: residual           # diffuse the departure from the last observed pose: lower error than the window target
+                             # on another lab's motion (bandai-eval), a little higher on CMU's held-out people
+                             # (python -m bench.generalisation; the figures are in docs/results/)
   proportions: canonical     # every window retargeted to the training data's median bones first (another lab's
                              # skeleton differs): lower error on both labs
   normalise: features

@@ -8,7 +8,7 @@ shared memory); with a file, a key the YAML leaves out keeps the file's value.
 
 Shared memory is off in every session this project opens without a file: Zenoh 1.x turns it on by
 default, and each session then leaves segments of up to 16 MB in ``/dev/shm`` that outlive it, even
-closed cleanly (measured with Zenoh 1.10: four files per pair of sessions; `tests/test_session.py`).
+closed cleanly (with Zenoh 1.10, four files per pair of sessions; ``tests/test_session.py`` shows it).
 
 A failure to open (a listen port in use, an unresolvable endpoint, a broken config file) is a
 configuration problem: :func:`open_session` raises :class:`ConfigError` naming the file and the key.

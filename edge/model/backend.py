@@ -4,17 +4,16 @@ edge's default, so also in ``bench/pipeline.py`` and ``bench/calibration.py``, w
 ``trainer eval`` and ``bench/model_call.py`` run torch unless told). The samplers call ``net(x_t, t, condition)`` and ``net.embed_observation(...)`` and cannot
 tell the difference: the outputs agree to float rounding (``tests/test_model.py``).
 
-Which is faster depends on the CPU, so it is measured, not assumed: on an AVX2 AMD EPYC ONNX Runtime's own
-matrix kernels ran the network's products in 0.7x the time of the MKL that torch calls there (a
-``[525, 128] x [128, 384]`` product: 1.28 ms in numpy's OpenBLAS, 1.84 ms in torch; the two-block network for
-25 samples on one thread: 15.6 against 21.4 ms, alternated, ad hoc), while on an AVX-512 Xeon the two were
-level (``bench/model_call.py``). ``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
+Which is faster depends on the CPU, so it is measured, not assumed: ONNX Runtime multiplies matrices with
+kernels of its own, torch with the BLAS it was built with (MKL on x86), and which of the two is faster for the
+network's small products differs from one CPU to the next (``python -m bench.model_call`` compares them).
+``auto`` (:class:`FasterNetwork`) times both on the calls it serves.
 
-The export (:func:`export`, ~0.5 s of Python, ~2.5 s the first time in a process with importing ``onnx``,
-ad hoc; nothing written to disk) is made where it costs no prediction: ``edge-predict`` makes it in its own
-process at start-up, while the model processes start, and for a swap in a process of its own at a lower
-priority (``edge.runtime.export.export_beside``), and hands the bytes to the model processes, which only open a
-session on them (~0.07 s); with ``predictor.process: false`` edge-predict exports the same way and hands
+The export (:func:`export`; nothing written to disk) holds the GIL for its whole duration, longer the first
+time in a process (importing ``onnx``), so it is made where it costs no prediction: ``edge-predict`` makes it
+in its own process at start-up, while the model processes start, and for a swap in a process of its own at
+a lower priority (``edge.runtime.export.export_beside``), and hands the bytes to the model processes, which
+only open a session on them; with ``predictor.process: false`` edge-predict exports the same way and hands
 the bytes to its own model (a swap's export beside it too). ``trainer eval --backend`` exports in its own
 process, holding its GIL for the export's duration.
 The batch axis is dynamic, so one session serves every number of tracks per call.
@@ -93,13 +92,13 @@ class FasterNetwork(torch.nn.Module):
     one whose speed drifts over seconds is compared fairly. After ``TRIALS`` pairs, the ratio of the
     challenger's fastest call to the serving one's, per number of samples (weighed by its pairs), decides:
     the challenger serves if it is at most ``MARGIN``. The fastest, because what else runs on the cores
-    (edge-predict's own threads, the other model process) only ever adds to a call: in a four-person
-    pipeline on an AMD EPYC the median of the pairs' ratios read 0.96-0.98 in one process where the quiet
-    ratio was 0.74. Every ``PROBE_S``, ``PROBE_PAIRS`` pairs are timed again, so a change of the machine
-    (another load, a throttled clock) is followed, for a few calls on the slower backend a minute. A
-    backend's first call of a number of samples is not timed (ONNX Runtime plans its memory for a new shape
-    then). :attr:`choice` is the serving backend (None until the first comparison ends), :attr:`note` what
-    it was chosen on, :attr:`changes` the switches after the first choice.
+    (edge-predict's own threads, the other model process) only ever adds to a call, and pulls a median of
+    the pairs' ratios toward 1 whatever the backends' own speeds. Every ``PROBE_S``, ``PROBE_PAIRS`` pairs
+    are timed again, so a change of the machine (another load, a throttled clock) is followed, for a few
+    calls on the slower backend a minute. A backend's first call of a number of samples is not timed (ONNX
+    Runtime plans its memory for a new shape then). :attr:`choice` is the serving backend (None until the
+    first comparison ends), :attr:`note` what it was chosen on, :attr:`changes` the switches after the first
+    choice.
 
     ``start``: the backend to serve on from the first call, as if already chosen (a model swapped into a
     model process starts on what that process measured for the model it replaces, so that a swap adds no

@@ -283,7 +283,7 @@ def keep_bone_lengths(positions: torch.Tensor, lengths: torch.Tensor, parents) -
     bones = positions[1:] - positions[list(parents[1:])]  # [J - 1, 3, ...]
     norm = (bones[:, 0] * bones[:, 0] + bones[:, 1] * bones[:, 1] + bones[:, 2] * bones[:, 2]).sqrt_()  # [J - 1, ...]
     bones *= (lengths.to(bones.dtype) / norm.clamp_min_(1e-9)).unsqueeze(1)  # (torch's vector_norm over this
-    # axis of three is ~10x slower)
+    # axis of three is a slow reduction; the three products are not)
     laid = _paths(parents).to(bones.dtype) @ bones.reshape(len(parents) - 1, -1)
     return laid.view(positions.shape).add_(positions[:1])
 

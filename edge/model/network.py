@@ -121,8 +121,9 @@ class SEBlock(nn.Module):
 
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
     """Softmax attention ``[B, heads, T, d]`` written out for the block's few tokens (21): at that length
-    torch's fused CPU kernel costs 2-3x these two batched products (measured by ``python -m bench.model_call``). The
-    softmax runs in fp32 whatever the inputs' precision (as the fused kernel does under bf16 autocast)."""
+    torch's fused CPU kernel costs more than these two batched products (``python -m bench.model_call`` times
+    the call). The softmax runs in fp32 whatever the inputs' precision (as the fused kernel does under bf16
+    autocast)."""
     weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2), dim=-1, dtype=torch.float32).to(v.dtype)
     return F.dropout(weights, dropout) @ v if dropout else weights @ v
 

@@ -188,10 +188,9 @@ def _prepare(net: torch.nn.Module, precision: str, backend: str = "torch",
 class Chunked(torch.nn.Module):
     """The network called on at most ``samples`` samples (hypotheses x windows) at a time, the chunks' outputs
     joined: the samples are independent, so the result is the same, and a CPU's caches hold the activations of
-    a chunk (width 128 x 21 tokens: ~1 MB per 100 samples and layer) where those of a whole batch spill. On an
-    AVX2 EPYC, four people per call (200 samples) took 0.72x the time of one network call, eight 0.94x
-    (``bench/model_call.py``'s "4 tracks per call" and "8 tracks per call" rows, with and without "one network
-    call"); 100 samples and fewer are one call."""
+    a chunk (width 128 x 21 tokens: ~1 MB per 100 samples and layer) where those of a whole batch spill
+    (``bench/model_call.py``'s "4 tracks per call" and "8 tracks per call" rows time both, with and without
+    "one network call"); 100 samples and fewer are one call."""
 
     SAMPLES = 100
 

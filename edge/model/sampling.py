@@ -27,7 +27,7 @@ PRECISIONS: tuple[str, ...] = get_args(PrecisionName)
 BACKENDS: tuple[str, ...] = get_args(BackendName)
 SPACINGS: tuple[str, ...] = get_args(SpacingName)
 
-ANCHOR_FRAMES = 20  # chosen on the validation clips (README, "No jump at the start")
+ANCHOR_FRAMES = 20  # chosen on the validation clips (trainer eval --subjects validation --anchor-frames N)
 _IN = {"sampler": SAMPLERS, "precision": PRECISIONS, "spacing": SPACINGS, "backend": BACKENDS}
 _AT_LEAST = {"ddim_steps": 1, "warm_start_step": 0, "anchor_frames": 0, "guidance_scale": 0.0, "eta": 0.0}
 
@@ -97,15 +97,16 @@ class SamplingConfig(RecordedSampling):
 class SamplingOverrides:
     """Changes to a checkpoint's recorded sampling; ``None`` (the default of each) keeps what it records."""
 
-    ddim_steps: int | None = None
-    sampler: SamplerName | None = None
-    guidance_scale: float | None = None
-    temperature: float | None = None
-    precision: PrecisionName | None = None
-    backend: BackendName | None = None
-    warm_start_step: int | None = None
+    ddim_steps: int | None = None  # sampler steps, a network evaluation each (two with guidance_scale != 1)
+    sampler: SamplerName | None = None  # the diffusion sampler
+    guidance_scale: float | None = None  # classifier-free guidance; 1.0 reproduces the paper
+    temperature: float | None = None  # scale of the initial noise; < 1 concentrates the hypotheses
+    precision: PrecisionName | None = None  # the network's arithmetic (int8: its linear layers quantised)
+    backend: BackendName | None = None  # where the network runs (auto: the faster measured here)
+    warm_start_step: int | None = None  # > 0: each prediction starts from the previous one noised to this step
+    # each hypothesis continues from the current pose and velocity, the offset fading out over this many frames
     anchor_frames: int | None = None
-    keep_bones: bool | None = None
+    keep_bones: bool | None = None  # each hypothesis keeps the bone lengths of the observed window
 
     def __post_init__(self) -> None:
         check_sampling(self)

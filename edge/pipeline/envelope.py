@@ -22,6 +22,15 @@ toward that pose; the radius is then recalibrated around the centre that was pub
 multiplier above adapts to the misses of that centre. Until ``min_scored`` predictions are scored the
 share is 1 (the model's mean).
 
+With ``hypotheses`` (the default) the published hypotheses move with the centre, each
+``share * hypothesis + (1 - share) * last``, so their mean is the published centre. A typical hypothesis must
+then be no worse than standing still: for each share the envelope also keeps the forgotten mean error of the
+median hypothesis (the median over the hypotheses of the root-relative pose error, as ADE-M and
+``E@t-median`` measure it) of the hypotheses that share gives, and the share published is at most the
+largest one whose error is within ``tolerance`` (relative) of the smallest. At share 0 every hypothesis is
+the last pose, so the rule can always keep the typical hypothesis at standing still's error or below. The
+share is always learned from the model's own hypotheses, not the moved ones.
+
 The multiplier and the share are this object's state, behind its own lock: the predict stage reads them,
 the scorer feeds them, neither writes into the other.
 """
@@ -33,16 +42,43 @@ import threading
 import numpy as np
 
 from edge.model.calibration import Calibration, spread
+from edge.model.motion import pose_features
 
 MAX_LOG_MULTIPLIER = np.log(20.0)  # the adaptation never takes the radius beyond 20x or below 1/20 of its fit
 SHARE_HORIZONS_S = (0.5, 1.0, 1.5, 2.0)  # where the status reads the multiplier and the model's share
 SHARES = np.linspace(0.0, 1.0, 11)  # the safety net's candidate shares of the model's mean in the centre
 
 
+def toward(x: np.ndarray, last: np.ndarray, share: np.ndarray) -> np.ndarray:
+    """``share * x + (1 - share) * last`` per future frame: ``x`` ``[..., F, J, 3]``, ``last`` broadcastable to
+    it with the frame axis kept (``[..., 1, J, 3]``), ``share`` ``[F]``."""
+    w = np.asarray(share, np.float32)[:, None, None]
+    return (w * x + (1.0 - w) * last).astype(x.dtype, copy=False)
+
+
+def largest(good: np.ndarray) -> np.ndarray:
+    """``[F]``: the largest share on the grid whose row of ``good`` ``[S, F]`` holds (some row always does)."""
+    return SHARES[len(SHARES) - 1 - np.argmax(good[::-1], axis=0)]
+
+
+def median_errors(hypotheses: np.ndarray, last: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``[S, F]``: for each share on the grid, the root-relative pose error of the median hypothesis of
+    ``share * hypotheses + (1 - share) * last`` (``[K, F, J, 3]``, ``[J, 3]``, truth ``[F, J, 3]``). With
+    ``a = h - last`` and ``b = last - truth`` in pose space, a moved hypothesis's squared error is
+    ``s^2 |a|^2 + 2 s a.b + |b|^2``: three dot products for every share at once."""
+    h = pose_features(np.asarray(hypotheses, np.float32))  # [K, F, D]
+    lp, tp = pose_features(np.asarray(last, np.float32)), pose_features(np.asarray(truth, np.float32))
+    a, b = h - lp, lp - tp  # [K, F, D], [F, D]
+    aa, ab, bb = np.einsum("kfd,kfd->kf", a, a), np.einsum("kfd,fd->kf", a, b), np.einsum("fd,fd->f", b, b)
+    s = SHARES[:, None, None]
+    err = np.sqrt(np.maximum(s * s * aa + 2.0 * s * ab + bb, 0.0))  # [S, K, F]
+    return np.sort(err, axis=1)[:, (err.shape[1] - 1) // 2]
+
+
 class Envelope:
     def __init__(self, calibration: Calibration | None, frames: int, mode: str = "joint", online: bool = True,
                  rate: float = 0.03, initial_scale: float = 1.0, safety_net: bool = True, memory: int = 300,
-                 min_scored: int = 20, tolerance: float = 0.005):
+                 min_scored: int = 20, tolerance: float = 0.005, hypotheses: bool = True, typical_margin: float = 0.0):
         self.calibration, self.mode, self.rate = calibration, mode, rate
         self.online = online and calibration is not None
         self.coverage = calibration.coverage if calibration else None
@@ -50,8 +86,12 @@ class Envelope:
         self._lock = threading.Lock()
         self.updates = 0
         self.safety_net, self.min_scored, self.tolerance = safety_net, min_scored, tolerance
+        self.moves_hypotheses = safety_net and hypotheses
+        self.typical_margin = typical_margin
         self._forget = 1.0 - 1.0 / memory
         self._hits = np.zeros((len(SHARES), frames), np.float64)  # forgotten sums of each share's coverage
+        self._errors = np.zeros((len(SHARES), frames), np.float64)  # ... and of its median hypothesis's error
+        self._scored_hypotheses = 0  # scored predictions that brought their hypotheses
         self._weight = 0.0  # the forgotten count of scored predictions in them
         self._share = np.ones(frames, np.float32)
         self.centre_updates = 0
@@ -90,29 +130,39 @@ class Envelope:
             last = observed[:, -1]
         centre = mean
         if self.safety_net and last is not None:
-            w = (self.share() if share is None else np.asarray(share, np.float32))[:, None, None]
-            centre = w * mean + (1.0 - w) * np.asarray(last, mean.dtype)[:, None]
+            centre = toward(mean, np.asarray(last, mean.dtype)[:, None], self.share() if share is None else share)
         if self.calibration is None:
             return centre, spread_
         return centre, self.calibration.radius(spread_, self.mode, self.multiplier().astype(np.float32), observed)
 
-    def learn_centre(self, mean: np.ndarray, last: np.ndarray, truth: np.ndarray, radius: np.ndarray) -> None:
+    def learn_centre(self, mean: np.ndarray, last: np.ndarray, truth: np.ndarray, radius: np.ndarray,
+                     hypotheses: np.ndarray | None = None) -> None:
         """One scored prediction: its hypotheses' mean ``[F, J, 3]``, the last observed pose ``[J, 3]``, the truth
-        ``[F, J, 3]`` (all in one frame) and the radius published ``[F, J]`` (see the module's docstring)."""
+        ``[F, J, 3]`` (all in one frame), the radius published ``[F, J]`` and, where the published hypotheses move
+        with the centre, the model's hypotheses ``[K, F, J, 3]`` (see the module's docstring)."""
         if not self.safety_net:
             return
         w = SHARES[:, None, None, None]
         centres = w * np.asarray(mean, np.float64) + (1.0 - w) * np.asarray(last, np.float64)  # [S, F, J, 3]
         inside = np.linalg.norm(np.asarray(truth, np.float64) - centres, axis=-1) <= radius  # [S, F, J]
         hits = inside.all(-1) if self.mode == "body" else inside.mean(-1)  # [S, F]
+        errors = median_errors(hypotheses, last, truth) if self.moves_hypotheses and hypotheses is not None else None
         with self._lock:
             self._hits *= self._forget
             self._hits += hits
+            self._errors *= self._forget
+            if errors is not None:
+                self._errors += errors
+                self._scored_hypotheses += 1
             self._weight = self._weight * self._forget + 1.0
             self.centre_updates += 1
             if self.centre_updates >= self.min_scored:
-                good = self._hits >= self._hits.max(0) - self.tolerance * self._weight  # [S, F]
-                self._share = SHARES[len(SHARES) - 1 - np.argmax(good[::-1], axis=0)].astype(np.float32)
+                share = largest(self._hits >= self._hits.max(0) - self.tolerance * self._weight)
+                if self._scored_hypotheses:
+                    best = self._errors.min(0)
+                    bound = best + self.typical_margin * (self._errors[0] - best)  # share 0: standing still's
+                    share = np.minimum(share, largest(self._errors <= bound * (1.0 + 1e-9)))
+                self._share = share.astype(np.float32)
 
     def inside(self, mean: np.ndarray, radius: np.ndarray, truth: np.ndarray) -> np.ndarray:
         """``[F, J]``: which true joint positions lie in the ball."""
@@ -140,5 +190,6 @@ class Envelope:
         return {"mode": self.mode if self.calibration else "hypotheses", "coverage_target": self.coverage,
                 "online": self.online, "updates": self.updates,
                 "multiplier": {s: round(float(m[i]), 4) for s, i in at.items()},
-                "safety_net": self.safety_net, "centre_updates": self.centre_updates,
+                "safety_net": self.safety_net, "safety_net_hypotheses": self.moves_hypotheses,
+                "centre_updates": self.centre_updates,
                 "model_share": {s: round(float(w[i]), 4) for s, i in at.items()}}

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from edge.config import CellConfig
-from edge.pipeline.envelope import Envelope
+from edge.pipeline.envelope import Envelope, toward
 from edge.files import sha256_of
 from edge.io.axes import CellRotation
 from edge.model.calibration import checkpoint_calibration
@@ -76,6 +76,7 @@ class PredictionResult:
     compute_s: float
     observed_last: np.ndarray | None = None  # [J, 3] model frame: the newest observed pose
     centre_share: np.ndarray | None = None  # [F] the model's share of ``mean`` (the rest: ``observed_last``)
+    hypotheses_moved: bool = False  # ``hypotheses`` moved toward ``observed_last`` by ``centre_share`` as well
 
 
 class PredictStage:
@@ -142,7 +143,8 @@ class PredictStage:
             raise
         try:
             envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
-                                p.envelope_scale, p.safety_net, p.safety_net_memory)
+                                p.envelope_scale, p.safety_net, p.safety_net_memory,
+                                hypotheses=p.safety_net_hypotheses)
             stage = cls(ckpt, sampling, model, p.hypotheses,
                         CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), model_id,
                         min(p.max_batch_tracks, cfg.filter.max_tracks), envelope, own)
@@ -186,12 +188,14 @@ class PredictStage:
         hyps, mean, spread_ = self.model(observed, self.hypotheses, previous, shift)
         cell = self.rotation.to_cell(hyps)
         share = self.envelope.share()  # the one the scorer is told, whatever the envelope learns meanwhile
+        last = self.rotation.to_cell(observed[:, -1])
         # distances (and the observed speed) do not turn
-        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed,
-                                               self.rotation.to_cell(observed[:, -1]), share)
+        mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed, last, share)
+        if self.envelope.moves_hypotheses:  # the published hypotheses follow the centre; the warm start and the
+            cell = toward(cell, last[:, None, None], share)  # scorer keep the model's own (model_frame)
         dt = time.perf_counter() - t0
         return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1],
-                                 share) for i, j in enumerate(jobs)]
+                                 share, self.envelope.moves_hypotheses) for i, j in enumerate(jobs)]
 
     def close(self) -> None:
         """Unload the model (and end its process if it was this stage's own); the envelope and the metadata

@@ -3,7 +3,7 @@
 The predict loop hands each prediction over (:meth:`SelfScorer.submit`); once its track's filtered
 frames cover the whole horizon, the scorer resamples them at the prediction's future frame times and
 scores it as ``trainer eval`` scores a window: ADE, FDE and ADE-M (median of K) of the root-relative
-pose, zero velocity's ADE and FDE on the same window, the coverage of the true joint positions by the
+pose of the hypotheses as published, zero velocity's ADE and FDE on the same window, the coverage of the true joint positions by the
 envelope that was published (each joint, and the whole body at once; over the whole horizon and at 0.5,
 1 and 2 s, with the mean radius there), and the coverage by a ball of the same radii around the last
 observed pose (standing still), with the distance of the published centre and of that pose from the
@@ -38,10 +38,11 @@ TruthFn = Callable[[str, np.ndarray], "np.ndarray | None"]  # (track, capture ti
 class _Pending:
     stamp: float
     hypotheses: torch.Tensor  # [K, F, J, 3] model frame, float16 (0.5 mm at 1 m: half the memory of 2 s in flight;
-    # torch converts ~40x faster than numpy, which took ~1.7 ms per person in the predict thread)
+    # converted by torch, which does it in a fraction of numpy's time in the predict thread)
     radius: np.ndarray  # [F, J] as published
     last: np.ndarray  # [J, 3] the newest observed pose (zero velocity's prediction)
     share: np.ndarray | None  # [F] the model's share of the published centre (None: all of it)
+    moved: bool = False  # the published hypotheses were moved by ``share`` too
 
 
 class SelfScorer:
@@ -69,7 +70,8 @@ class SelfScorer:
                     q.popleft()
                     self.unscored += 1
                 half = torch.from_numpy(np.ascontiguousarray(r.model_frame, np.float32)).to(torch.float16)
-                q.append(_Pending(r.stamp, half, r.radius90, r.observed_last, r.centre_share))
+                q.append(_Pending(r.stamp, half, r.radius90, r.observed_last, r.centre_share,
+                                  r.hypotheses_moved))
 
     def on_track_event(self, event: str, track_id: str) -> None:
         if event in ("reset", "expired"):  # the truth of what is pending will never be complete
@@ -109,8 +111,12 @@ class SelfScorer:
         return sum(r is not None for r in rows)
 
     def _score(self, p: _Pending, future: np.ndarray) -> np.ndarray:
-        hyps = p.hypotheses.float()  # [K, F, J, 3]; the pose vector's arithmetic in torch (one thread in
-        # edge-predict when the model has its own process)
+        hyps = p.hypotheses.float()  # [K, F, J, 3] the model's; the pose vector's arithmetic in torch (one thread
+        # in edge-predict when the model has its own process)
+        mean, raw = hyps.mean(0).numpy(), hyps.numpy()
+        if p.moved and p.share is not None:  # score the hypotheses as they were published
+            w = torch.from_numpy(np.asarray(p.share, np.float32))[:, None, None]
+            hyps = w * hyps + (1.0 - w) * torch.from_numpy(np.asarray(p.last, np.float32))
         true_pose = pose_features(future)  # [F, D]
         hyp_pose = pose_features(hyps)  # [K, F, D]
         dist = torch.linalg.vector_norm(hyp_pose - torch.from_numpy(np.asarray(true_pose, np.float32)), dim=-1)
@@ -118,14 +124,13 @@ class SelfScorer:
         final = dist[:, -1].numpy()
         zero = np.linalg.norm(pose_features(p.last) - true_pose, axis=-1)  # [F]
         envelope = self.envelope
-        mean = hyps.mean(0).numpy()
         centre = mean
         if p.share is not None:  # the centre that was published (the safety net's share of the model's mean)
             w = p.share[:, None, None]
             centre = w * mean + (1.0 - w) * p.last
         inside = envelope.inside(centre, p.radius, future)  # [F, J]
         envelope.update(envelope.miss(inside))
-        envelope.learn_centre(mean, p.last, future, p.radius)
+        envelope.learn_centre(mean, p.last, future, p.radius, raw)
         still = np.linalg.norm(future - p.last, axis=-1)  # [F, J]
         still_inside = still <= p.radius
         return np.array([ade_k.min(), final.min(), np.sort(ade_k)[(len(ade_k) - 1) // 2], zero.mean(),

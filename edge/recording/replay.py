@@ -17,6 +17,7 @@ import argparse
 import logging
 import sys
 
+from edge.files import path_argument
 from edge.recording.loaders import is_recording
 from edge.recording.options import ReplayOptions
 from edge.recording.source import ReplaySource
@@ -26,7 +27,8 @@ log = logging.getLogger(__name__)
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edge-replay", description=__doc__.split("\n\n")[0])
-    p.add_argument("source", help="a dataset .npz (positions_3d layout) or an edge recording .mcap")
+    p.add_argument("source", type=path_argument, help="a dataset .npz (positions_3d layout), an edge recording .mcap, "
+                   "or shipped:demo-clips")
     p.add_argument("--meta", help="npz metadata (default: <stem>.meta.json or meta.json beside it)")
     p.add_argument("--subject")
     p.add_argument("--clip")

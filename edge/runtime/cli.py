@@ -11,6 +11,8 @@ import threading
 from pathlib import Path
 
 from edge.config import load_config
+from edge.config_reference import write_starter
+from edge.files import DEMO_CELL, asset
 from edge.io.zenoh_session import init_zenoh_log
 from edge.runtime.app import EdgeApp
 from edge.runtime.status import setup_logging
@@ -21,12 +23,21 @@ log = logging.getLogger("edge")
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="edge-predict", description="Streaming TransFusion motion prediction.")
-    p.add_argument("--config", default="configs/cell.yaml")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--config", default="configs/cell.yaml")
+    which.add_argument("--demo", action="store_true", help="the demo cell shipped with the package (no --config "
+                       "needed; recordings in ./recordings unless --recordings)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--listen", action="append", help="override zenoh.listen (repeatable)")
     p.add_argument("--recordings", help="override recording.folder")
+    init = p.add_subparsers(dest="command", title="commands", metavar="init").add_parser(
+        "init", help="write a starter configuration: every key with its default and what it does")
+    init.add_argument("path", help="the file to write, e.g. cell.yaml")
+    init.add_argument("--force", action="store_true", help="replace the file if it exists")
     args = p.parse_args(argv)
     setup_logging()
+    if args.command == "init":
+        return write_starter(args.path, args.force)
     init_zenoh_log()
     app = None
 
@@ -39,9 +50,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGHUP, on_hangup)  # from the start: SIGHUP never kills the process
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(asset(DEMO_CELL) if args.demo else args.config)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen
-        cfg.recording.folder = str(Path(args.recordings).resolve()) if args.recordings else cfg.recording.folder
+        recordings = args.recordings or ("recordings" if args.demo else None)  # never beside the installed package
+        cfg.recording.folder = str(Path(recordings).resolve()) if recordings else cfg.recording.folder
         logging.getLogger().setLevel(cfg.log.level.upper())
         app = EdgeApp(cfg).start()
     except ConfigError as exc:

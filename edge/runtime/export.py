@@ -19,7 +19,7 @@ EXPORT_NICENESS = 10  # an export beside a serving predictor takes only what the
 def export_beside(checkpoint: Checkpoint, timeout: float = CALL_TIMEOUT_S) -> bytes:
     """``checkpoint``'s network exported to ONNX (edge.model.backend.export) in a process of its own, at a
     lower priority: for a predictor that is serving (a swap), whose threads would otherwise wait for the
-    export's Python at every hand-over of the GIL (a swap test saw a 0.45 s gap between predictions, at 5 Hz).
+    export's Python at every hand-over of the GIL (a gap of a few prediction periods).
     Seconds of CPU, most of it the new process importing torch; a failure raises ModelProcessError (an
     ImportError where the exporter is not installed)."""
     ctx = multiprocessing.get_context("spawn")

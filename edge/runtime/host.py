@@ -3,7 +3,7 @@ callable :class:`HostedModel` of each model loaded into it (as :mod:`edge.runtim
 
 Why a process: in ``edge-predict`` the ingest thread decodes, filters and records every input frame in
 Python, ~500 a second with four people at 120 Hz, while the predict thread samples. Both need Python's
-GIL, so each waited for the other (the model call took 1.3-1.7x its time alone, ``bench/pipeline.py``).
+GIL, so in one process each waits for the other and the model call takes longer than alone (``bench/pipeline.py``).
 A :class:`ModelHost` is one child process (``multiprocessing``, spawn) with a GIL of its own, started once
 (importing torch there takes a few seconds of CPU, which a running cell must not pay at every swap). Models
 are loaded into it (the loaded checkpoint is handed over, not its file, so it serves what the parent

@@ -23,10 +23,10 @@ class ModelPool:
     """``workers`` model processes (:class:`ModelHost`, ``threads`` torch threads each) that share every call.
 
     Why several: at this network's size (21 tokens, width 128) torch's threads gain little over one on some
-    CPUs (an AVX2 EPYC: ``bench/model_call.py``'s "edge default, 1 thread" row against the two-thread one), and
-    two threads that meet at every op wait for each other whenever edge-predict's own threads (ingest, Zenoh,
-    scoring) take a time slice; two processes of one thread do not. In the pipeline that made one person's p99
-    latency lower in every comparison (``bench/pipeline.py``); called back to back with nothing beside it, or
+    CPUs (``bench/model_call.py``'s "edge default, 1 thread" row against the two-thread one), and two threads
+    that meet at every op wait for each other whenever edge-predict's own threads (ingest, Zenoh, scoring) take
+    a time slice; two processes of one thread do not. In the pipeline that lowers one person's p99 latency
+    (``bench/pipeline.py``); called back to back with nothing beside it, or
     beside a loop that holds a core, one process is the faster (``bench/model_call.py``, ``bench/contention.py``).
     A call is cut into one shard per process: by tracks when they divide evenly (each process returns its
     tracks' envelope), otherwise by hypotheses (every track's hypotheses drawn half here, half there; the

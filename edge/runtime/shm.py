@@ -1,6 +1,6 @@
 """The hypotheses' way back from a model process (~1 MB per person): a file in shared memory that both
 processes map (its name is removed as soon as both have it open); the rest of a reply goes through the pipe.
-Writing a megabyte into a pipe took several context switches between the two processes per call.
+Writing a megabyte into a pipe takes several context switches between the two processes per call.
 Where there is no shared memory, or a reply does not fit, the hypotheses go through the pipe too."""
 
 from __future__ import annotations

@@ -63,18 +63,18 @@ class ThreadTuner:
     model's, one while another load shares them.
 
     Torch's OpenMP threads meet at the end of every op; when another process holds a core, the thread on it
-    waits for its time slice and the other spins meanwhile: on two cores with one busy loop beside it a
-    call of the shipped model took 2.3-3x its quiet time at two threads (with spikes of 10x), and about its
-    quiet time at one (``bench/contention.py``). So the calls are timed per batch shape (``key``): while a
+    waits for its time slice and the other spins meanwhile: on two cores with one busy loop beside it, a
+    call of the shipped model at two threads takes a multiple of its quiet time, at one about its quiet time
+    (``bench/contention.py`` measures both). So the calls are timed per batch shape (``key``): while a
     shape's calls at ``most`` threads are ``SLOWER`` times slower than its best there, ``TRY_CALLS`` calls are
     tried at one thread (after ``RETRY_S``, doubling after each try that was not faster, up to
     ``RETRY_MAX_S``), and the faster count (their median against the serving count's smoothed time, by
     ``MARGIN``) serves. At one thread, ``most`` is tried again every ``PROBE_S``, so the model has its cores
     back once the other load ends. While a shape's calls are as fast as they have been, nothing is tried: no
     call is made slower to find out; nor while they are still faster than one thread was at its last try
-    (for ``LOST_S``): in edge-predict's own pipeline the calls at ``most`` run 1.3-1.9x their best without any
-    load beside, and trying one thread there every few seconds made three calls in each try slower (21-40 ms
-    against 23-27 ms, one person, the pool's processes) for nothing."""
+    (for ``LOST_S``): in edge-predict's own pipeline the calls at ``most`` run well above their best without
+    any load beside (its own threads take time slices), and trying one thread there every few seconds would
+    only make each try's calls slower."""
 
     SLOWER = 1.3
     MARGIN = 0.9  # the other count serves when its calls took at most this fraction of the serving count's
