@@ -37,7 +37,7 @@ nav:
   - Subscribing to predictions: subscribing.md
   - Configuration: configuration.md
   - Operations: operations.md
-  - Adapting to a cell: training.md
+  - Training and adapting: training.md
   - Model card: model-card.md
   - Results: results/index.md
   - Decisions: decisions/index.md

@@ -251,15 +251,16 @@ def table(rows: list[dict], alone: list[dict[str, float]]) -> str:
     for r, solo in zip(rows, alone):
         cpu = ", ".join(f"{k.removeprefix('edge-')} {v:.0f}" for k, v in r["cpu_percent"].items() if v >= 1)
         paused, beside = r["after_pause"], r["cpu_beside_percent"]
+        call = r["compute_p50_ms"]  # None: the predictor made no prediction in the measured seconds
         lines.append("| " + " | ".join([
             str(r["tracks"]), f"{r['rate_per_track_min']:.1f}-{r['rate_per_track_max']:.1f}",
             "yes" if r["keeping_up"] else "no", f"{r['latency_p50_ms']:.0f} / {r['latency_p99_ms']:.0f}",
             f"{r['at_send_p50_ms']:.0f} / {r['at_send_p99_ms']:.0f}",
             "not told apart" if paused is None else
             f"{paused['predictions']}" + (f", {paused['latency_max_ms']:.0f}" if paused["predictions"] else ""),
-            f"{r['compute_p50_ms']:.1f} ({r['batch_tracks_mean']:.1f})",
+            "none" if call is None else f"{call:.1f} ({r['batch_tracks_mean']:.1f})",
             f"{solo['back_to_back_ms']:.1f} / {solo['paced_ms']:.1f} (every {solo['period_ms']:.0f} ms)",
-            f"{r['compute_p50_ms'] / solo['back_to_back_ms']:.2f}x / {r['compute_p50_ms'] / solo['paced_ms']:.2f}x",
+            "-" if call is None else f"{call / solo['back_to_back_ms']:.2f}x / {call / solo['paced_ms']:.2f}x",
             cpu, f"{beside['replay']:.0f} / {beside['subscriber']:.0f}, {beside['machine_busy_of_all']:.0f}%",
             f"{r['rss_mb']:.0f} / {r['peak_rss_mb']:.0f}",
             f"{r['valid_frames_lost']} of {r['frames_published']}"]) + " |")

@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         received = time.time()
         try:
             prediction = store.deserialize_cdr(sample.payload.to_bytes(), PREDICTION)
-        except Exception as exc:  # rosbags raises assorted errors on a payload that is not a Prediction
+        except Exception as exc:  # noqa: BLE001  (rosbags raises assorted errors on a payload that is not one)
             log.warning("%s: not a Prediction (%s: %s)", sample.key_expr, type(exc).__name__, exc)
             return
         log.info("%s", summary(prediction, received))

@@ -26,7 +26,8 @@ CELL_YAML_PAGES = ("docs/connecting-mocap.md", "docs/subscribing.md")  # pages w
 def test_the_site_builds_strict_with_its_included_files(tmp_path):
     site = tmp_path / "site"
     done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)], cwd=ROOT,
-                          capture_output=True, text=True, env=dict(os.environ, NO_MKDOCS_2_WARNING="1"), timeout=120)
+                          capture_output=True, text=True, env=dict(os.environ, NO_MKDOCS_2_WARNING="1"), timeout=120,
+                          check=False)
     assert done.returncode == 0, done.stderr[-4000:] + done.stdout[-2000:]
     # the snippets are the repository's files, included when the site is built
     mocap = (site / "connecting-mocap" / "index.html").read_text()
@@ -69,10 +70,10 @@ def test_readme_links_point_at_files_and_headings_that_exist():
 
 def test_the_figures_in_docs_are_those_their_commands_write():
     figures = ROOT / "bench" / "figures"
-    copies = [p for p in (ROOT / "docs" / "images").iterdir() if (figures / p.name).exists()]
-    assert copies, "docs/images has none of bench/figures"
-    stale = [p.name for p in copies if p.read_bytes() != (figures / p.name).read_bytes()]
-    assert not stale, f"copy bench/figures/{stale[0]} to docs/images/ again"
+    copies = [p for p in (ROOT / "docs").rglob("*.png") if (figures / p.name).exists()]
+    assert copies, "docs/ has none of bench/figures"
+    stale = [p.relative_to(ROOT).as_posix() for p in copies if p.read_bytes() != (figures / p.name).read_bytes()]
+    assert not stale, f"{stale}: copy them again from bench/figures/"
 
 
 @pytest.mark.parametrize("page", CELL_YAML_PAGES)

@@ -17,7 +17,8 @@ from tests.conftest import ROOT, SHIPPED_CHECKPOINT
 from tests.zenoh_util import Collector, open_client, wait_connected
 
 LINE = re.compile(r"subscribe_predictions: (?P<track>[\w-]+): (?P<k>\d+) x (?P<f>\d+) x (?P<j>\d+) to \+2\.00 s, "
-                  r"-?\d+ ms after capture \| mean radius \+1 s (?P<r1>[\d.]+) m, \+2 s (?P<r2>[\d.]+) m \(joint 0\.90\)")
+                  r"-?\d+ ms after capture \| mean radius \+1 s (?P<r1>[\d.]+) m, \+2 s (?P<r2>[\d.]+) m "
+                  r"\(joint 0\.90\)")
 
 
 def _example(name: str, *args: str) -> subprocess.Popen:

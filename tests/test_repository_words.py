@@ -57,7 +57,7 @@ HISTORY: list[tuple[str, re.Pattern]] = [
     # a calendar date; one with a time of day after it is a log line's stamp (a log excerpt, a forged line)
     ("date", re.compile(r"\b(?:19|20)\d\d-[01]\d-[0-3]\d\b(?![T ]\d\d:\d\d)")),
 ]
-HISTORY_ALLOWED = ("docs/results/", "bench/results/", "CHANGELOG.md")
+HISTORY_ALLOWED = ("docs/results/", "bench/results/", "CHANGELOG.md", "README.md")  # README: its results table
 
 
 def hits(line: str, path: str = "") -> list[str]:
