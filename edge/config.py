@@ -198,10 +198,13 @@ class PredictorSection(SamplingOverrides):
     # the envelope's centre pulled toward the last observed pose where the model's mean has been further from the
     # truth, by a share per future frame learned from the scored predictions (edge/pipeline/envelope.py)
     safety_net: bool = True
-    # the published hypotheses move toward the last observed pose with the centre (their mean stays the centre);
-    # false: the model's own hypotheses are published around the moved centre
+    # the published hypotheses moved toward the last observed pose too, by a share per future frame of their own,
+    # learned so that their median is no further from the truth than standing still; false: the model's own
     safety_net_hypotheses: bool = True
     safety_net_memory: int = 300  # scored predictions the share remembers (exponential forgetting)
+    # the hypotheses' share: the largest whose median hypothesis's error lies within this fraction of the way
+    # from the least error over the shares to standing still's (0: the least; 1: as bad as standing still)
+    safety_net_margin: float = 0.25
 
     @property
     def model_workers(self) -> int:
@@ -231,6 +234,8 @@ class PredictorSection(SamplingOverrides):
         require(0.05 <= self.envelope_scale <= 20, "envelope_scale", f"must be in [0.05, 20], got {self.envelope_scale}")
         require(isinstance(self.safety_net_memory, int) and 10 <= self.safety_net_memory <= 100_000,
                 "safety_net_memory", f"must be an integer in 10..100000, got {self.safety_net_memory!r}")
+        require(0 <= self.safety_net_margin <= 1, "safety_net_margin",
+                f"must be in [0, 1], got {self.safety_net_margin!r}")
 
 
 @dataclass

@@ -47,7 +47,8 @@ def summary(p, received: float) -> str:
     return (f"{p.track_id}: {futures.shape[0]} x {futures.shape[1]} x {futures.shape[2]} to "
             f"+{p.horizon * step:.2f} s, {1e3 * (received - seconds(p.header.stamp)):.0f} ms after capture | "
             f"mean radius +1 s {radius[at_1s].mean():.2f} m, +{p.horizon * step:.0f} s {radius[-1].mean():.2f} m "
-            f"({p.envelope.split(' (')[0]}) | model's share at the end {p.centre_share[-1]:.2f} | {p.model}")
+            f"({p.envelope.split(' (')[0]}) | model's share at +{p.horizon * step:.0f} s: centre "
+            f"{p.centre_share[-1]:.2f}, hypotheses {p.hypotheses_share[-1]:.2f} | {p.model}")
 
 
 class Counter:

@@ -48,9 +48,11 @@ def test_demo_config_publishes_predictions_of_the_documented_shape(tmp_path, por
     assert messages.seconds(msg.step) == pytest.approx(0.02)  # 100 frames x 20 ms = 2 s ahead
     hyps = msg.positions.reshape(50, 100, 17, 3)
     assert np.isfinite(hyps).all() and hyps.std(axis=0).mean() > 0.01  # 50 different futures, not one copied
-    share, centre = msg.centre_share, msg.mean.reshape(100, 17, 3)  # the envelope is theirs: where the safety
-    assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()  # net moved it toward the last pose, the
-    np.testing.assert_allclose(hyps.mean(0), centre, atol=1e-4)  # hypotheses moved with it
+    share, moved, centre = msg.centre_share, msg.hypotheses_share, msg.mean.reshape(100, 17, 3)  # the safety net's
+    for w in (share, moved):
+        assert w.shape == (100,) and ((0 <= w) & (w <= 1)).all()
+    same = share == moved  # where the two shares agree, the centre is the published hypotheses' mean
+    np.testing.assert_allclose(hyps.mean(0)[same], centre[same], atol=1e-4)
     radius = msg.radius90.reshape(100, 17)
     inside = (np.linalg.norm(hyps - msg.mean.reshape(100, 17, 3), axis=-1) <= radius + 1e-5).mean()
     assert inside >= 0.85  # the calibrated radius holds the truth with 90%: wider than the hypotheses' own spread

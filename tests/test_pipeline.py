@@ -101,11 +101,11 @@ def test_predictions_have_the_documented_shape(run):
     assert msg.radius90.shape == (100 * 17,) and (msg.radius90 >= 0).all()
     assert messages.seconds(msg.step) == pytest.approx(0.02)
     hyps = msg.positions.reshape(K, 100, 17, 3)
-    # the centre: the published hypotheses' mean (where the safety net moved it toward the newest observed pose,
-    # the hypotheses moved with it)
-    share = msg.centre_share
-    assert share.shape == (100,) and ((0 <= share) & (share <= 1)).all()
-    np.testing.assert_allclose(hyps.mean(0), msg.mean.reshape(100, 17, 3), atol=1e-4)
+    # the centre and the hypotheses: the model's, moved toward the newest observed pose by the safety net's shares
+    for w in (msg.centre_share, msg.hypotheses_share):
+        assert w.shape == (100,) and ((0 <= w) & (w <= 1)).all()
+    same = msg.centre_share == msg.hypotheses_share  # there the centre is the published hypotheses' mean
+    np.testing.assert_allclose(hyps.mean(0)[same], msg.mean.reshape(100, 17, 3)[same], atol=1e-4)
     # the stamp is the capture time of a frame that was sent, and the prediction starts near it
     sent = {messages.seconds(messages.decode(p, messages.SKELETON_FRAME).header.stamp): p
             for k, p, _ in run["sent"] if k.endswith("person1") and len(p) > 100}

@@ -124,10 +124,10 @@ def test_the_cell_config_checks_the_safety_net_memory(tmp_path):
     assert str(cfg) in str(err.value) or cfg.name in str(err.value)
 
 
-def test_the_published_hypotheses_move_with_the_centre_and_are_scored_as_published():
-    """With the safety net's hypotheses on, each published hypothesis is ``share * h + (1 - share) * last``: their
-    mean is the published centre, and the scorer's ADE-M is the published set's while the share is learned from
-    the model's own mean."""
+def test_the_published_hypotheses_are_moved_by_their_own_share_and_scored_as_published():
+    """With the safety net's hypotheses on, each published hypothesis is ``share * h + (1 - share) * last`` with
+    the hypotheses' share; the scorer's ADE-M is the published set's, while both shares are learned from the
+    model's own hypotheses."""
     rng = np.random.default_rng(5)
     env = Envelope(None, F, min_scored=1)
     assert env.moves_hypotheses and not Envelope(None, F, hypotheses=False).moves_hypotheses
@@ -136,23 +136,27 @@ def test_the_published_hypotheses_move_with_the_centre_and_are_scored_as_publish
     hyps = mean + 0.05 * rng.normal(0, 1, (1, K, F, J, 3)).astype(np.float32)
     share = np.linspace(1.0, 0.0, F).astype(np.float32)
     moved = toward(hyps[0], last[0][None, None], share)
-    centre, _ = env.of_spread(hyps.mean(1), np.ones((1, F, J), np.float32), last=last, share=share)
-    np.testing.assert_allclose(moved.mean(0), centre[0], atol=1e-5)
     np.testing.assert_allclose(moved[:, -1], np.broadcast_to(last[0], moved[:, -1].shape), atol=1e-6)
     np.testing.assert_array_equal(moved[:, 0], hyps[0][:, 0])
+    np.testing.assert_allclose(moved.mean(0), toward(hyps[0].mean(0), last[0][None], share), atol=1e-5)
 
     radius = np.full((F, J), 0.3, np.float32)
     scorer = SelfScorer(F, STEP, env)
-    scorer.submit([PredictionResult("a", 1.0, moved, hyps[0], centre[0], radius, 0.01, last[0], share, True)])
+    scorer.submit([PredictionResult("a", 1.0, moved, hyps[0], hyps[0].mean(0), radius, 0.01, last[0],
+                                    np.ones(F, np.float32), share)])
     assert scorer.score(lambda track, times: truth[0], {"a": 3.0}, wall=10.0) == 1
     ade = np.linalg.norm(pose_features(moved) - pose_features(truth[0])[None], axis=-1).mean(1)
     row = scorer.snapshot(10.0)["last_window"]
     assert row["ade_median"] == pytest.approx(float(np.sort(ade)[(K - 1) // 2]), abs=3e-3)
     raw = np.linalg.norm(pose_features(hyps[0]) - pose_features(truth[0])[None], axis=-1).mean(1)
     assert abs(np.sort(raw)[(K - 1) // 2] - row["ade_median"]) > 1e-2  # not the model's own set
-    again = Envelope(None, F, min_scored=1)  # the share learned from the model's own mean, not the moved one
+    again = Envelope(None, F, min_scored=1)  # the shares learned from the model's own hypotheses
     again.learn_centre(hyps[0].mean(0), last[0], truth[0], radius, hyps[0])
     np.testing.assert_array_equal(env.share(), again.share())
+    np.testing.assert_array_equal(env.hypotheses_share(), again.hypotheses_share())
+    assert env.hypotheses_share()[-1] < 0.5  # the model's hypotheses went the wrong way
+    state = env.state(STEP)
+    assert state["hypotheses_model_share"]["0.5s"] == float(env.hypotheses_share()[4])
 
 
 def test_the_cell_config_can_keep_the_models_hypotheses(tmp_path):
@@ -185,7 +189,7 @@ def test_a_typical_hypothesis_is_kept_no_worse_than_standing_still(spread_m, gai
     hyps = mean[:, None] + spread_m * rng.normal(0, 1, (300, K, F, J, 3)).astype(np.float32)
     for h, lst, t in zip(hyps[:250], last[:250], truth[:250]):
         env.learn_centre(h.mean(0), lst, t, np.full((F, J), 1e3, np.float32), h)  # every centre covers: error rules
-    share = env.share()
+    share = env.hypotheses_share()
     if at_most is None:  # where the motion stands out of the truth's noise, the model's own hypotheses
         assert np.all(share[-5:] == 1.0)
         return

@@ -227,11 +227,11 @@ def evaluate(checkpoint: str | Path, data: str | Path, meta: str | Path | None =
         hyps = predictor.predict(windows[start:stop, :h], samples, generator=gen)  # [B, K, F, J, 3]
         hyp_pose = pose_features(hyps)
         for b, w in enumerate(range(start, stop)):
-            published = None
-            if cell is not None:
-                moved, centre, radius = cell.publish(index[w][:2], index[w][2], hyps[b], windows[w])
-                hyps[b], hyp_pose[b], published = moved, pose_features(moved), (centre, radius, cell.envelope.mode)
-            scores.add(hyps[b], hyp_pose[b], windows[w], future[w], obs_last[w], future[groups[w]], obs_before_last[w],
+            hyp, pose_b, published = hyps[b], hyp_pose[b], None
+            if cell is not None:  # what the cell publishes (the model's own stay with the cell until scored)
+                hyp, centre, radius = cell.publish(index[w][:2], index[w][2], hyps[b], windows[w])
+                pose_b, published = pose_features(hyp), (centre, radius, cell.envelope.mode)
+            scores.add(hyp, pose_b, windows[w], future[w], obs_last[w], future[groups[w]], obs_before_last[w],
                        published)
             if w == example_window:
                 example = {"observed": windows[w, :h], "truth": windows[w, h:], "parents": list(parents),

@@ -40,11 +40,12 @@ class StreamedCell:
         p = PredictorSection()
         self.envelope = Envelope(calibration, horizon, p.envelope, p.recalibrate, p.recalibration_rate,
                                  p.envelope_scale, p.safety_net, p.safety_net_memory,
-                                 hypotheses=p.safety_net_hypotheses)
+                                 hypotheses=p.safety_net_hypotheses, typical_margin=p.safety_net_margin)
         self.horizon, self.observed = horizon, observed
         self._pending: collections.deque[_Pending] = collections.deque()
         self._clip, self._offset, self._now = None, 0, 0
-        self.shares: list[np.ndarray] = []  # [F] the share each window was published with
+        self.shares: list[np.ndarray] = []  # [F] the centre's share each window was published with
+        self.hypotheses_shares: list[np.ndarray] = []  # ... and the hypotheses'
 
     def _learn(self, until: int) -> None:
         env = self.envelope
@@ -67,14 +68,23 @@ class StreamedCell:
         mean, spread_ = spread(hyps[None])
         share = self.envelope.share()
         centre, radius = self.envelope.of_spread(mean, spread_, observed, last[None], share)
-        self._pending.append(_Pending(self._now + self.horizon, hyps, last, truth, centre[0], radius[0]))
+        self._pending.append(_Pending(self._now + self.horizon, hyps.copy(), last, truth, centre[0], radius[0]))
         self.shares.append(share)
-        moved = toward(hyps, last[None, None], share) if self.envelope.moves_hypotheses else hyps
+        moved = hyps
+        if self.envelope.moves_hypotheses:
+            moved = toward(hyps, last[None, None], self.envelope.hypotheses_share())
+            self.hypotheses_shares.append(self.envelope.hypotheses_share())
         return moved, centre[0], radius[0]
 
     def summary(self, rate: float) -> dict:
-        """The envelope's state at the end, and the mean share the windows were published with at 0.5/1/1.5/2 s."""
-        shares = np.mean(self.shares, axis=0) if self.shares else np.ones(self.horizon)
+        """The envelope's state at the end, and the mean shares (the centre's, the hypotheses') the windows were
+        published with at 0.5/1/1.5/2 s."""
         at = {f"{s:g}s": int(round(s * rate)) - 1 for s in (0.5, 1.0, 1.5, 2.0)}
-        return {"envelope": self.envelope.state(1.0 / rate),
-                "mean_model_share": {s: round(float(shares[i]), 4) for s, i in at.items() if 0 <= i < len(shares)}}
+        at = {s: i for s, i in at.items() if 0 <= i < self.horizon}
+
+        def mean(shares):
+            m = np.mean(shares, axis=0) if shares else np.ones(self.horizon)
+            return {s: round(float(m[i]), 4) for s, i in at.items()}
+
+        return {"envelope": self.envelope.state(1.0 / rate), "mean_model_share": mean(self.shares),
+                "mean_hypotheses_model_share": mean(self.hypotheses_shares)}

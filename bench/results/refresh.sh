@@ -73,6 +73,18 @@ step "$PY" -m bench.generalisation --data "$DATA/cmu/clips.npz" --other "$DATA/b
     --checkpoints four-block=edge/assets/transfusion-cmu-4block.safetensors --temperatures 1.0 \
     --json "$OUT/generalisation-4block.json"
 
+# docs/results/models.md: what the edge default publishes (trainer eval --stream: the windows in order through
+# the envelope, its online recalibration and safety net learning), CMU test and bandai-eval (about 1 and 4 min)
+STREAM=("${TRAINER:-.venv/bin/trainer}" eval --stream --samples 50 --seed 0 --threads 2 --no-progress)
+step "${STREAM[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data "$DATA/cmu/clips.npz" \
+    --json "$OUT/models-default-cmu-stream.json"
+step "${STREAM[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data "$DATA/bandai-eval/clips.npz" \
+    --max-windows 2000 --json "$OUT/models-default-bandai-stream.json"
+
+# docs/decisions/safety-net.md: the hypotheses' margin on both labs' validation windows (about 5 min)
+step "$PY" -m bench.safety_margin --cmu "$DATA/cmu/clips.npz" --other "$DATA/bandai-eval/clips.npz" --threads 2 \
+    --json "$OUT/decisions/safety-margin.json"
+
 if [[ $LONG == long ]]; then
     EVAL=("${TRAINER:-.venv/bin/trainer}" eval --samples 50 --seed 0 --threads 1 --no-progress)
     # docs/results/models.md and envelope.md (about 2, 2, 9 and 1.5 min)

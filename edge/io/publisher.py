@@ -31,7 +31,9 @@ def prediction_message(result: PredictionResult, joint_names: list[str], step_s:
         mean=np.ascontiguousarray(result.mean, np.float32).reshape(-1),
         radius90=np.ascontiguousarray(result.radius90, np.float32).reshape(-1),
         centre_share=np.ones(f, np.float32) if result.centre_share is None else
-        np.ascontiguousarray(result.centre_share, np.float32), model=model_id, envelope=envelope)
+        np.ascontiguousarray(result.centre_share, np.float32),
+        hypotheses_share=np.ones(f, np.float32) if result.hypotheses_share is None else
+        np.ascontiguousarray(result.hypotheses_share, np.float32), model=model_id, envelope=envelope)
 
 
 def status_message(s: dict, t: float, frame_id: str):

@@ -22,14 +22,17 @@ toward that pose; the radius is then recalibrated around the centre that was pub
 multiplier above adapts to the misses of that centre. Until ``min_scored`` predictions are scored the
 share is 1 (the model's mean).
 
-With ``hypotheses`` (the default) the published hypotheses move with the centre, each
-``share * hypothesis + (1 - share) * last``, so their mean is the published centre. A typical hypothesis must
-then be no worse than standing still: for each share the envelope also keeps the forgotten mean error of the
-median hypothesis (the median over the hypotheses of the root-relative pose error, as ADE-M and
-``E@t-median`` measure it) of the hypotheses that share gives, and the share published is at most the
-largest one whose error is within ``tolerance`` (relative) of the smallest. At share 0 every hypothesis is
-the last pose, so the rule can always keep the typical hypothesis at standing still's error or below. The
-share is always learned from the model's own hypotheses, not the moved ones.
+With ``hypotheses`` (the default) the published hypotheses are moved toward the last pose too, each
+``hypotheses_share * hypothesis + (1 - hypotheses_share) * last``, by a share of their own, learned so that a
+typical hypothesis is no worse than standing still: for each share on the grid the envelope keeps the
+forgotten mean error of the median hypothesis (the median over the hypotheses of the root-relative pose
+error, as ADE-M and ``E@t-median`` measure it) of the hypotheses that share gives, and takes the largest
+share whose error lies within ``typical_margin`` of the way from the smallest to standing still's (share 0,
+where every hypothesis is the last pose): the typical hypothesis is kept below standing still's error, and
+the hypotheses keep as much of their spread as that allows. The two shares answer different questions: the centre's, which
+centre a ball of the published radius holds the truth around most often (a coverage question: the far
+misses); the hypotheses', which set's typical member is nearest the truth (an error question). Both are
+learned from the model's own hypotheses, not the moved ones.
 
 The multiplier and the share are this object's state, behind its own lock: the predict stage reads them,
 the scorer feeds them, neither writes into the other.
@@ -58,7 +61,7 @@ def toward(x: np.ndarray, last: np.ndarray, share: np.ndarray) -> np.ndarray:
 
 def largest(good: np.ndarray) -> np.ndarray:
     """``[F]``: the largest share on the grid whose row of ``good`` ``[S, F]`` holds (some row always does)."""
-    return SHARES[len(SHARES) - 1 - np.argmax(good[::-1], axis=0)]
+    return SHARES[len(SHARES) - 1 - np.argmax(good[::-1], axis=0)].astype(np.float32)
 
 
 def median_errors(hypotheses: np.ndarray, last: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -78,7 +81,7 @@ def median_errors(hypotheses: np.ndarray, last: np.ndarray, truth: np.ndarray) -
 class Envelope:
     def __init__(self, calibration: Calibration | None, frames: int, mode: str = "joint", online: bool = True,
                  rate: float = 0.03, initial_scale: float = 1.0, safety_net: bool = True, memory: int = 300,
-                 min_scored: int = 20, tolerance: float = 0.005, hypotheses: bool = True, typical_margin: float = 0.0):
+                 min_scored: int = 20, tolerance: float = 0.005, hypotheses: bool = True, typical_margin: float = 0.25):
         self.calibration, self.mode, self.rate = calibration, mode, rate
         self.online = online and calibration is not None
         self.coverage = calibration.coverage if calibration else None
@@ -94,6 +97,7 @@ class Envelope:
         self._scored_hypotheses = 0  # scored predictions that brought their hypotheses
         self._weight = 0.0  # the forgotten count of scored predictions in them
         self._share = np.ones(frames, np.float32)
+        self._hypotheses_share = np.ones(frames, np.float32)
         self.centre_updates = 0
 
     @property
@@ -113,6 +117,11 @@ class Envelope:
         """``[F]`` how much of the published centre is the model's mean (1: all; 0: the last observed pose)."""
         with self._lock:
             return self._share.copy()
+
+    def hypotheses_share(self) -> np.ndarray:
+        """``[F]`` how much of each published hypothesis is the model's (1 unless ``moves_hypotheses``)."""
+        with self._lock:
+            return self._hypotheses_share.copy()
 
     def __call__(self, hypotheses: np.ndarray, observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``[B, K, F, J, 3]`` (and the ``[B, H, J, 3]`` observed windows) -> (centre ``[B, F, J, 3]``, radius
@@ -157,12 +166,11 @@ class Envelope:
             self._weight = self._weight * self._forget + 1.0
             self.centre_updates += 1
             if self.centre_updates >= self.min_scored:
-                share = largest(self._hits >= self._hits.max(0) - self.tolerance * self._weight)
+                self._share = largest(self._hits >= self._hits.max(0) - self.tolerance * self._weight)
                 if self._scored_hypotheses:
                     best = self._errors.min(0)
                     bound = best + self.typical_margin * (self._errors[0] - best)  # share 0: standing still's
-                    share = np.minimum(share, largest(self._errors <= bound * (1.0 + 1e-9)))
-                self._share = share.astype(np.float32)
+                    self._hypotheses_share = largest(self._errors <= bound * (1.0 + 1e-9))
 
     def inside(self, mean: np.ndarray, radius: np.ndarray, truth: np.ndarray) -> np.ndarray:
         """``[F, J]``: which true joint positions lie in the ball."""
@@ -184,7 +192,7 @@ class Envelope:
     def state(self, step_s: float) -> dict:
         """For the status: the mode, the promise, the multiplier and the model's share of the centre at
         0.5/1/1.5/2 s."""
-        m, w = self.multiplier(), self.share()
+        m, w, wh = self.multiplier(), self.share(), self.hypotheses_share()
         at = {f"{s:g}s": int(round(s / step_s)) - 1 for s in SHARE_HORIZONS_S}
         at = {s: i for s, i in at.items() if 0 <= i < len(m)}
         return {"mode": self.mode if self.calibration else "hypotheses", "coverage_target": self.coverage,
@@ -192,4 +200,5 @@ class Envelope:
                 "multiplier": {s: round(float(m[i]), 4) for s, i in at.items()},
                 "safety_net": self.safety_net, "safety_net_hypotheses": self.moves_hypotheses,
                 "centre_updates": self.centre_updates,
-                "model_share": {s: round(float(w[i]), 4) for s, i in at.items()}}
+                "model_share": {s: round(float(w[i]), 4) for s, i in at.items()},
+                "hypotheses_model_share": {s: round(float(wh[i]), 4) for s, i in at.items()}}

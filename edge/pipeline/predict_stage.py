@@ -76,7 +76,7 @@ class PredictionResult:
     compute_s: float
     observed_last: np.ndarray | None = None  # [J, 3] model frame: the newest observed pose
     centre_share: np.ndarray | None = None  # [F] the model's share of ``mean`` (the rest: ``observed_last``)
-    hypotheses_moved: bool = False  # ``hypotheses`` moved toward ``observed_last`` by ``centre_share`` as well
+    hypotheses_share: np.ndarray | None = None  # [F] the model's share of each of ``hypotheses`` (None: all)
 
 
 class PredictStage:
@@ -144,7 +144,7 @@ class PredictStage:
         try:
             envelope = Envelope(calibration, ckpt.model.horizon, p.envelope, p.recalibrate, p.recalibration_rate,
                                 p.envelope_scale, p.safety_net, p.safety_net_memory,
-                                hypotheses=p.safety_net_hypotheses)
+                                hypotheses=p.safety_net_hypotheses, typical_margin=p.safety_net_margin)
             stage = cls(ckpt, sampling, model, p.hypotheses,
                         CellRotation(cfg.skeleton.up_axis, ckpt.skeleton.up_axis), model_id,
                         min(p.max_batch_tracks, cfg.filter.max_tracks), envelope, own)
@@ -191,11 +191,12 @@ class PredictStage:
         last = self.rotation.to_cell(observed[:, -1])
         # distances (and the observed speed) do not turn
         mean, radius = self.envelope.of_spread(self.rotation.to_cell(mean), spread_, observed, last, share)
-        if self.envelope.moves_hypotheses:  # the published hypotheses follow the centre; the warm start and the
-            cell = toward(cell, last[:, None, None], share)  # scorer keep the model's own (model_frame)
+        moved = self.envelope.hypotheses_share() if self.envelope.moves_hypotheses else None
+        if moved is not None:  # the published hypotheses moved too; the warm start and the scorer keep the
+            cell = toward(cell, last[:, None, None], moved)  # model's own (model_frame)
         dt = time.perf_counter() - t0
         return [PredictionResult(j.track_id, j.stamp, cell[i], hyps[i], mean[i], radius[i], dt, observed[i, -1],
-                                 share, self.envelope.moves_hypotheses) for i, j in enumerate(jobs)]
+                                 share, moved) for i, j in enumerate(jobs)]
 
     def close(self) -> None:
         """Unload the model (and end its process if it was this stage's own); the envelope and the metadata

@@ -42,7 +42,7 @@ class _Pending:
     radius: np.ndarray  # [F, J] as published
     last: np.ndarray  # [J, 3] the newest observed pose (zero velocity's prediction)
     share: np.ndarray | None  # [F] the model's share of the published centre (None: all of it)
-    moved: bool = False  # the published hypotheses were moved by ``share`` too
+    hypotheses_share: np.ndarray | None = None  # [F] the model's share of each published hypothesis (None: all)
 
 
 class SelfScorer:
@@ -71,7 +71,7 @@ class SelfScorer:
                     self.unscored += 1
                 half = torch.from_numpy(np.ascontiguousarray(r.model_frame, np.float32)).to(torch.float16)
                 q.append(_Pending(r.stamp, half, r.radius90, r.observed_last, r.centre_share,
-                                  r.hypotheses_moved))
+                                  r.hypotheses_share))
 
     def on_track_event(self, event: str, track_id: str) -> None:
         if event in ("reset", "expired"):  # the truth of what is pending will never be complete
@@ -114,8 +114,8 @@ class SelfScorer:
         hyps = p.hypotheses.float()  # [K, F, J, 3] the model's; the pose vector's arithmetic in torch (one thread
         # in edge-predict when the model has its own process)
         mean, raw = hyps.mean(0).numpy(), hyps.numpy()
-        if p.moved and p.share is not None:  # score the hypotheses as they were published
-            w = torch.from_numpy(np.asarray(p.share, np.float32))[:, None, None]
+        if p.hypotheses_share is not None:  # score the hypotheses as they were published
+            w = torch.from_numpy(np.asarray(p.hypotheses_share, np.float32))[:, None, None]
             hyps = w * hyps + (1.0 - w) * torch.from_numpy(np.asarray(p.last, np.float32))
         true_pose = pose_features(future)  # [F, D]
         hyp_pose = pose_features(hyps)  # [K, F, D]

@@ -30,7 +30,8 @@ def compact_prediction(msg, frame_every: int, hypotheses: int):
         positions=np.ascontiguousarray(positions).reshape(-1),
         mean=np.ascontiguousarray(np.asarray(msg.mean, np.float32).reshape(f, j, 3)[frames]).reshape(-1),
         radius90=np.ascontiguousarray(np.asarray(msg.radius90, np.float32).reshape(f, j)[frames]).reshape(-1),
-        centre_share=np.ascontiguousarray(np.asarray(msg.centre_share, np.float32)[frames]))
+        centre_share=np.ascontiguousarray(np.asarray(msg.centre_share, np.float32)[frames]),
+        hypotheses_share=np.ascontiguousarray(np.asarray(msg.hypotheses_share, np.float32)[frames]))
 
 
 class RecordTap:

@@ -7,13 +7,15 @@ builtin_interfaces/Duration step  # time between consecutive future frames
 uint32 hypotheses             # K
 uint32 horizon                # F
 float32[] positions           # K x F x J x 3 metres in the cell frame, row-major; where the safety net moved
-                              # the centre, each hypothesis moved with it (centre_share)
-float32[] mean                # F x J x 3: the envelope's centre: the mean over the hypotheses, moved toward the
-                              # newest observed pose where the model has been further from the truth (below)
+                              # them toward the newest observed pose, as moved (hypotheses_share)
+float32[] mean                # F x J x 3: the envelope's centre: the mean over the model's hypotheses, moved
+                              # toward the newest observed pose where the model has been further from the truth
 float32[] radius90            # F x J: radius around the centre; what it promises is in `envelope`
-float32[] centre_share        # F: the model's share of `mean` (and of each hypothesis, unless the cell sets
-                              # predictor.safety_net_hypotheses false) at each future frame, learned live
-                              # (1: the model's alone; 0: the newest observed pose: standing still)
+float32[] centre_share        # F: the model's mean's share of `mean` at each future frame, learned live
+                              # (1: the mean alone; 0: the newest observed pose: standing still)
+float32[] hypotheses_share    # F: the model's share of each hypothesis in `positions` (the rest: the newest
+                              # observed pose), learned live so that a typical hypothesis is no worse than
+                              # standing still (1 everywhere with predictor.safety_net_hypotheses false)
 string model                  # the checkpoint that made it (file name and sha256 prefix)
 string envelope               # "joint 0.90 (conformal, adapted online ...)": each true joint position lies
                               # in its ball with probability 0.90 at every future frame; "body 0.90 ...": all
