@@ -147,3 +147,9 @@ def test_an_edited_starter_is_read_as_edited(tmp_path):
     assert cfg.predictor.rate_hz == 4.5 and cfg.source.kind == "replay"
     assert cfg.view.rate_hz == CellConfig().view.rate_hz
     assert cfg.resolve(cfg.source.replay.path).is_file()
+
+
+def test_without_a_config_outside_the_checkout_it_says_what_to_run(tmp_path, monkeypatch, caplog):
+    monkeypatch.chdir(tmp_path)  # no configs/cell.yaml here
+    assert cli.main([]) == 2
+    assert "edge-predict --demo" in caplog.text and "edge-predict init" in caplog.text

@@ -19,12 +19,13 @@ from edge.runtime.status import setup_logging
 from edge.typedconfig import ConfigError
 
 log = logging.getLogger("edge")
+DEFAULT_CONFIG = "configs/cell.yaml"
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="edge-predict", description="Streaming TransFusion motion prediction.")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--config", default="configs/cell.yaml")
+    which.add_argument("--config", help=f"the cell's YAML (default: {DEFAULT_CONFIG}, the checkout's demo)")
     which.add_argument("--demo", action="store_true", help="the demo cell shipped with the package (no --config "
                        "needed; recordings in ./recordings unless --recordings)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
@@ -38,6 +39,10 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging()
     if args.command == "init":
         return write_starter(args.path, args.force)
+    if not args.demo and args.config is None and not Path(DEFAULT_CONFIG).is_file():
+        log.error("no %s here: edge-predict --demo runs the shipped demo, edge-predict init cell.yaml writes a "
+                  "starter configuration for a cell, --config names one", DEFAULT_CONFIG)
+        return 2
     init_zenoh_log()
     app = None
 
@@ -50,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGHUP, on_hangup)  # from the start: SIGHUP never kills the process
     try:
-        cfg = load_config(asset(DEMO_CELL) if args.demo else args.config)
+        cfg = load_config(asset(DEMO_CELL) if args.demo else args.config or DEFAULT_CONFIG)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen
         recordings = args.recordings or ("recordings" if args.demo else None)  # never beside the installed package
         cfg.recording.folder = str(Path(recordings).resolve()) if recordings else cfg.recording.folder
