@@ -134,6 +134,13 @@ def test_view_config_errors_name_the_key(tmp_path):
         holder.listen()
         with pytest.raises(ConfigError, match="b.yaml: key 'view.port'"):
             EdgeApp(load_config(tmp_path / "b.yaml")).start()
+    (tmp_path / "c.yaml").write_text(head + f"zenoh:\n  listen: [tcp/127.0.0.1:{free_port()}]\n"
+                                     f"view:\n  backend: rerun\n  rerun_port: {busy}\n  web_port: {free_port()}\n")
+    with socket.socket() as holder:
+        holder.bind(("0.0.0.0", busy))
+        holder.listen()
+        with pytest.raises(ConfigError, match=f"c.yaml: key 'view.rerun_port'.*rerun_port {busy}"):
+            EdgeApp(load_config(tmp_path / "c.yaml")).start()
 
 
 def test_a_rerun_client_receives_the_scene(tmp_path):

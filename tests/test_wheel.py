@@ -84,6 +84,14 @@ def test_the_wheel_carries_the_shipped_models_and_no_calibration_fold(wheel):
     assert not [n for n in names if "crossfit" in n]
 
 
+def _connected(client) -> bool:
+    try:
+        wait_connected(client, "hrc/cell1/alive/predictor", timeout=120)
+    except TimeoutError:
+        return False
+    return True
+
+
 @pytest.mark.timeout(600)
 def test_the_installed_wheel_runs_the_demo_outside_the_repository(venv, tmp_path, port):
     python, cwd = venv / "bin" / "python", tmp_path / "work"
@@ -92,17 +100,22 @@ def test_the_installed_wheel_runs_the_demo_outside_the_repository(venv, tmp_path
             "print(all(f.shipped_path(n).is_file() for n in f.SHIPPED))")
     where = _run([python, "-c", code], cwd=cwd).split()
     assert Path(where[0]).is_relative_to(venv) and where[1] == "True", where  # the wheel's edge, not the checkout's
-    proc = subprocess.Popen([venv / "bin" / "edge-predict", "--demo", "--listen", f"tcp/127.0.0.1:{port}"], cwd=cwd,
+    # the live view's ports are fixed in the demo cell and may be held by another test's process: none here
+    proc = subprocess.Popen([venv / "bin" / "edge-predict", "--demo", "--view", "none", "--listen",
+                             f"tcp/127.0.0.1:{port}"], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_clean_env())
     client = open_client(port)
+    started = received = False
     try:
-        wait_connected(client, "hrc/cell1/alive/predictor", timeout=120)
+        started = _connected(client)
         preds = Collector(client, "hrc/cell1/prediction/*")
-        assert preds.wait(5, timeout=60), "fewer than 5 predictions within 60 s"
+        received = started and preds.wait(5, timeout=60)
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
         client.close()
+    assert started, f"no liveliness token within 120 s:\n{out.decode()[-3000:]}"
+    assert received, f"fewer than 5 predictions within 60 s:\n{out.decode()[-3000:]}"
     assert proc.returncode == 0, out.decode()[-3000:]
     msg = messages.decode(preds.samples[-1][1], messages.PREDICTION)
     assert msg.hypotheses == 50 and msg.horizon == 100 and len(msg.joint_names) == 17

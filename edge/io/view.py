@@ -229,7 +229,9 @@ class LiveView:
             raise ConfigError(cfg.source_file, "view.backend", f"{v.backend} is not installed ({exc.name}): pip "
                               "install 'transfusion-edge[rerun]'") from None
         except Exception as exc:  # a port in use, say
-            raise ConfigError(cfg.source_file, "view.port", f"cannot start the {backend} live view: {exc}") from None
+            key, ports = ("view.port", f"port {v.port}") if backend == "foxglove" else \
+                ("view.rerun_port", f"rerun_port {v.rerun_port}, web_port {v.web_port}")
+            raise ConfigError(cfg.source_file, key, f"cannot start the {backend} live view ({ports}): {exc}") from None
         log.info("live view (%s): %s", backend, sink.address)
         return cls(sink, v, parents, cfg.skeleton.frame_id, rate, rotation)
 

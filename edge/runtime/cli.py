@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--listen", action="append", help="override zenoh.listen (repeatable)")
     p.add_argument("--recordings", help="override recording.folder")
+    p.add_argument("--view", choices=["none", "auto", "foxglove", "rerun"], help="override view.backend (none: no "
+                   "live view, so none of its ports is taken)")
     init = p.add_subparsers(dest="command", title="commands", metavar="init").add_parser(
         "init", help="write a starter configuration: every key with its default and what it does")
     init.add_argument("path", help="the file to write, e.g. cell.yaml")
@@ -57,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(asset(DEMO_CELL) if args.demo else args.config or DEFAULT_CONFIG)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen
+        cfg.view.backend = args.view or cfg.view.backend
         recordings = args.recordings or ("recordings" if args.demo else None)  # never beside the installed package
         cfg.recording.folder = str(Path(recordings).resolve()) if recordings else cfg.recording.folder
         logging.getLogger().setLevel(cfg.log.level.upper())
