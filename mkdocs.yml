@@ -36,6 +36,7 @@ nav:
   - Connecting a mocap system: connecting-mocap.md
   - Checking the input: checking-input.md
   - Subscribing to predictions: subscribing.md
+  - ROS 2: ros2.md
   - Planning around people: planning.md
   - Configuration: configuration.md
   - Operations: operations.md

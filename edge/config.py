@@ -23,7 +23,7 @@ class ZenohSection:
     it) and the key space. A key left null: the file's value, or without a file the cell's default."""
 
     DEFAULTS: ClassVar[dict] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [],
-                                "multicast_scouting": False, "shared_memory": False}
+                                "multicast_scouting": False, "shared_memory": False, "reconnect_s": 0.5}
     mode: Literal["peer", "client", "router"] | None = None  # peer: to peers directly; client: through a router
     listen: list[str] | None = None  # endpoints this session listens on (tcp/0.0.0.0:7447: from other machines)
     connect: list[str] | None = None  # endpoints this session connects to: a Zenoh router, or the mocap's peer
@@ -31,6 +31,9 @@ class ZenohSection:
     # Zenoh's shared-memory transport (on in Zenoh 1.x by default): off unless set or a config_file decides
     # (Zenoh's default when the file leaves it out); it leaves its segments in /dev/shm after the session
     shared_memory: bool | None = None
+    # a lost router (or a peer in connect) is tried again this often until it answers (Zenoh's own: every 1 s,
+    # then 2 s, then 4 s); subscribers, publishers, queryables and liveliness tokens return with it
+    reconnect_s: float | None = None
     config_file: str | None = None  # a full Zenoh JSON5 configuration (TLS, auth, ACL); the keys above go over it
     prefix: str = "hrc"  # keys: <prefix>/<cell>/skeleton/<track> in, <prefix>/<cell>/prediction/<track> out
     cell: str = "cell1"  # this cell's part of every key, after prefix
@@ -44,6 +47,8 @@ class ZenohSection:
             for e in getattr(self, name) or []:
                 require(bool(re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", e)), name,
                         f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+        require(self.reconnect_s is None or 0.01 <= self.reconnect_s <= 3600, "reconnect_s",
+                f"must be in [0.01, 3600] s, got {self.reconnect_s}")
 
     @property
     def base(self) -> str:
@@ -365,6 +370,39 @@ ROS_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")  # a fully qualified ROS 2 
 
 
 @dataclass
+class Ros2BridgeSection:
+    """``edge-ros2`` (:mod:`edge.ros2.node`): an rclpy node beside edge-predict, on whatever RMW the ROS 2 system runs,
+    with the ``ros2`` section's topics (predictions and status out, SkeletonFrame in), RViz markers, and the Azure
+    Kinect ROS driver's body tracking in."""
+
+    node: str = "transfusion_bridge"  # the node's name, in ros2.namespace
+    markers_topic: str | None = None  # visualization_msgs/msg/MarkerArray for RViz; null: /<prefix>/<cell>/markers
+    marker_hypotheses: int = 5  # hypotheses drawn, each as its skeleton at the last future frame
+    marker_horizons_s: list[float] = field(default_factory=lambda: [0.5, 1.0])  # envelope drawn at these times ahead
+    marker_rate_hz: float = 10.0  # marker arrays per second per track, at most
+    # the Azure Kinect ROS driver's visualization_msgs/msg/MarkerArray (body_tracking_data, one marker per joint);
+    # needs the cell's skeleton.preset: azure_kinect32; null: not subscribed
+    azure_kinect_topic: str | None = None
+    azure_kinect_track_prefix: str = "kinect"  # body N of the driver is track <prefix>N
+
+    def __post_init__(self):
+        require(bool(re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", self.node)), "node",
+                f"must be a ROS 2 node name (a letter, then letters, digits or '_'), got {self.node!r}")
+        for name in ("markers_topic", "azure_kinect_topic"):
+            value = getattr(self, name)
+            require(value is None or bool(ROS_NAME.fullmatch(value)), name,
+                    f"must be a fully qualified ROS 2 topic like /body_tracking_data, got {value!r}")
+        require(0 <= self.marker_hypotheses <= 100, "marker_hypotheses",
+                f"must be in 0..100, got {self.marker_hypotheses}")
+        require(len(self.marker_horizons_s) <= 10 and all(0 < h <= 60 for h in self.marker_horizons_s),
+                "marker_horizons_s", f"must be at most 10 times in (0, 60] s, got {self.marker_horizons_s}")
+        require(0 < self.marker_rate_hz <= 100, "marker_rate_hz", f"must be in (0, 100], got {self.marker_rate_hz}")
+        require(bool(re.fullmatch(r"[A-Za-z0-9_\-]{1,40}", self.azure_kinect_track_prefix)),
+                "azure_kinect_track_prefix", f"must be 1-40 letters, digits, '_' or '-', got "
+                f"{self.azure_kinect_track_prefix!r}")
+
+
+@dataclass
 class Ros2Section:
     """ROS 2 native mode (:mod:`edge.io.ros2_keys`): the topics named and announced as rmw_zenoh does. A topic left
     null is ``/<prefix>/<cell>/<predictions|predictor_status|skeletons>``."""
@@ -377,6 +415,7 @@ class Ros2Section:
     status_topic: str | None = None  # transfusion_msgs/msg/PredictorStatus
     skeletons_topic: str | None = None  # a ROS 2 mocap driver's transfusion_msgs/msg/SkeletonFrame, every track
     per_track_keys: bool = True  # also publish on <prefix>/<cell>/prediction/<track>
+    bridge: Ros2BridgeSection = field(default_factory=Ros2BridgeSection)
 
     def __post_init__(self):
         require(0 <= self.domain_id <= 232, "domain_id", f"must be in 0..232 (ROS_DOMAIN_ID), got {self.domain_id}")
@@ -391,13 +430,14 @@ class Ros2Section:
 
     def fill(self, zenoh_section: ZenohSection) -> str | None:
         """Default topics under the key prefix; returns the key to blame if they are not ROS 2 names."""
-        for name, leaf in (("predictions_topic", "predictions"), ("status_topic", "predictor_status"),
-                           ("skeletons_topic", "skeletons")):
-            if getattr(self, name) is None:
+        for owner, name, leaf in ((self, "predictions_topic", "predictions"),
+                                  (self, "status_topic", "predictor_status"), (self, "skeletons_topic", "skeletons"),
+                                  (self.bridge, "markers_topic", "markers")):
+            if getattr(owner, name) is None:
                 topic = f"/{zenoh_section.base}/{leaf}"
                 if not ROS_NAME.fullmatch(topic):
-                    return name
-                setattr(self, name, topic)
+                    return name if owner is self else f"bridge.{name}"
+                setattr(owner, name, topic)
         return None
 
 

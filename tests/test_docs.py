@@ -19,7 +19,7 @@ LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")  # [text](target) and ![alt](tar
 HEADING = re.compile(r"^#{1,6} +(.+?) *$", re.MULTILINE)
 FENCE = re.compile(r"^```.*?^```", re.MULTILINE | re.DOTALL)
 YAML_BLOCK = re.compile(r"^```yaml\n(.*?)^```", re.MULTILINE | re.DOTALL)
-CELL_YAML_PAGES = ("docs/connecting-mocap.md", "docs/subscribing.md")  # pages whose yaml blocks are cell YAML
+CELL_YAML_PAGES = ("docs/connecting-mocap.md", "docs/ros2.md")  # pages whose yaml blocks are cell YAML
 
 
 @pytest.mark.e2e

@@ -1,15 +1,12 @@
 """ROS 2 native mode against rmw_zenoh's documented format (ros2/rmw_zenoh docs/design.md).
 
-The expected keys and tokens are written out here from that document, and the type hashes are computed
-here from scratch (REP 2011, from the .msg files' text), independently of ``edge.io.ros2_keys`` and rosbags;
-the from-scratch hasher is first checked against hashes published for standard ROS 2 types. Then a real
-``edge-predict`` in ROS 2 mode is driven as a ROS 2 mocap driver and a ROS 2 subscriber would drive it.
+The expected keys and tokens are written out here from that document (the type hashes are
+``edge.io.ros2_keys.type_hash``, which ``tests/test_ros2_interop.py`` checks against ROS 2's own generator). Then
+a real ``edge-predict`` in ROS 2 mode is driven as a ROS 2 mocap driver and a ROS 2 subscriber would drive it.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import re
 import struct
 import time
@@ -20,92 +17,14 @@ import pytest
 import xxhash
 
 from edge import messages
-from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, load_config
 from edge.io.ros2_keys import type_hash
+from edge.runtime.app import EdgeApp
 from edge.typedconfig import ConfigError, from_dict
 from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT, free_port
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
 
 MSG_DIR = ROOT / "edge" / "messages" / "msg"
-
-# ---- REP 2011 (RIHS01) from scratch --------------------------------------------------------------------
-BASE_TYPE_IDS = {"int8": 2, "uint8": 3, "int16": 4, "uint16": 5, "int32": 6, "uint32": 7, "int64": 8, "uint64": 9,
-                 "float32": 10, "float64": 11, "char": 3, "bool": 15, "byte": 16, "string": 17}
-STANDARD = {  # the definitions rosidl hashes for the standard types we use (comments and constants dropped)
-    "builtin_interfaces/msg/Time": "int32 sec\nuint32 nanosec\n",
-    "builtin_interfaces/msg/Duration": "int32 sec\nuint32 nanosec\n",
-    "std_msgs/msg/Header": "builtin_interfaces/Time stamp\nstring frame_id\n",
-    "std_msgs/msg/String": "string data\n",
-    "geometry_msgs/msg/Point": "float64 x\nfloat64 y\nfloat64 z\n",
-}
-PUBLISHED = {  # from rmw_zenoh's design.md (String) and the ROS 2 Jazzy share/*/msg/*.json files
-    "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
-    "std_msgs/msg/Header": "RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01",
-    "builtin_interfaces/msg/Time": "RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197",
-    "geometry_msgs/msg/Point": "RIHS01_6963084842a9b04494d6b2941d11444708d892da2f4b09843b9c43f42a7f6881",
-}
-
-
-def _definitions() -> dict[str, str]:
-    return STANDARD | {f"transfusion_msgs/msg/{p.stem}": p.read_text() for p in MSG_DIR.glob("*.msg")}
-
-
-def _fields(typename: str, text: str) -> list[dict]:
-    pkg = typename.split("/")[0]
-    out = []
-    for line in text.splitlines():
-        line = line.split("#", 1)[0].strip()
-        if not line or "=" in line.split()[1]:  # blank, comment or constant
-            continue
-        kind, name = line.split()[:2]
-        m = re.fullmatch(r"([\w/]+)(\[(<=)?(\d*)\])?", kind)
-        base, array, bounded, size = m.group(1), m.group(2), m.group(3), m.group(4)
-        if base in BASE_TYPE_IDS:
-            type_id, nested = BASE_TYPE_IDS[base], ""
-        else:
-            type_id = 1
-            nested = "std_msgs/msg/Header" if base == "Header" else (
-                f"{base.split('/')[0]}/msg/{base.split('/')[1]}" if "/" in base else f"{pkg}/msg/{base}")
-        capacity = 0
-        if array:
-            type_id += 96 if bounded else 48 if size else 144
-            capacity = int(size) if size else 0
-        out.append({"name": name, "type": {"type_id": type_id, "capacity": capacity, "string_capacity": 0,
-                                           "nested_type_name": nested}})
-    return out
-
-
-def rihs01(typename: str) -> str:
-    defs = _definitions()
-    described, todo = {}, [typename]
-    while todo:
-        t = todo.pop()
-        if t not in described:
-            described[t] = {"type_name": t, "fields": _fields(t, defs[t])}
-            todo += [f["type"]["nested_type_name"] for f in described[t]["fields"] if f["type"]["nested_type_name"]]
-    doc = {"type_description": described.pop(typename),
-           "referenced_type_descriptions": [described[t] for t in sorted(described)]}
-    text = json.dumps(doc, separators=(", ", ": "), ensure_ascii=True, allow_nan=False)
-    return "RIHS01_" + hashlib.sha256(text.encode()).hexdigest()
-
-
-def test_the_from_scratch_hasher_reproduces_published_hashes():
-    for typename, published in PUBLISHED.items():
-        assert rihs01(typename) == published, typename
-
-
-@pytest.mark.parametrize("name", messages.NAMES)
-def test_our_type_hashes_agree_with_an_independent_computation(name):
-    typename = f"transfusion_msgs/msg/{name}"
-    assert type_hash(typename) == rihs01(typename)
-    assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", type_hash(typename))
-
-
-def test_standard_type_hashes_of_the_typestore_are_the_published_ones():
-    for typename, published in PUBLISHED.items():
-        if typename in messages.typestore().types:
-            assert type_hash(typename) == published
 
 
 # ---- the ROS 2 package ----------------------------------------------------------------------------------
@@ -125,8 +44,8 @@ def test_the_ros_package_builds_every_message_and_depends_on_what_they_use():
     listed = set(re.findall(r'"msg/(\w+)\.msg"', cmake))
     assert listed == {p.stem for p in MSG_DIR.glob("*.msg")} == set(messages.NAMES)
     assert all(dep in cmake for dep in used)
-    assert not any(re.search(r"^\s*char\s", p.read_text(), re.M) for p in MSG_DIR.glob("*.msg"))  # rosbags hashes
-    # char as 13, rosidl as 3: our messages must not use it
+    # rosbags hashes char as 13, rosidl as 3: our messages must not use it
+    assert not any(re.search(r"^\s*char\s", p.read_text(), re.MULTILINE) for p in MSG_DIR.glob("*.msg"))
 
 
 # ---- configuration ----------------------------------------------------------------------------------------
@@ -147,7 +66,7 @@ def test_ros2_section_defaults_and_refusals(tmp_path):
 
 # ---- a real predictor in ROS 2 mode ------------------------------------------------------------------------
 DOMAIN, NODE = 7, "transfusion_edge"
-QOS = "1:2:1,10:,:,:,,"  # reliable, volatile, keep last 10, durations infinite
+QOS = "::,10:,:,:,,"  # keep last 10; reliable, volatile, infinite durations: rmw_zenoh's defaults, empty
 
 
 def dds(name: str) -> str:
@@ -155,7 +74,7 @@ def dds(name: str) -> str:
 
 
 def data_key(topic: str, name: str, hash_: str | None = None) -> str:
-    return f"{DOMAIN}/{topic.strip('/')}/{dds(name)}/{hash_ or rihs01(f'transfusion_msgs/msg/{name}')}"
+    return f"{DOMAIN}/{topic.strip('/')}/{dds(name)}/{hash_ or type_hash(f'transfusion_msgs/msg/{name}')}"
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +103,7 @@ def ros_run(tmp_path_factory):
     per_track = Collector(client, "hrc/testcell/prediction/*")
     # a ROS 2 mocap driver: one topic, every person on it, rmw_zenoh's attachment on every sample
     driver_token = (f"@ros2_lv/{DOMAIN}/{client.info.zid()}/0/1/MP/%/%/mocap_driver/%hrc%testcell%skeletons/"
-                    f"{dds('SkeletonFrame')}/{rihs01('transfusion_msgs/msg/SkeletonFrame')}/{QOS}")
+                    f"{dds('SkeletonFrame')}/{type_hash('transfusion_msgs/msg/SkeletonFrame')}/{QOS}")
     token = client.liveliness().declare_token(driver_token)
     gid = xxhash.xxh3_128(driver_token.encode()).intdigest().to_bytes(16, "little")
     seq = iter(range(1, 10**9))
@@ -228,11 +147,11 @@ def test_node_publishers_and_subscription_are_announced_as_rmw_zenoh_does(ros_ru
     expected = {
         "node": rf"{head}NN/%/%/{NODE}",
         "predictions": rf"{head}MP/%/%/{NODE}/%hrc%testcell%predictions/{dds('Prediction')}/"
-                       rf"{rihs01('transfusion_msgs/msg/Prediction')}/{re.escape(QOS)}",
+                       rf"{type_hash('transfusion_msgs/msg/Prediction')}/{re.escape(QOS)}",
         "status": rf"{head}MP/%/%/{NODE}/%hrc%testcell%predictor_status/{dds('PredictorStatus')}/"
-                  rf"{rihs01('transfusion_msgs/msg/PredictorStatus')}/{re.escape(QOS)}",
+                  rf"{type_hash('transfusion_msgs/msg/PredictorStatus')}/{re.escape(QOS)}",
         "skeletons": rf"{head}MS/%/%/{NODE}/%hrc%testcell%skeletons/{dds('SkeletonFrame')}/"
-                     rf"{rihs01('transfusion_msgs/msg/SkeletonFrame')}/{re.escape(QOS)}",
+                     rf"{type_hash('transfusion_msgs/msg/SkeletonFrame')}/{re.escape(QOS)}",
     }
     matched = {name: [t for t in ours if re.fullmatch(p, t)] for name, p in expected.items()}
     assert all(len(m) == 1 for m in matched.values()), (ours, matched)

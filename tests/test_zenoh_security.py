@@ -375,3 +375,72 @@ def test_edge_predict_serves_the_robot_and_ignores_forged_frames(certs):
         mocap.close()
         robot.close()
         session.close()
+
+
+# -- ROS 2 native mode behind the locked-down configuration -------------------------------------------
+def test_ros2_native_mode_serves_the_robot_and_keeps_the_graph_the_predictor_s(certs):
+    """EdgeApp in ROS 2 mode on a session opened from predictor.json5: mocap's SkeletonFrame topic becomes
+    predictions on the ROS 2 topic that the robot receives, with the predictor's node in its graph; the robot's
+    forged frames, forged predictions and forged graph tokens reach no one, and mocap reads nothing."""
+    import random
+
+    from edge import messages
+    from edge.config import CellConfig
+    from edge.io.ros2_keys import topic_key
+    from edge.runtime.app import EdgeApp
+    from edge.typedconfig import from_dict
+    from tests.conftest import SHIPPED_CHECKPOINT, make_frames
+    from tests.zenoh_util import Collector, Streamer
+
+    domain = random.randint(1, 100)
+    app_net = Net(free_port(), certs)
+    session = zenoh.open(app_net.predictor_config())
+    cfg = from_dict(CellConfig, {"zenoh": {"cell": CELL}, "source": {"kind": "zenoh"},
+                                 "predictor": {"checkpoint": str(SHIPPED_CHECKPOINT), "hypotheses": 4, "rate_hz": 5,
+                                               "backend": "torch", "process": False},
+                                 "recording": {"enabled": False}, "log": {"status_line": False},
+                                 "ros2": {"enabled": True, "domain_id": domain, "per_track_keys": False}}, "test")
+    cfg.ros2.fill(cfg.zenoh)
+    skeletons = topic_key(domain, cfg.ros2.skeletons_topic, messages.SKELETON_FRAME)
+    predictions = topic_key(domain, cfg.ros2.predictions_topic, messages.PREDICTION)
+    status = topic_key(domain, cfg.ros2.status_topic, messages.PREDICTOR_STATUS)
+    app = EdgeApp(cfg, session=session).start()
+    clients = [zenoh.open(app_net.client_config(name)) for name in ("mocap", "robot", "robot", "mocap")]
+    mocap, robot, rogue, mocap_reader = clients
+    graph = f"@ros2_lv/{domain}/**"
+    try:
+        preds, status_in = Collector(robot, predictions), Collector(robot, status)
+        mocap_preds = Collector(mocap_reader, predictions)  # mocap is no consumer
+        rogue_token = rogue.liveliness().declare_token(
+            f"@ros2_lv/{domain}/{rogue.info.zid()}/0/1/MP/%/%/transfusion_edge/%hrc%{CELL}%predictions/"
+            f"transfusion_msgs::msg::dds_::Prediction_/{predictions.rsplit('/', 1)[1]}/::,10:,:,:,,")
+        joints = list(app.model_joints)
+        forger = Streamer(rogue, "unused", joints, key=skeletons)
+        s = Streamer(mocap, "unused", joints, key=skeletons)
+
+        def forge(i):
+            forger.put("forged", forger.frame("forged", time.time(), make_frames(1)[0]))
+            rogue.put(predictions, b"fake prediction")
+
+        s.stream({"person1": make_frames(100)}, seconds=4.0, between=forge,
+                 until=lambda: len(preds.samples) >= 2 and status_in.samples)
+        assert preds.samples and status_in.samples, "no ROS 2 prediction or status reached the robot"
+        time.sleep(GRACE_S)
+        assert b"fake prediction" not in {p for _, p, _, _ in preds.samples}
+        assert {messages.decode(p, messages.PREDICTION).track_id for _, p, _, _ in preds.samples} == {"person1"}
+        assert "forged" not in app.tracks.tracks and mocap_preds.samples == []
+        assert app.status.snapshot()["frames_received"] == len(s.sent)  # only mocap's frames arrived
+        tokens = [str(r.ok.key_expr) for r in robot.liveliness().get(graph, timeout=2.0) if r.ok]
+        zid = str(session.info.zid())
+        assert len(tokens) == 4 and all(t.split("/")[2] == zid for t in tokens)  # the node, its 3 endpoints
+        assert [r for r in mocap.liveliness().get(graph, timeout=1.0) if r.ok] == []
+        rogue_token.undeclare()
+        for c in (preds, status_in, mocap_preds):
+            c.close()
+        forger.close()
+        s.close()
+    finally:
+        app.stop()
+        for c in clients:
+            c.close()
+        session.close()

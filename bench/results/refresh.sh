@@ -81,6 +81,15 @@ step "${STREAM[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data 
 step "${STREAM[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data "$DATA/bandai-eval/clips.npz" \
     --max-windows 2000 --json "$OUT/models-default-bandai-stream.json"
 
+# docs/results/planning.md: the client library's queries, 1 and 4 people (under 1 min); the separation distance
+# at three levels on CMU test windows (about 5 min)
+step "$PY" -m bench.client_queries --seconds 4 --json "$OUT/client-queries.json"
+step "$PY" -m bench.separation --data "$DATA/cmu/clips.npz" --json "$OUT/separation.json"
+
+# docs/results/ros2-node.md: edge-ros2 beside edge-predict, 2 people, 60 s (about 2 min; needs python3 -m
+# edge.ros2.setup first)
+step "$PY" -m bench.ros2_node --seconds 60 --json "$OUT/ros2-node.json"
+
 # docs/decisions/safety-net.md: the hypotheses' margin on both labs' validation windows (about 5 min)
 step "$PY" -m bench.safety_margin --cmu "$DATA/cmu/clips.npz" --other "$DATA/bandai-eval/clips.npz" --threads 2 \
     --json "$OUT/decisions/safety-margin.json"

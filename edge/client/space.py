@@ -90,6 +90,37 @@ def _distance(x: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.sqrt(ax * ax + ay * ay + az * az)
 
 
+def _sq(v: np.ndarray) -> np.ndarray:
+    """Squared lengths of the rows of ``v`` ``[M, 3]``."""
+    return np.einsum("ij,ij->i", v, v)
+
+
+def _hypotheses_within(h: np.ndarray, parents, limb_radius: np.ndarray, x: np.ndarray, distance: float) -> np.ndarray:
+    """The share of hypotheses ``h`` ``[K, J, 3]`` with a bone (to its limb radius) within ``distance`` of each point
+    ``x`` ``[N, 3]``. Points beyond reach of the ball around all the hypotheses' joints cannot be that close and
+    are not measured; for the others, the squared distance to every bone comes from two matrix products
+    (``|x - a|^2`` and ``(x - a).d`` expanded), not from arrays of differences."""
+    pa, ch = bones(parents)
+    share = np.zeros(len(x))
+    flat = h.reshape(-1, 3)
+    centre = flat.mean(axis=0)
+    ball = np.sqrt(_sq(flat - centre).max()) + float(np.max(limb_radius[ch])) + distance
+    inside = np.flatnonzero(_sq(x - centre) <= ball * abs(ball))
+    if not len(inside):
+        return share
+    a = h[:, pa].reshape(-1, 3)  # [K * B, 3]
+    d = h[:, ch].reshape(-1, 3) - a
+    q = x[inside]
+    u = q @ d.T - np.einsum("ij,ij->i", a, d)  # (x - a).d  [n, K * B]
+    dd = _sq(d)
+    s = np.clip(u / np.maximum(dd, 1e-18), 0.0, 1.0)
+    dist2 = _sq(q)[:, None] - 2.0 * (q @ a.T) + _sq(a) - s * (2.0 * u - s * dd)
+    reach = np.tile(distance + limb_radius[ch], len(h))  # [K * B]
+    close = (dist2 <= reach * np.abs(reach)).reshape(len(q), len(h), len(ch)).any(axis=2)  # [n, K]
+    share[inside] = close.mean(axis=1)
+    return share
+
+
 class OccupiedSpace:
     """The capsules of ``predictions`` (one per person), each person's at its own stamps. Held coordinates first:
     ``start`` and ``direction`` (end - start) ``[3, P, F, B]``, ``radius`` ``[P, F, B]`` (a person with fewer
@@ -192,10 +223,7 @@ class OccupiedSpace:
             if p.hypotheses:
                 f0, f1 = int(i0[i, 0]), min(int(i0[i, 0]) + 1, p.horizon - 1)
                 h = p.positions[:, f0] + w[i, 0] * (p.positions[:, f1] - p.positions[:, f0])  # [K, J, 3]
-                pa, ch = bones(p.parents)
-                h = h.transpose(2, 0, 1)[..., None]  # [3, K, J, 1]
-                dist = _distance(x.T[:, None, None], h[:, :, pa], h[:, :, ch] - h[:, :, pa]) - p.limb_radius[ch, None]
-                share[i] = (dist <= distance).any(axis=1).mean(axis=0)  # [K, B, N] -> [N]
+                share[i] = _hypotheses_within(h, p.parents, p.limb_radius, x, distance)
         return Proximity(self.tracks, share, bound, bool(outside.any()))
 
     def swept(self, t0: float, t1: float) -> Swept:

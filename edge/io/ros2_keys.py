@@ -8,10 +8,14 @@ What rmw_zenoh expects (its ``docs/design.md`` and ``liveliness_utils.cpp``):
 - the graph is liveliness tokens under ``@ros2_lv/<domain>/<zenoh id>/<node id>/<entity id>/<kind>/``
   ``<enclave>/<namespace>/<node>[/<topic>/<type>/<hash>/<qos>]`` with every '/' in a name written '%'
   (kinds: ``NN`` node, ``MP`` publisher, ``MS`` subscription);
-- the QoS field is ``reliability:durability:history,depth:deadline:lifespan:liveliness`` (rmw enum values;
-  we write the first four explicitly, so every rmw_zenoh version reads them alike);
+- the QoS field is ``reliability:durability:history,depth:deadline:lifespan:liveliness`` (rmw enum values),
+  written as rmw_zenoh's ``qos_to_keyexpr`` writes it: a field equal to rmw_zenoh's default is left empty, so
+  reliable, volatile, keep last 10 is ``::,10:,:,:,,`` (an rmw_zenoh build whose default durability is
+  transient local reads that empty field as transient local);
 - every sample carries the 33-byte attachment (sequence number from 1, source time, publisher gid) and
-  the gid is the XXH3-128 of the publisher's token, as rmw_zenoh computes it for its own entities;
+  the gid is the XXH3-128 of the publisher's token. A peer parses a token and writes it again before it
+  hashes it (``Entity::make``): our tokens are written as it writes them, so its graph holds the gid that
+  our attachments carry;
 - type hashes are REP 2011's RIHS01 (SHA-256 of the type description), computed here from our ``.msg``
   files, the same files ``colcon build`` turns into the ROS package (``edge/messages/package.xml``).
 
@@ -37,6 +41,9 @@ log = logging.getLogger(__name__)
 ADMIN_SPACE = "@ros2_lv"
 # rmw enums: reliability RELIABLE=1, durability VOLATILE=2, history KEEP_LAST=1; durations left at infinite
 RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
+# rmw_zenoh's defaults (its qos.cpp): reliable, volatile, keep last 42; deadline, lifespan and lease infinite and
+# liveliness automatic, as ours are, so their fields stay empty
+DEFAULT_RELIABILITY, DEFAULT_DURABILITY, DEFAULT_HISTORY, DEFAULT_DEPTH = RELIABLE, VOLATILE, KEEP_LAST, 42
 
 
 def type_hash(typename: str) -> str:
@@ -61,7 +68,12 @@ def topic_key(domain_id: int, topic: str, typename: str) -> str:
 
 def qos_field(depth: int = 10, reliability: int = RELIABLE, durability: int = VOLATILE,
               history: int = KEEP_LAST) -> str:
-    return f"{reliability}:{durability}:{history},{depth}:,:,:,,"
+    """A token's QoS field as rmw_zenoh's ``qos_to_keyexpr`` writes it: each value equal to its default empty."""
+    def value(v: int, default: int) -> str:
+        return "" if v == default else str(v)
+
+    return (f"{value(reliability, DEFAULT_RELIABILITY)}:{value(durability, DEFAULT_DURABILITY)}:"
+            f"{value(history, DEFAULT_HISTORY)},{value(depth, DEFAULT_DEPTH)}:,:,:,,")
 
 
 def gid_of(token: str) -> bytes:

@@ -2,9 +2,10 @@
 the benches and the tests all come here).
 
 Layering: an optional Zenoh JSON5 file first (TLS, authentication, ACL, anything Zenoh knows), then the
-keys the cell YAML sets (``mode``, ``listen``, ``connect``, ``multicast_scouting``, ``shared_memory``) over
-it. Without a file the cell's defaults apply (peer, ``tcp/127.0.0.1:7447``, no multicast scouting, no
-shared memory); with a file, a key the YAML leaves out keeps the file's value.
+keys the cell YAML sets (``mode``, ``listen``, ``connect``, ``multicast_scouting``, ``shared_memory``,
+``reconnect_s``) over it. Without a file the cell's defaults apply (peer, ``tcp/127.0.0.1:7447``, no multicast
+scouting, no shared memory, a lost connection tried again every 0.5 s); with a file, a key the YAML leaves out
+keeps the file's value.
 
 Shared memory is off in every session this project opens without a file: Zenoh 1.x turns it on by
 default, and each session then leaves segments of up to 16 MB in ``/dev/shm`` that outlive it, even
@@ -29,7 +30,15 @@ from edge.typedconfig import ConfigError
 ZENOH_LOG_DEFAULT = "warn"
 _CELL_KEYS = {"mode": "mode", "listen": "listen/endpoints", "connect": "connect/endpoints",
               "multicast_scouting": "scouting/multicast/enabled",
-              "shared_memory": "transport/shared_memory/enabled"}
+              "shared_memory": "transport/shared_memory/enabled", "reconnect_s": "connect/retry"}
+
+
+def _zenoh_value(name: str, value):
+    """A cell key's value as Zenoh's configuration holds it (``reconnect_s``: a constant retry period)."""
+    if name == "reconnect_s":
+        ms = max(1, round(value * 1000))
+        return {"period_init_ms": ms, "period_max_ms": ms, "period_increase_factor": 1}
+    return value
 
 
 def init_zenoh_log() -> None:
@@ -39,14 +48,14 @@ def init_zenoh_log() -> None:
 
 def layered_config(file: str | os.PathLike | None = None, **keys) -> zenoh.Config:
     """A Zenoh configuration: ``file`` (JSON5) if given, then each of ``mode``, ``listen``, ``connect``,
-    ``multicast_scouting``, ``shared_memory`` that is not None inserted over it. Raises ``zenoh.ZError`` or
-    ``ValueError``."""
+    ``multicast_scouting``, ``shared_memory``, ``reconnect_s`` that is not None inserted over it. Raises
+    ``zenoh.ZError`` or ``ValueError``."""
     conf = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
     for name, value in keys.items():
         if name not in _CELL_KEYS:
             raise ValueError(f"unknown Zenoh cell key {name!r}")
         if value is not None:
-            conf.insert_json5(_CELL_KEYS[name], json.dumps(value))
+            conf.insert_json5(_CELL_KEYS[name], json.dumps(_zenoh_value(name, value)))
     return conf
 
 
@@ -63,9 +72,13 @@ def listen_endpoints(conf: zenoh.Config) -> list[str]:
     """The endpoints a configuration listens on (Zenoh may store them per mode)."""
     raw = json.loads(conf.get_json("listen/endpoints"))
     if isinstance(raw, dict):
-        mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
-        raw = raw.get(mode, [])
+        raw = raw.get(session_mode(conf), [])
     return list(raw or [])
+
+
+def session_mode(conf: zenoh.Config) -> str:
+    """The mode a configuration opens its session in (Zenoh's default: peer)."""
+    return json.loads(conf.get_json("mode") or '"peer"') or "peer"
 
 
 def zenoh_config(cfg: CellConfig, client_of_self: bool = False) -> zenoh.Config:

@@ -8,6 +8,7 @@ normalisation, the canonical proportions' bone lengths (if any) and the (EMA) we
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +26,11 @@ FORMAT = "transfusion-edge/1"
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used; the message says which file and what is wrong."""
+    """A checkpoint that cannot be used; the message says which file and what is wrong, on one line (a control
+    character from the file, in a tensor's name say, is shown escaped)."""
+
+    def __init__(self, message: str):
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
 
 
 @dataclass
@@ -92,6 +97,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: not a readable safetensors checkpoint (truncated or corrupt?): {exc}") from exc
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+    odd = sorted(k for k, v in tensors.items() if v.dtype != torch.float32)
+    if odd:
+        raise CheckpointError(f"{path}: tensors {odd[:5]} are not float32 (every tensor of a checkpoint is)")
     try:
         model = ModelConfig.from_dict(json.loads(meta["model"]))
         skeleton = Skeleton.from_dict(json.loads(meta["skeleton"]))
@@ -101,8 +109,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         target = meta.get("target", "window")
         proportions = meta.get("proportions", "own")
         info = json.loads(meta.get("info", "{}"))
-    except (KeyError, ValueError, TypeError) as exc:
+    except (KeyError, ValueError, TypeError, OverflowError) as exc:  # (OverflowError: int() of an infinite parent)
         raise CheckpointError(f"{path}: bad metadata: {exc}") from exc
+    if not (math.isfinite(rate) and rate > 0):
+        raise CheckpointError(f"{path}: rate {rate!r} must be a positive number of frames per second")
     if coordinates not in COORDINATES:
         raise CheckpointError(f"{path}: coordinates {coordinates!r} not one of {COORDINATES}")
     if heading not in HEADINGS:
@@ -115,18 +125,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if model.features != expected:
         raise CheckpointError(f"{path}: model has {model.features} features but a {skeleton.joints}-joint skeleton "
                               f"in {coordinates} coordinates needs {expected}")
-    state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
-    reference = TransFusion(model).state_dict()
-    missing = sorted(set(reference) - set(state))
-    unexpected = sorted(set(state) - set(reference))
-    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in reference.items()
-             if k in state and state[k].shape != v.shape]
-    if missing or unexpected or wrong:
-        raise CheckpointError(f"{path}: weights do not match the model configuration: missing {missing[:5]}, "
-                              f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}")
-    for k, v in state.items():
-        if not torch.isfinite(v).all():
-            raise CheckpointError(f"{path}: weight {k} holds NaN or infinite values")
+    state = _weights(path, model, tensors)
     norms = []
     for name in ("normalisation", "condition_normalisation"):
         if f"{name}.mean" not in tensors and name == "condition_normalisation":
@@ -143,6 +142,30 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         norms.append(norm)
     lengths = _bone_lengths(path, tensors, skeleton) if proportions == "canonical" else None
     return Checkpoint(model, skeleton, rate, coordinates, norms[0], state, info, heading, target, norms[1], lengths)
+
+
+def _weights(path: Path, model: ModelConfig, tensors: dict) -> dict[str, torch.Tensor]:
+    """The network's tensors, checked against the names and shapes ``model`` has, and finite."""
+    state = {k[4:]: v for k, v in tensors.items() if k.startswith("net.")}
+    blocks = {k.split(".", 2)[1] for k in state if k.startswith("blocks.")}
+    if model.depth != len(blocks):  # before the reference is made: its size is what the configuration says
+        raise CheckpointError(f"{path}: the model configuration has {model.depth} blocks, the weights {len(blocks)}")
+    try:
+        with torch.device("meta"):  # the reference's names and shapes only: no memory, however large it claims
+            reference = TransFusion(model).state_dict()
+    except RuntimeError as exc:  # sizes past what a tensor can hold
+        raise CheckpointError(f"{path}: the model configuration cannot be built: {exc}") from None
+    missing = sorted(set(reference) - set(state))
+    unexpected = sorted(set(state) - set(reference))
+    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in reference.items()
+             if k in state and state[k].shape != v.shape]
+    if missing or unexpected or wrong:
+        raise CheckpointError(f"{path}: weights do not match the model configuration: missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}")
+    for k, v in state.items():
+        if not torch.isfinite(v).all():
+            raise CheckpointError(f"{path}: weight {k} holds NaN or infinite values")
+    return state
 
 
 def _bone_lengths(path: Path, tensors: dict, skeleton: Skeleton) -> np.ndarray:

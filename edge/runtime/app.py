@@ -10,12 +10,13 @@ import zenoh
 
 from edge import __version__
 from edge.config import CellConfig
+from edge.io.connectivity import Connectivity
 from edge.io.decode import FrameDecoder
 from edge.io.inbox import Inbox, sample_queuer
 from edge.io.publisher import Publisher
 from edge.io.ros2_keys import Ros2Bridge
 from edge.io.view import LiveView
-from edge.io.zenoh_session import open_session
+from edge.io.zenoh_session import open_session, session_mode, zenoh_config
 from edge.pipeline.capsules import LimbModel
 from edge.pipeline.clock import Clocks
 from edge.pipeline.predict_stage import PredictStage
@@ -68,6 +69,7 @@ class EdgeApp:
             self.host.on_fault = lambda detail: self.status.fault("model_process", detail)
         self._own_session, self.session = session is None, session
         self.recorder = self.publisher = self.source = self.tap = self.ros2 = self.view = None  # built by start()
+        self.connectivity: Connectivity | None = None
         self.stages: loops.Stages | None = None  # what the loops are handed, once start() has built it all
         self.threads, self._declared = [], []
 
@@ -82,6 +84,7 @@ class EdgeApp:
         cfg, base = self.cfg, self.cfg.zenoh.base
         log.info("model warmed up at its largest batch in %.2f s", self.models.stage.warm_up())
         self.session = self.session or open_session(cfg)
+        self.connectivity = Connectivity(self.session, session_mode(zenoh_config(cfg)))  # a lost router, told
         self.recorder = open_recorder(cfg, self.ckpt, self.models.stage.model_id) if cfg.recording.enabled else None
         on_raw = sample_queuer(self.inbox, self.status, self.decoder.max_payload_bytes, cfg.ingest.kept_payload_bytes)
         self.view = LiveView.open(cfg, self.ckpt.skeleton.parents, self.ckpt.rate, self.rotation, self.limbs)
@@ -95,7 +98,7 @@ class EdgeApp:
         self.stages = loops.Stages(inbox=self.inbox, decoder=self.decoder, tracks=self.tracks,
                                    scheduler=self.scheduler, models=self.models, publisher=self.publisher,
                                    tap=self.tap, scorer=self.scorer, status=self.status, recorder=self.recorder,
-                                   view=self.view)
+                                   view=self.view, zenoh=self.connectivity)
         self.running.set()
         self._start_threads()
         health = f"{base}/predictor/health"
@@ -129,6 +132,8 @@ class EdgeApp:
         if self.stopped.is_set():
             return
         self.stopped.set()
+        if self.connectivity is not None:
+            self.connectivity.close()  # sessions closing from here on (the embedded replay's) are no outage
         if self.source is not None:
             self.source.stop()
         for d in self._declared:

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass
 
 from edge import messages
+from edge.io.connectivity import Connectivity
 from edge.io.decode import FrameDecoder, parse_attachment
 from edge.io.inbox import Inbox
 from edge.io.publisher import Publisher, prediction_message, status_message
@@ -46,7 +47,8 @@ TRIM_PERIOD_S = 60.0  # freed heap handed back to the OS at most this often (a f
 @dataclass(frozen=True)
 class Stages:
     """The stages the loops hand data between, built and wired by :class:`edge.runtime.app.EdgeApp`
-    (``recorder``: None when not recording; ``view``: None without a live view)."""
+    (``recorder``: None when not recording; ``view``: None without a live view; ``zenoh``: the session's
+    connectivity, None without one)."""
 
     inbox: Inbox
     decoder: FrameDecoder
@@ -59,6 +61,7 @@ class Stages:
     status: Status
     recorder: Recorder | None = None
     view: LiveView | None = None
+    zenoh: Connectivity | None = None
 
 
 def _internal(status: Status, where: str, exc: BaseException) -> None:
@@ -215,4 +218,6 @@ def snapshot(stages: Stages, now: float | None = None, inbox: bool = False) -> d
     snap["envelope"] = s.scorer.envelope.state(s.scorer.step)
     snap["live_scores"] = s.scorer.snapshot(now)
     snap["clock"] = s.tracks.clocks(now)
+    if s.zenoh is not None:
+        snap["zenoh"] = s.zenoh.state()
     return snap

@@ -167,7 +167,17 @@ class Status:
                 f"{'' if s['keeping_up'] else ' (BEHIND)'} | latency p50 {ms(s['latency_p50_ms'])} ms "
                 f"p99 {ms(s['latency_p99_ms'])} ms | tracks {s['active_tracks']} | {Status.clock_line(s)}"
                 f"{Status.score_line(s)}"
-                f"{Status.model_line(s)}{recording} | faults {faults}")
+                f"{Status.model_line(s)}{Status.zenoh_line(s)}{recording} | faults {faults}")
+
+    @staticmethod
+    def zenoh_line(s: dict) -> str:
+        """While the Zenoh session is disconnected (:mod:`edge.io.connectivity`): since when, and how long."""
+        link = s.get("zenoh") or {}
+        if link.get("state") != "disconnected":
+            return ""
+        since = link["since"]
+        clock = time.strftime("%H:%M:%S", time.localtime(since))
+        return f"zenoh: disconnected since {clock} ({max(time.time() - since, 0.0):.0f} s) | "
 
     @staticmethod
     def clock_line(s: dict) -> str:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import logging
+import math
 import re
 from pathlib import Path
 
@@ -30,7 +31,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from edge import messages
-from edge.model.motion import resample_at
+from edge.model.motion import Skeleton, resample_at
 from edge.typedconfig import ConfigError
 from edge.types import RawMessage
 
@@ -69,15 +70,26 @@ def resample_stamped(times: np.ndarray, frames: np.ndarray, rate: float) -> np.n
 
 
 def _skeleton(reader) -> tuple:
-    """(joint names, parents, up axis, rate) from a recording's metadata; DatasetError if it has none."""
+    """(joint names, parents, up axis, rate) from a recording's metadata, checked: a skeleton the trainer reads
+    and a positive rate; DatasetError if it has none or they are not."""
     meta = {}
     for record in reader.iter_metadata():
         if record.name == "transfusion-edge":
             meta = dict(record.metadata)
     if "model_parents" not in meta:
         raise DatasetError("not an edge-predict recording (no skeleton metadata)")
-    return (json.loads(meta["model_joints"]), json.loads(meta["model_parents"]), meta.get("up_axis", "y"),
-            float(meta["model_rate"]))
+    try:
+        names, parents = json.loads(meta["model_joints"]), json.loads(meta["model_parents"])
+        rate = float(meta["model_rate"])
+        if not (isinstance(names, list) and names and all(isinstance(n, str) for n in names)
+                and isinstance(parents, list) and all(type(p) is int for p in parents)):
+            raise ValueError("model_joints must be a list of names, model_parents one of integers")
+        up = Skeleton(tuple(names), tuple(parents), meta.get("up_axis", "y")).up_axis
+    except (KeyError, ValueError) as exc:
+        raise DatasetError(f"the recording's skeleton metadata is not a skeleton: {exc}") from None
+    if not (math.isfinite(rate) and rate > 0):
+        raise DatasetError(f"the recording's model_rate {rate!r} is not a positive rate")
+    return names, parents, up, rate
 
 
 def raw_frames(path: Path) -> list[RawMessage]:
@@ -140,6 +152,8 @@ def _read(path: Path) -> tuple[tuple, dict[str, list]]:
                 continue
             m = messages.decode(message.data, messages.SKELETON_FRAME)
             j = len(m.joint_names)
+            if j != len(skeleton[0]):
+                raise DatasetError(f"a filtered frame of {j} joints; the recording's skeleton has {len(skeleton[0])}")
             var = np.asarray(m.variance, np.float32) if len(m.variance) == j else np.zeros(j, np.float32)
             tracks.setdefault(m.track_id, []).append((messages.seconds(m.header.stamp),
                                                       np.asarray(m.positions, np.float32).reshape(j, 3), var))
