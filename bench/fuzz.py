@@ -993,8 +993,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append(r)
             print(f"{name:18s} {r['examples']:8d} examples in {r['seconds']:6.0f} s, {r['distinct_failures']} "
                   f"distinct failures" + "".join(f"\n    {f['failure']}" for f in r["failures"]), flush=True)
-    save(args.json, {"minutes_per_target": args.minutes, "hang_s": HANG_S, "memory_gb": args.memory_gb,
-                     "targets": results}, "bench.fuzz", argv)
+            save(args.json, {"minutes_per_target": args.minutes, "hang_s": HANG_S, "memory_gb": args.memory_gb,
+                             "targets": results}, "bench.fuzz", argv)  # after each target: a run cut short keeps them
     return 1 if any(r["distinct_failures"] for r in results) else 0
 
 
