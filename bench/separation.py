@@ -18,17 +18,31 @@ joint, at a frame up to ``T``, further from its newest observed position than ``
 ``outside`` (a true joint outside its bones' capsules at such a frame: the space itself, not its radius)::
 
     .venv/bin/python -m bench.separation --data ../shared/data/cmu/clips.npz
+
+``--live`` measures the same live, on a replayed cell: ``edge-predict`` (a process of its own, the shipped model,
+``--samples`` hypotheses at ``--rate`` per second, recording every prediction in full) replays a test subject's
+clips (``--replay``, by default the shipped clips of S02, a CMU test subject) for ``--seconds`` at each of
+``--levels`` (``predictor.coverage``, the first of ``--modes`` as ``predictor.envelope``); the recording then gives each published prediction (its envelope and
+capsules) and the replayed frames that came after it (the truth)::
+
+    .venv/bin/python -m bench.separation --live --seconds 150 --json bench/results/separation-live.json
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from bench.cells import save
+from bench.cells import ROOT, edge_predict, free_port, save
 from edge.model.calibration import checkpoint_calibration
 from edge.model.checkpoint import load_checkpoint
 from edge.model.predictor import MotionPredictor, SamplingConfig
@@ -101,6 +115,99 @@ def run(args) -> dict:
     return out
 
 
+def live_level(args, level: float, tmp: Path) -> tuple[list, int, float]:
+    """One replayed cell at coverage ``level``: ([(stopping, reach, travel, outside)] per usable prediction,
+    predictions read, the cell's achieved predictions per second)."""
+    from mcap.reader import make_reader
+
+    from edge import messages
+    from edge.client import read_prediction
+
+    folder = tmp / f"rec-{level:g}"
+    cfg = tmp / f"cell-{level:g}.yaml"
+    cfg.write_text(f"""
+zenoh: {{listen: ["tcp/127.0.0.1:{free_port()}"], cell: separation}}
+source: {{kind: replay, replay: {{path: "{args.replay}", subject: {args.subject}, loop: true}}}}
+predictor: {{checkpoint: "{Path(args.checkpoint).resolve()}", hypotheses: {args.samples}, rate_hz: {args.rate},
+             coverage: {level}, envelope: {args.modes[0]}, seed: 0}}
+recording: {{folder: "{folder}", full_predictions: true, scene: false, filtered: false}}
+log: {{status_line: false}}
+""")
+    edge = edge_predict(cfg, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(edge.stdout), daemon=True).start()
+    deadline = time.time() + 180
+    while not any("running:" in line for line in lines):
+        if edge.poll() is not None or time.time() > deadline:
+            edge.kill()
+            raise RuntimeError("edge-predict did not start:\n" + "".join(lines)[-3000:])
+        time.sleep(0.2)
+    time.sleep(args.seconds)
+    edge.send_signal(signal.SIGINT)
+    edge.wait(60)
+    frames: dict[str, list] = {}
+    preds = []
+    for path in sorted(folder.glob("*.mcap")):
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages():
+                if "/prediction/" in channel.topic:
+                    preds.append(read_prediction(message.data))
+                elif "/skeleton/" in channel.topic:
+                    m = messages.decode(message.data, messages.SKELETON_FRAME)
+                    frames.setdefault(m.track_id, []).append(
+                        (messages.seconds(m.header.stamp), np.asarray(m.positions, np.float64).reshape(-1, 3)))
+    truth = {}
+    for track, rows in frames.items():
+        rows.sort(key=lambda r: r[0])
+        truth[track] = (np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]))
+    out = []
+    for p in preds:
+        times, poses = truth[p.track_id]
+        f_max = max(round((args.reaction + t) / p.step) for t in args.stopping)
+        at = p.stamp + p.step * np.arange(0, f_max + 1)  # the newest observed frame, then the future frames
+        i = np.searchsorted(times, at - 1e-4)
+        if i[-1] >= len(times) or np.abs(times[np.minimum(i, len(times) - 1)] - at).max() > 1e-3:
+            continue  # the truth does not reach that far (the run's last second), or a frame is missing
+        seen = poses[i]
+        if np.linalg.norm(np.diff(seen, axis=0), axis=-1).max() > 0.3:
+            continue  # the replay went on to the next clip (or looped) within the window: no true future
+        for t in args.stopping:
+            frames_t = round((args.reaction + t) / p.step)
+            reach, travel, outside = window_figures(p.mean.astype(np.float64), p.radius90.astype(np.float64),
+                                                    seen[0], seen[1:], p.parents, frames_t)
+            out.append((t, reach, travel, outside))
+    achieved = len(preds) / args.seconds
+    return out, len(preds), achieved
+
+
+def run_live(args) -> dict:
+    rows: dict = {}
+    counts = {}
+    with tempfile.TemporaryDirectory(prefix="bench-separation-") as tmp:
+        for level in args.levels:
+            figures, n, achieved = live_level(args, level, Path(tmp))
+            usable = len(figures) // len(args.stopping)
+            counts[f"{level:g}"] = {"predictions": n, "usable": usable, "predictions_per_s": round(achieved, 2)}
+            log.info("level %g: %d predictions (%.1f/s), %d with their truth", level, n, achieved, usable)
+            for t, reach, travel, outside in figures:
+                rows.setdefault((t, level), []).append((reach, travel, outside))
+    out = {"checkpoint": args.checkpoint, "subjects": [args.subject], "replay": args.replay,
+           "seconds_per_level": args.seconds, "rate_hz": args.rate, "reaction_s": args.reaction,
+           "samples": args.samples, "live": counts, "windows": min(c["usable"] for c in counts.values()), "rows": []}
+    for t in args.stopping:
+        travel = np.array([x[1] for x in rows[(t, args.levels[0])]])
+        iso = HUMAN_SPEED * (args.reaction + t)
+        out["rows"].append({"stopping_s": t, "approach": "ISO 13855 1.6 m/s", "mean_m": iso, "p95_m": iso,
+                            "max_m": iso, "beyond": float((travel > iso).mean()), "outside": None})
+        for level in args.levels:
+            reach, travel, outside = (np.array(v) for v in zip(*rows[(t, level)]))
+            out["rows"].append({"stopping_s": t, "approach": f"live {args.modes[0]} {level:g}",
+                                "mean_m": float(reach.mean()), "p95_m": float(np.quantile(reach, 0.95)),
+                                "max_m": float(reach.max()), "beyond": float((travel > reach).mean()),
+                                "outside": float(outside.mean())})
+    return out
+
+
 def table(out: dict) -> str:
     lines = [f"{out['windows']} windows of {', '.join(out['subjects'])}; reaction {out['reaction_s']:g} s; S_h in m",
              "| stopping (s) | human's contribution | S_h mean | S_h p95 | S_h max | beyond S_h | outside the capsules |",
@@ -115,18 +222,27 @@ def table(out: dict) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", default="edge/assets/transfusion-cmu.safetensors")
-    p.add_argument("--data", required=True, help="the CMU dataset (.npz): its test subjects")
+    p.add_argument("--data", help="the CMU dataset (.npz): its test subjects (not with --live)")
+    p.add_argument("--live", action="store_true", help="through edge-predict on a replayed cell (see above)")
+    p.add_argument("--replay", default=str(ROOT / "edge/assets/demo_clips.npz"), help="--live: the clips replayed")
+    p.add_argument("--subject", default="S02", help="--live: whose clips (a test subject)")
+    p.add_argument("--seconds", type=float, default=150.0, help="--live: replayed seconds per level")
+    p.add_argument("--levels", type=float, nargs="+", default=[0.9, 0.99, 0.999], help="--live: coverage levels")
+    p.add_argument("--rate", type=float, default=10.0, help="--live: predictions per second")
     p.add_argument("--max-windows", type=int, default=0, help="test windows, evenly spread (0: all)")
     p.add_argument("--stopping", type=float, nargs="+", default=[0.2, 0.5, 1.0], help="robot stopping times T_s (s)")
     p.add_argument("--reaction", type=float, default=0.1, help="the robot's reaction time T_r (s)")
-    p.add_argument("--modes", nargs="+", choices=["joint", "body"], default=["body", "joint"])
+    p.add_argument("--modes", nargs="+", choices=["joint", "body"], default=["body", "joint"],
+                   help="predictor.envelope: each a cell of its own (--live: the first)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
-    out = run(args)
+    if not args.live and not args.data:
+        p.error("--data is required without --live")
+    out = run_live(args) if args.live else run(args)
     log.info("%s", table(out))
     save(args.json, out, "bench.separation", argv)
     return 0

@@ -1,6 +1,8 @@
 """Soak: a long session with people coming and going, faults and attacks, watched for leaks and loss.
 
     .venv/bin/python -m bench.soak [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60] [--json out.json]
+    .venv/bin/python -m bench.soak --minutes 60 --router --swap-every 600 --kill-model-at 1200 \
+        --restart-router-at 2400 --json bench/results/soak-hour.json      # the hour under load, faults of the box
 
 Separate processes, as in a cell: ``edge-predict`` (Zenoh source, the shipped model, 50 hypotheses at
 10/s per track, recording on), ``edge-replay`` (the shipped clips at 120 Hz, ``--tracks`` people who
@@ -12,12 +14,23 @@ subscribes to everything and queries ``health`` every 5 s. It reports resident m
 predictor (after the first minute and at the end), the most publishers and MCAP channels it held,
 every valid frame the subscriber saw that is missing from the recording, and the faults counted
 against the attacks sent.
+
+Faults of the box itself, each at a time of the run: ``--router`` puts a Zenoh router (a process of its own)
+between everyone, the cell a client of it, and ``--restart-router-at`` SIGKILLs it and starts it again on the same
+port ``--router-outage`` seconds later; ``--swap-every`` asks for a hot swap (the shipped model and a copy of it
+with one more metadata entry, so another digest, renamed in turn over the configured file); ``--kill-model-at``
+SIGKILLs one of the model processes. Per minute it reports the predictions per person, the longest gap in a
+person's predictions, the latency p99, the resident memory (median of the 5-s samples) and the valid frames seen
+and lost; and whether every recording file was finalised.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,9 +40,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from bench.cells import EDGE_REPLAY, ROOT, edge_predict, free_port, open_client, save, wait_alive
-from bench.procs import rss_mb
+from bench.procs import children, rss_mb
 
 ATTACKER = r"""
 import json, struct, sys, time, numpy as np, zenoh
@@ -70,6 +84,48 @@ s.close()
 print(json.dumps(sent), flush=True)
 """
 
+ROUTER = """
+import signal, sys, zenoh
+from edge.io.zenoh_session import layered_config
+session = zenoh.open(layered_config(mode="router", listen=[sys.argv[1]], multicast_scouting=False,
+                                    shared_memory=False))
+print("router up", flush=True)
+signal.sigwait({signal.SIGINT, signal.SIGTERM})
+session.close()
+"""
+RECONNECT_S = 0.5  # every client's retry period (the cell's default zenoh.reconnect_s)
+
+
+def start_router(port: int) -> subprocess.Popen:
+    """A Zenoh router on ``tcp/127.0.0.1:<port>``, a process of its own, once it listens."""
+    proc = subprocess.Popen([sys.executable, "-c", ROUTER, f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != "router up":
+        raise RuntimeError(f"the router did not start (exit {proc.poll()})")
+    return proc
+
+
+def router_client_conf(port: int) -> dict:
+    """A Zenoh client of the router on ``port`` that tries it again as often as the cell does (JSON5 as a dict)."""
+    period = int(RECONNECT_S * 1000)
+    return {"mode": "client", "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"],
+                        "retry": {"period_init_ms": period, "period_max_ms": period, "period_increase_factor": 1.0}}}
+
+
+def swap_copy(shipped: Path, out: Path) -> None:
+    """``shipped`` re-saved with one more entry in its ``info`` metadata: the same network and calibration under
+    another digest, so that swapping between the two is a full load, check, warm-up and switch."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(shipped), "pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118  (safe_open has no __iter__)
+    info = json.loads(meta["info"])
+    meta["info"] = json.dumps(info | {"copy_of": shipped.name})
+    save_file(tensors, str(out), metadata=meta)
+
 
 def main(argv=None) -> int:
     from mcap.reader import make_reader
@@ -83,18 +139,37 @@ def main(argv=None) -> int:
     p.add_argument("--attack-every", type=float, default=60.0)
     p.add_argument("--hypotheses", type=int, default=50)
     p.add_argument("--rate", type=float, default=10.0, help="predictions per second per track")
+    p.add_argument("--router", action="store_true", help="everyone a client of a Zenoh router of its own")
+    p.add_argument("--restart-router-at", type=float, default=0.0, help="seconds into the run (needs --router)")
+    p.add_argument("--router-outage", type=float, default=5.0, help="seconds the router is gone")
+    p.add_argument("--swap-every", type=float, default=0.0, help="seconds between hot swaps (0: none)")
+    p.add_argument("--kill-model-at", type=float, default=0.0, help="seconds into the run: SIGKILL a model process")
     p.add_argument("--json")
     args = p.parse_args(argv)
+    if args.restart_router_at and not args.router:
+        p.error("--restart-router-at needs --router")
     seconds = args.minutes * 60
 
     port = free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench-soak-"))
+    shipped = ROOT / "edge/assets/transfusion-cmu.safetensors"
+    models = [shipped]
+    checkpoint = shipped
+    if args.swap_every:
+        models = [tmp / "model-a.safetensors", tmp / "model-b.safetensors"]
+        shutil.copyfile(shipped, models[0])
+        swap_copy(shipped, models[1])
+        checkpoint = tmp / "model.safetensors"
+        shutil.copyfile(models[0], checkpoint)
+    router = start_router(port) if args.router else None
+    zenoh_yaml = (f'mode: client, connect: ["tcp/127.0.0.1:{port}"], listen: []' if router
+                  else f'listen: ["tcp/127.0.0.1:{port}"]')
     cfg = tmp / "cell.yaml"
     cfg.write_text(f"""
-zenoh: {{listen: ["tcp/127.0.0.1:{port}"], cell: soak}}
+zenoh: {{{zenoh_yaml}, cell: soak}}
 source: {{kind: zenoh}}
 filter: {{max_tracks: 16}}
-predictor: {{checkpoint: {ROOT / 'edge/assets/transfusion-cmu.safetensors'}, hypotheses: {args.hypotheses}, rate_hz: {args.rate}}}
+predictor: {{checkpoint: {checkpoint}, hypotheses: {args.hypotheses}, rate_hz: {args.rate}}}
 recording: {{folder: {tmp / 'rec'}, prediction_every: 50}}
 log: {{status_line: false}}
 """)
@@ -103,7 +178,10 @@ log: {{status_line: false}}
     threading.Thread(target=lambda: log_lines.extend(edge.stdout), daemon=True).start()
     print(f"predictor's recording and log: {tmp}", flush=True)
     robot_port = free_port()
-    session = open_client(port, listen_port=robot_port)  # the replay connects here too: peers do not relay
+    if router:
+        session = zenoh.open(zenoh.Config.from_json5(json.dumps(router_client_conf(port))))
+    else:
+        session = open_client(port, listen_port=robot_port)  # the replay connects here too: peers do not relay
     lock = threading.Lock()
     seen_valid: list[tuple[int, float, str]] = []  # (hash, time seen, key) of every frame the replay published
     replay_keys = set()
@@ -116,11 +194,15 @@ log: {{status_line: false}}
                 seen_valid.append((hash(s.payload.to_bytes()), time.time(), key))
                 replay_keys.add(key)
 
+    predictions: list[tuple[float, str, float, str]] = []  # (time received, track, latency s, model)
+
     def on_pred(s):
         t = time.time()
         m = messages.decode(s.payload.to_bytes(), messages.PREDICTION)
         with lock:
             latencies.append(t - messages.seconds(m.header.stamp))
+            predictions.append((t, str(s.key_expr).rsplit("/", 1)[-1], t - messages.seconds(m.header.stamp),
+                                m.model))
 
     subs = [session.declare_subscriber("hrc/soak/skeleton/*", on_frame),
             session.declare_subscriber("hrc/soak/prediction/*", on_pred)]
@@ -130,8 +212,9 @@ log: {{status_line: false}}
         return 1
     joints = json.loads((ROOT / "edge/assets/demo_clips.meta.json").read_text())["joint_names"]
     replay_conf = tmp / "replay.json5"
-    replay_conf.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": []}, "scouting": {"multicast": {
-        "enabled": False}}, "connect": {"endpoints": [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{robot_port}"]}}))
+    replay_conf.write_text(json.dumps(router_client_conf(port) if router else {
+        "mode": "peer", "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{robot_port}"]}}))
     replay = subprocess.Popen([*EDGE_REPLAY, str(ROOT / "edge/assets/demo_clips.npz"),
                                "--subject", "S02", "--zenoh-config", str(replay_conf), "--cell", "soak",
                                "--rate", "120", "--loop", "--tracks", str(args.tracks),
@@ -141,40 +224,76 @@ log: {{status_line: false}}
     start = time.time()
     samples, attacks_sent, attack_times = [], {}, []
     next_attack = start + 30.0
+    events: dict = {"swaps": [], "model_killed": None, "router": None}
+    next_swap = start + args.swap_every if args.swap_every else float("inf")
+    kill_at = start + args.kill_model_at if args.kill_model_at else float("inf")
+    router_at = start + args.restart_router_at if args.restart_router_at else float("inf")
     while replay.poll() is None:
         time.sleep(5.0)
         now = time.time()
-        replies = [r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok]
+        if now >= next_swap and now - start < seconds - 30:
+            serving = len(events["swaps"]) % 2  # models[serving] serves: rename the other over the configured file
+            staged = checkpoint.with_suffix(".new")
+            shutil.copyfile(models[1 - serving], staged)
+            staged.replace(checkpoint)
+            events["swaps"].append({"at_s": round(now - start, 1), "to": models[1 - serving].name})
+            next_swap += args.swap_every
+        if now >= kill_at:
+            kill_at = float("inf")
+            pid = children(edge.pid)[0]
+            os.kill(pid, signal.SIGKILL)
+            events["model_killed"] = {"at_s": round(now - start, 1), "pid": pid}
+        if now >= router_at:
+            router_at = float("inf")
+            router.send_signal(signal.SIGKILL)
+            router.wait()
+            gone = time.time()
+            time.sleep(args.router_outage)
+            router = start_router(port)
+            events["router"] = {"killed_at_s": round(gone - start, 2), "back_at_s": round(time.time() - start, 2)}
+            continue
+        try:
+            replies = [r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok]
+        except zenoh.ZError:  # the router is being restarted
+            replies = []
         if replies:
             h = json.loads(replies[0].payload.to_string())
             samples.append({"t": now - start, "rss_mb": rss_mb(edge.pid), "publishers": h["publishers"],
+                            "model_swaps": h.get("model_swaps"), "model": h.get("model"), "zenoh": h.get("zenoh"),
                             "channels": h["recording"]["channels"], "tracks": h["active_tracks"],
                             "faults": h["faults"], "recording": h["recording"]})
         if now >= next_attack and now - start < seconds - 20:
             next_attack = now + args.attack_every
             attack_times.append(now - start)
             out = subprocess.run([sys.executable, "-c", ATTACKER, str(port), "hrc/soak", ",".join(joints)], cwd=ROOT,
-                                 capture_output=True, text=True, timeout=300)
+                                 capture_output=True, text=True, timeout=300, check=True)
             for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items():
                 attacks_sent[k] = attacks_sent.get(k, 0) + v
     time.sleep(6.0)  # the last tracks expire (track_timeout_s 3 s, checked once a second)
-    final = json.loads([r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok][0]
+    final = json.loads(next(r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok)
                        .payload.to_string())
     rss_end = rss_mb(edge.pid)
     edge.send_signal(signal.SIGINT)
+    stopped = time.time()
     edge.wait(120)
+    exit_s = time.time() - stopped
     (tmp / "edge.log").write_text("".join(log_lines))
     for s in subs:
         s.undeclare()
     session.close()
+    if router:
+        router.send_signal(signal.SIGTERM)
+        router.wait(10)
 
     recorded = set()
     refused_valid: dict[str, int] = {}  # the replay's frames refused (and recorded) by reason
-    channels_per_segment = []
+    channels_per_segment, finalised = [], 0
     for f in sorted((tmp / "rec").glob("*.mcap")):
         with open(f, "rb") as fh:
             reader = make_reader(fh)
-            channels_per_segment.append(len(reader.get_summary().channels))
+            summary = reader.get_summary()  # None: the file was not finalised (edge-recover would rebuild it)
+            finalised += summary is not None
+            channels_per_segment.append(len(summary.channels) if summary else 0)
             for _, channel, message in reader.iter_messages():
                 if channel.topic.endswith("/rejected"):
                     r = messages.decode(message.data, messages.REJECTED_FRAME)
@@ -217,11 +336,96 @@ log: {{status_line: false}}
     result["first_faults"] = {k: next(t for t, f in faults_at if k in f) for k in final["faults"]}
     change = result["rss_median_last_streaming_minute_mb"] / result["rss_median_second_minute_mb"] - 1
     result["rss_change_streaming"] = f"{change * 100:+.1f}%"
+    result["segments_finalised"] = finalised
+    result["exit_s"] = round(exit_s, 2)
+    result["exit_code"] = edge.returncode
+    outage = None
+    if events["router"]:
+        outage = (events["router"]["killed_at_s"], events["router"]["back_at_s"] + 2.0)
+    result["valid_frames_lost_outside_router_outage"] = sum(
+        1 for h, t, _ in seen_valid if h not in recorded and not (outage and outage[0] <= t - start <= outage[1]))
+    people = [x for x in predictions if x[1].startswith("person")]  # the replay's people, not the attacker's ids
+    result["per_minute"] = per_minute(samples, people, seen_valid, recorded, start, args.tracks)
+    result |= box_faults(events, people, log_lines, samples, start)
+    if len(result["per_minute"]) >= 20:  # the last 10 minutes of streaming against minutes 10-20 (the first swap's)
+        rss = [x["rss_mb"] for x in samples if 600 <= x["t"] < 1200]
+        last = [x["rss_mb"] for x in streaming if x["t"] >= streaming[-1]["t"] - 600]
+        result["rss_median_minutes_10_20_mb"] = round(float(np.median(rss)), 1)
+        result["rss_median_last_10_minutes_mb"] = round(float(np.median(last)), 1)
+        result["rss_last_10_against_10_20"] = f"{(np.median(last) / np.median(rss) - 1) * 100:+.1f}%"
     for k, v in result.items():
         print(f"{k:34s} {v}")
     save(args.json, {"hypotheses": args.hypotheses, "rate_hz": args.rate, "track_period_s": args.track_period,
                      "attack_every_s": args.attack_every} | result, "bench.soak", argv)
     return 0
+
+
+def per_minute(samples: list, predictions: list, seen: list, recorded: set, start: float, tracks: int) -> list:
+    """Per minute of the run, of the replay's people's ``predictions``: predictions per person (of ``tracks`` at
+    once), the longest gap between two predictions of one track (each person comes back under a new id), the
+    latency p50/p99, the
+    resident memory (median of the samples), valid frames seen by the robot's subscriber and lost."""
+    rows = []
+    last_of: dict[str, float] = {}
+    gaps: dict[int, float] = {}
+    for t, track, _, _ in predictions:
+        minute = int((t - start) // 60)
+        if track in last_of:
+            gaps[minute] = max(gaps.get(minute, 0.0), t - last_of[track])
+        last_of[track] = t
+    minutes = int(max(t for t, *_ in predictions) - start) // 60 + 1 if predictions else 0
+    for m in range(minutes):
+        lat = [x[2] * 1e3 for x in predictions if m * 60 <= x[0] - start < (m + 1) * 60]
+        rss = [x["rss_mb"] for x in samples if m * 60 <= x["t"] < (m + 1) * 60]
+        frames = [h for h, t, _ in seen if m * 60 <= t - start < (m + 1) * 60]
+        rows.append({"minute": m, "predictions_per_person": round(len(lat) / tracks),
+                     "longest_gap_s": round(gaps.get(m, 0.0), 2),
+                     "latency_p50_ms": round(float(np.percentile(lat, 50)), 1) if lat else None,
+                     "latency_p99_ms": round(float(np.percentile(lat, 99)), 1) if lat else None,
+                     "rss_mb": round(float(np.median(rss)), 1) if rss else None,
+                     "frames_seen": len(frames), "frames_lost": sum(1 for h in frames if h not in recorded)})
+    return rows
+
+
+def box_faults(events: dict, predictions: list, log_lines: list[str], samples: list, start: float) -> dict:
+    """What each fault of the box did: every swap (when the first prediction of the new model came, the longest
+    gap of a track around it), the model process killed (its restart in the log, the gap), the router (the
+    outage, the first prediction after its return, the status line and health)."""
+    log = "".join(log_lines)
+
+    def longest_gap(t0: float, t1: float) -> float:
+        last, worst = {}, 0.0
+        for t, track, _, _ in predictions:
+            if t0 <= t - start <= t1:
+                if track in last:
+                    worst = max(worst, t - last[track])
+                last[track] = t
+        return round(worst, 2)
+
+    out: dict = {"swaps": []}
+    for swap in events["swaps"]:
+        before = next((model for t, _, _, model in reversed(predictions) if t - start < swap["at_s"]), None)
+        first = next((t - start for t, _, _, model in predictions if t - start >= swap["at_s"] and model != before),
+                     None)
+        out["swaps"].append(swap | {"new_model_first_prediction_s": round(first, 1) if first else None,
+                                    "longest_gap_s": longest_gap(swap["at_s"] - 5, swap["at_s"] + 15)})
+    out["model_swaps_counted"] = samples[-1]["model_swaps"] if samples else None
+    if events["model_killed"]:
+        kill = events["model_killed"]
+        again = re.search(rf"model process \d+ started again in ([\d.]+) s, in place of {kill['pid']}", log)
+        out["model_process_killed"] = kill | {
+            "restarted_in_s": float(again.group(1)) if again else None,
+            "ended_line": bool(re.search(rf"model process {kill['pid']} ended \(killed by SIGKILL\)", log)),
+            "longest_gap_s": longest_gap(kill["at_s"] - 5, kill["at_s"] + 30)}
+    if events["router"]:
+        r = events["router"]
+        first = next((t - start for t, *_ in predictions if t - start > r["back_at_s"]), None)
+        out["router_restart"] = r | {
+            "first_prediction_after_return_s": round(first - r["back_at_s"], 2) if first else None,
+            "log": [line.strip()[:240] for line in log_lines if "zenoh: disconnected" in line
+                    or "zenoh: connected again" in line],
+            "health_zenoh_end": samples[-1].get("zenoh") if samples else None}
+    return out
 
 
 def lost_by_track(seen: list, recorded: set, start: float) -> dict:

@@ -379,6 +379,7 @@ class Ros2BridgeSection:
     markers_topic: str | None = None  # visualization_msgs/msg/MarkerArray for RViz; null: /<prefix>/<cell>/markers
     marker_hypotheses: int = 5  # hypotheses drawn, each as its skeleton at the last future frame
     marker_horizons_s: list[float] = field(default_factory=lambda: [0.5, 1.0])  # envelope drawn at these times ahead
+    marker_capsules_s: list[float] = field(default_factory=lambda: [0.5])  # occupied space drawn at these times ahead
     marker_rate_hz: float = 10.0  # marker arrays per second per track, at most
     # the Azure Kinect ROS driver's visualization_msgs/msg/MarkerArray (body_tracking_data, one marker per joint);
     # needs the cell's skeleton.preset: azure_kinect32; null: not subscribed
@@ -394,8 +395,10 @@ class Ros2BridgeSection:
                     f"must be a fully qualified ROS 2 topic like /body_tracking_data, got {value!r}")
         require(0 <= self.marker_hypotheses <= 100, "marker_hypotheses",
                 f"must be in 0..100, got {self.marker_hypotheses}")
-        require(len(self.marker_horizons_s) <= 10 and all(0 < h <= 60 for h in self.marker_horizons_s),
-                "marker_horizons_s", f"must be at most 10 times in (0, 60] s, got {self.marker_horizons_s}")
+        for key in ("marker_horizons_s", "marker_capsules_s"):
+            times = getattr(self, key)
+            require(len(times) <= 10 and all(0 < h <= 60 for h in times), key,
+                    f"must be at most 10 times in (0, 60] s, got {times}")
         require(0 < self.marker_rate_hz <= 100, "marker_rate_hz", f"must be in (0, 100], got {self.marker_rate_hz}")
         require(bool(re.fullmatch(r"[A-Za-z0-9_\-]{1,40}", self.azure_kinect_track_prefix)),
                 "azure_kinect_track_prefix", f"must be 1-40 letters, digits, '_' or '-', got "

@@ -158,10 +158,15 @@ def test_the_live_view_draws_each_capsule_along_its_bone(skeleton):
 
 
 def _decoded(update):
-    """A foxglove.SceneUpdate read back with protobuf from the schema it declares."""
+    return read_scene(update.encode())
+
+
+def read_scene(payload: bytes):
+    """A foxglove.SceneUpdate's bytes read back with protobuf from the schema the SDK declares."""
+    from foxglove.messages import SceneUpdate
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-    schema, pool = update.get_schema(), descriptor_pool.DescriptorPool()
+    schema, pool = SceneUpdate.get_schema(), descriptor_pool.DescriptorPool()
     for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
         pool.Add(file)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(update.encode())
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(payload)

@@ -37,7 +37,7 @@ KINECT = load_preset("azure_kinect32").joints
 PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 9, 8, 11, 12, 8, 14, 15]  # the shipped models' 17 joints
 
 
-def prediction(track="p1", k=6, f=100, j=17, step=0.02, seed=0, radius=None):
+def prediction(track="p1", k=6, f=100, j=17, step=0.02, seed=0, radius=None, limb=0.0):
     rng = np.random.default_rng(seed)
     mean = rng.normal(0, 0.3, (f, j, 3)).astype(np.float32)
     return messages.msg_class(messages.PREDICTION)(
@@ -46,7 +46,7 @@ def prediction(track="p1", k=6, f=100, j=17, step=0.02, seed=0, radius=None):
         positions=(mean[None] + rng.normal(0, 0.05, (k, f, j, 3))).astype(np.float32).reshape(-1),
         mean=mean.reshape(-1), radius90=(np.full((f, j), 0.1, np.float32) if radius is None else radius).reshape(-1),
         centre_share=np.ones(f, np.float32), hypotheses_share=np.ones(f, np.float32), model="m", envelope="joint",
-        parents=np.array(PARENTS[:j], np.int32), limb_radius=np.zeros(j, np.float32))
+        parents=np.array(PARENTS[:j], np.int32), limb_radius=np.full(j, limb, np.float32))
 
 
 # ---- the markers -------------------------------------------------------------------------------------------------
@@ -59,7 +59,7 @@ def test_a_prediction_is_drawn_as_bones_hypotheses_and_envelope_spheres():
     kinds = {}
     for s in drawn:
         kinds.setdefault(s.ns, []).append(s)
-    assert sorted(kinds) == ["p1/centre", "p1/current", "p1/envelope", "p1/hypotheses"]
+    assert sorted(kinds) == ["p1/capsules", "p1/centre", "p1/current", "p1/envelope", "p1/hypotheses"]
     assert [s.id for s in kinds["p1/hypotheses"]] == [0, 1, 2] and [s.id for s in kinds["p1/centre"]] == [0, 1]
     assert all(s.kind == markers.LINE_LIST and s.points.shape == (32, 3) for s in kinds["p1/current"])  # 16 bones
     current = kinds["p1/current"][0].points
@@ -71,6 +71,40 @@ def test_a_prediction_is_drawn_as_bones_hypotheses_and_envelope_spheres():
     at_half = next(s for s in spheres if s.id == 5)  # 0.5 s ahead is future frame 24 (0-based)
     np.testing.assert_allclose(at_half.points[0], p.mean[24, 5])
     np.testing.assert_allclose(at_half.scale, 0.2, rtol=1e-6)
+
+
+def test_the_occupied_space_is_drawn_as_a_cylinder_and_two_spheres_per_bone():
+    """Each capsule's markers are the capsule of edge.pipeline.capsules: a CYLINDER whose z axis, turned by its
+    orientation, runs from one end to the other, and a SPHERE at each end, all of the capsule's diameter."""
+    from edge.pipeline.capsules import bone_capsules
+
+    radius = np.random.default_rng(1).uniform(0.05, 0.2, (100, 17)).astype(np.float32)
+    radius[49, 3] = np.nan  # the bone to joint 3 at 1 s: left out
+    msg = prediction(radius=radius, limb=0.04)
+    p = markers.predicted(messages.decode(messages.encode(msg, messages.PREDICTION), messages.PREDICTION), "p1")
+    drawn = [s for s in markers.shapes(p, markers.Drawing(capsules_s=(0.5, 1.0))) if s.ns == "p1/capsules"]
+    assert len(drawn) == 3 * (2 * 16 - 1) and len({s.id for s in drawn}) == len(drawn)
+    for h, f in enumerate((24, 49)):
+        a, b, r = bone_capsules(p.mean[f].astype(np.float64), p.radius[f].astype(np.float64), p.parents,
+                                p.limb_radius)
+        for bone in range(16):
+            got = [s for s in drawn if s.id // 3 == h * 16 + bone]
+            if f == 49 and bone == 2:  # joint 3's bone is the third
+                assert not got
+                continue
+            cylinder, end_a, end_b = sorted(got, key=lambda s: s.id)
+            assert (cylinder.kind, end_a.kind, end_b.kind) == (markers.CYLINDER, markers.SPHERE, markers.SPHERE)
+            x, y, z, w = cylinder.orientation
+            axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # R @ +z
+            half = axis * cylinder.scale[2] / 2
+            np.testing.assert_allclose(cylinder.points[0] - half, a[bone], atol=1e-5)
+            np.testing.assert_allclose(cylinder.points[0] + half, b[bone], atol=1e-5)
+            np.testing.assert_allclose([cylinder.scale[0], end_a.scale[0], end_b.scale[0]], 2 * r[bone], rtol=1e-6)
+            np.testing.assert_allclose(np.vstack([end_a.points, end_b.points]), [a[bone], b[bone]], atol=1e-6)
+    none = prediction()
+    none.limb_radius = np.zeros(0, np.float32)  # a message without limb radii: no capsules, the rest drawn
+    p = markers.predicted(none, "p1")
+    assert p.limb_radius is None and not any(s.ns == "p1/capsules" for s in markers.shapes(p, markers.Drawing()))
 
 
 def test_the_book_deletes_what_a_track_no_longer_draws_and_a_silent_track():
@@ -337,9 +371,10 @@ ros2: {{bridge: {{marker_hypotheses: 3, marker_horizons_s: [0.5, 1.0]}}}}
     assert len(arrays) >= 8
     for a in arrays:
         kinds = sorted({(ns.split("/", 1)[1], kind) for ns, _, kind, *_ in a})
-        assert kinds == [("centre", 5), ("current", 5), ("envelope", 2), ("hypotheses", 5)]
+        assert kinds == [("capsules", 2), ("capsules", 3), ("centre", 5), ("current", 5), ("envelope", 2),
+                         ("hypotheses", 5)]
         assert {m[4] for m in a} == {"testcell"} and {ns.split("/")[0] for ns, *_ in a} == {"person1"}
-        assert len(a) == 1 + 3 + 2 + 2 * 17  # every bone list has the 16 bones: 32 points
+        assert len(a) == 1 + 3 + 2 + 2 * 17 + 3 * 16  # every bone list has the 16 bones: 32 points
         assert all(m[5] == 32 for m in a if m[2] == 5) and all(m[6] > 0 for m in a)
     assert len({tuple(tuple(m[:2]) for m in a) for a in arrays}) == 1  # stable ns and ids: each replaces the last
 

@@ -18,6 +18,7 @@ from edge.runtime.app import EdgeApp
 from edge.config import CellConfig, load_config
 from edge.typedconfig import ConfigError, from_dict
 from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
+from tests.test_capsules import read_scene
 from tests.zenoh_util import Streamer, open_client, wait_connected
 
 pytestmark = pytest.mark.e2e
@@ -117,6 +118,33 @@ def test_the_recordings_scene_channel_uses_the_sdks_schema(view_run):
     official = SceneUpdate.get_schema()
     assert (schema.name, schema.encoding, schema.data) == (official.name, official.encoding, official.data)
     assert channel.message_encoding == "protobuf" and b"track/walker" in message.data
+
+
+def _capsules(payload: bytes, parents) -> list:
+    """The capsules (cylinders) of a scene update's one entity, checked to be one per bone with a sphere at each
+    end of the same diameter."""
+    entity = read_scene(payload).entities[0]
+    bones = sum(1 for p in parents if p >= 0)
+    assert len(entity.cylinders) == bones, (len(entity.cylinders), bones)
+    diameters = {round(s.size.x, 6) for s in entity.spheres}
+    assert all(round(c.size.x, 6) in diameters and c.size.x > 0.09 for c in entity.cylinders)  # limb radius 5 cm+
+    return entity.cylinders
+
+
+def test_the_live_view_and_the_recordings_scene_draw_the_occupied_space(view_run):
+    """Both scenes carry the occupied space at 0.5 s: a capsule (cylinder and two end spheres) per bone."""
+    from edge.model.checkpoint import load_checkpoint
+
+    parents = load_checkpoint(SHIPPED_CHECKPOINT).skeleton.parents
+    live = [p for topic, _, p in view_run["viewer"].received if topic == f"/{BASE}/scene"]
+    recorded = []
+    for path in view_run["files"]:
+        with open(path, "rb") as f:
+            recorded += [m.data for _, _, m in make_reader(f).iter_messages(topics=[f"/{BASE}/scene"])]
+    with_prediction = [p for p in live if read_scene(p).entities[0].cylinders]
+    assert with_prediction and recorded, (len(with_prediction), len(recorded))
+    _capsules(with_prediction[-1], parents)
+    _capsules(recorded[-1], parents)
 
 
 def test_view_config_errors_name_the_key(tmp_path):

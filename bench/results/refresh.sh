@@ -85,6 +85,7 @@ step "${STREAM[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data 
 # at three levels on CMU test windows (about 5 min)
 step "$PY" -m bench.client_queries --seconds 4 --json "$OUT/client-queries.json"
 step "$PY" -m bench.separation --data "$DATA/cmu/clips.npz" --json "$OUT/separation.json"
+step "$PY" -m bench.separation --live --seconds 150 --json "$OUT/separation-live.json"   # about 9 min
 
 # docs/results/ros2-node.md: edge-ros2 beside edge-predict, 2 people, 60 s (about 2 min; needs python3 -m
 # edge.ros2.setup first)

@@ -219,7 +219,8 @@ class SkeletonMap:
         transform is the identity)."""
         if self.identity_frame:
             return pos
-        return pos @ self.linear.T + self.offset
+        with np.errstate(invalid="ignore", over="ignore"):  # an infinite or huge coordinate: refused by the caller
+            return pos @ self.linear.T + self.offset
 
     def from_cell(self, pos: np.ndarray) -> np.ndarray:
         """The inverse of :meth:`to_cell`: cell-frame metres -> the input's units and axes."""

@@ -26,7 +26,7 @@ import numpy as np
 from foxglove.messages import (Color, CylinderPrimitive, Duration, LinePrimitive, LinePrimitiveLineType, Point3, Pose,
                                Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
-from edge.pipeline.capsules import bone_capsules
+from edge.pipeline.capsules import bone_capsules, capsule_poses
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +59,8 @@ def capsules_at(state: SceneState, parents, rate: float):
     if state.limb_radius is None or state.radius is None or not frames:
         return None
     a, b, r = bone_capsules(state.mean[frames[0]], state.radius[frames[0]], parents, state.limb_radius)
-    d = b - a
-    u = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-    q = np.stack([-u[:, 1], u[:, 0], np.zeros(len(u)), 1.0 + u[:, 2]], axis=-1)  # half-way between +z and u
-    q[q[:, 3] < 1e-6] = (1.0, 0.0, 0.0, 0.0)  # u = -z: half a turn about x
-    return a, d, r, q / np.linalg.norm(q, axis=-1, keepdims=True)
+    _, _, q = capsule_poses(a, b)
+    return a, b - a, r, q
 
 
 def envelope_frames(rate: float, horizon: int, seconds=(0.5, 1.0)) -> list[int]:

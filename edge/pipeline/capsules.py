@@ -71,6 +71,17 @@ def bone_capsules(mean: np.ndarray, radius: np.ndarray, parents, limb_radius: np
     return mean[..., p, :], mean[..., c, :], r
 
 
+def capsule_poses(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Capsules' ends ``a``, ``b`` ``[B, 3]`` -> (centre ``[B, 3]``, length ``[B]``, the rotation of +z onto the
+    bone ``[B, 4]`` as a unit quaternion x, y, z, w): how viewers place a cylinder (its axis is z)."""
+    d = b - a
+    length = np.linalg.norm(d, axis=-1)
+    u = d / np.maximum(length, 1e-9)[..., None]
+    q = np.stack([-u[:, 1], u[:, 0], np.zeros(len(u)), 1.0 + u[:, 2]], axis=-1)  # half-way between +z and u
+    q[q[:, 3] < 1e-6] = (1.0, 0.0, 0.0, 0.0)  # u = -z: half a turn about x
+    return a + d / 2, length, q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 @dataclass(frozen=True, eq=False)
 class LimbModel:
     """The limb radii of one skeleton: the reference body's, and how a person's bones scale them."""

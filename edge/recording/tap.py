@@ -40,9 +40,10 @@ class RecordTap:
     the stages only say what happened. With ``recorder=None`` (recording off) every call does nothing."""
 
     def __init__(self, recorder: Recorder | None, cfg: RecordingSection, base: str, frame_id: str,
-                 model_joints: list[str], parents, rotation: CellRotation):
+                 model_joints: list[str], parents, rotation: CellRotation, limbs=None):
         self.recorder, self.cfg, self.base, self.frame_id = recorder, cfg, base, frame_id
         self.model_joints, self.parents, self.rotation = list(model_joints), list(parents), rotation
+        self.limbs = limbs  # an edge.pipeline.capsules.LimbModel: the scene draws the occupied space's capsules
         self._all_valid = np.ones(len(self.model_joints), np.uint8)
         self._names_block = skeleton_cdr.names_block(self.model_joints)  # every filtered frame's joint names
         self._scene_due: dict[str, float] = {}
@@ -100,7 +101,8 @@ class RecordTap:
         self._scene_due[result.track_id] = now + 1.0 / self.cfg.scene_rate_hz
         state = SceneState(result.track_id, result.stamp, self.rotation.to_cell(newest),
                            hypotheses=result.hypotheses[: self.cfg.scene_hypotheses], mean=result.mean,
-                           radius=result.radius90)
+                           radius=result.radius90,
+                           limb_radius=None if self.limbs is None else self.limbs.limb_radius(result.observed_last))
         self._put(f"/{self.base}/scene", SCENE_SCHEMA, scene_update(state, self.parents, self.frame_id, rate).encode(),
                   now, result.stamp)
 

@@ -87,7 +87,7 @@ class BridgePlan:
         size = cfg.ingest.max_payload_bytes or (frame_size_limit(joints) if joints else UNKNOWN_INPUT_BYTES)
         return cls(base, cfg.skeleton.frame_id, b.node, r.namespace, r.predictions_topic, r.status_topic,
                    b.markers_topic, r.skeletons_topic, key, per_track, f"{base}/predictor/status", joints, size,
-                   Drawing(b.marker_hypotheses, tuple(b.marker_horizons_s)), 1.0 / b.marker_rate_hz,
+                   Drawing(b.marker_hypotheses, tuple(b.marker_horizons_s), tuple(b.marker_capsules_s)), 1.0 / b.marker_rate_hz,
                    cfg.filter.track_timeout_s, cfg.filter.max_tracks, _kinect(cfg, joints, scale, why), r.enabled)
 
 

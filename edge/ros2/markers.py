@@ -8,7 +8,10 @@ markers replace the last one's:
 - ``hypotheses``: the first ``hypotheses`` hypotheses' skeletons at the last future frame (the horizon);
 - ``centre``: the envelope's centre skeleton at each of ``horizons_s``;
 - ``envelope``: a SPHERE per joint at each of ``horizons_s``, its diameter twice ``radius90`` (the calibrated
-  radius at the cell's coverage level), centred on the envelope's centre.
+  radius at the cell's coverage level), centred on the envelope's centre;
+- ``capsules``: the occupied space (:mod:`edge.pipeline.capsules`, from the message's ``parents`` and
+  ``limb_radius``) at each of ``capsules_s``: per bone a CYLINDER along it and a SPHERE at each end, all of the
+  capsule's diameter (ids ``3 * bone``, ``3 * bone + 1``, ``3 * bone + 2``, then ``3 * bones`` more per time).
 
 A bone or sphere with a non-finite coordinate or radius is left out. :class:`MarkerBook` remembers what each
 track shows: what a prediction no longer draws, and every marker of a track that has gone silent, is deleted.
@@ -23,7 +26,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-SPHERE, LINE_LIST = 2, 5  # visualization_msgs/msg/Marker type constants
+from edge.pipeline.capsules import bone_capsules, capsule_poses
+from edge.pipeline.capsules import bones as bone_pairs
+
+SPHERE, CYLINDER, LINE_LIST = 2, 3, 5  # visualization_msgs/msg/Marker type constants
+CAPSULE_ALPHA = 0.15
 
 # one colour per track (by its name), ColorBrewer's Set1 (RGB in 0..1)
 PALETTE = ((0.89, 0.10, 0.11), (0.22, 0.49, 0.72), (0.30, 0.69, 0.29), (0.60, 0.31, 0.64), (1.00, 0.50, 0.00),
@@ -34,9 +41,10 @@ class Shape(NamedTuple):
     ns: str
     id: int
     kind: int  # SPHERE or LINE_LIST
-    points: np.ndarray  # [n, 3]: a LINE_LIST's segment ends in pairs; a SPHERE's centre [1, 3]
-    scale: tuple[float, float, float]  # LINE_LIST: (line width, 0, 0); SPHERE: its diameters
+    points: np.ndarray  # [n, 3]: a LINE_LIST's segment ends in pairs; a SPHERE's or CYLINDER's centre [1, 3]
+    scale: tuple[float, float, float]  # LINE_LIST: (line width, 0, 0); SPHERE: its diameters; CYLINDER: (d, d, length)
     color: tuple[float, float, float, float]  # r, g, b, a in 0..1
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)  # x, y, z, w (a CYLINDER's axis is z)
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,7 @@ class Drawing:
 
     hypotheses: int = 5
     horizons_s: tuple[float, ...] = (0.5, 1.0)
+    capsules_s: tuple[float, ...] = (0.5,)
     line_width: float = 0.02  # m; the hypotheses' lines are half as wide
 
 
@@ -59,6 +68,7 @@ class Predicted:
     hypotheses: np.ndarray  # [K, F, J, 3]
     mean: np.ndarray  # [F, J, 3]
     radius: np.ndarray  # [F, J]
+    limb_radius: np.ndarray | None = None  # [J]; None: the message has none (no capsules drawn)
 
 
 def predicted(msg, track: str) -> Predicted:
@@ -72,12 +82,16 @@ def predicted(msg, track: str) -> Predicted:
     for name, size in sizes.items():
         if len(getattr(msg, name)) != size:
             raise ValueError(f"{name} has {len(getattr(msg, name))} values, {size} expected")
+    if len(msg.limb_radius) not in (0, j):
+        raise ValueError(f"limb_radius has {len(msg.limb_radius)} values, 0 or {j} expected")
     parents = np.asarray(msg.parents, np.int64)
     if ((parents < -1) | (parents >= j)).any():
         raise ValueError(f"parents must be -1 or a joint index below {j}")
     as_f = np.asarray
-    return Predicted(track, (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)), step, parents, as_f(msg.positions, np.float32).reshape(k, f, j, 3),
-                     as_f(msg.mean, np.float32).reshape(f, j, 3), as_f(msg.radius90, np.float32).reshape(f, j))
+    limb = as_f(msg.limb_radius, np.float32) if len(msg.limb_radius) else None
+    return Predicted(track, (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)), step, parents,
+                     as_f(msg.positions, np.float32).reshape(k, f, j, 3), as_f(msg.mean, np.float32).reshape(f, j, 3),
+                     as_f(msg.radius90, np.float32).reshape(f, j), limb)
 
 
 def colour(track: str) -> tuple[float, float, float]:
@@ -115,7 +129,31 @@ def shapes(p: Predicted, drawing: Drawing) -> list[Shape]:
             if np.isfinite(centre).all() and np.isfinite(r) and r > 0:
                 out.append(Shape(f"{t}/envelope", h * j + joint, SPHERE, centre[None].astype(np.float64),
                                  (2 * r, 2 * r, 2 * r), (*rgb, 0.12)))
+    out += capsule_shapes(p, drawing, rgb)
     return [s for s in out if len(s.points)]
+
+
+def capsule_shapes(p: Predicted, drawing: Drawing, rgb: tuple[float, float, float]) -> list[Shape]:
+    """The occupied space's capsules at each of ``drawing.capsules_s`` (the module's docstring says how), a capsule
+    with a non-finite end or radius left out."""
+    if p.limb_radius is None or not drawing.capsules_s:
+        return []
+    out = []
+    n = len(bone_pairs(p.parents)[0])
+    frames = sorted({frame_at(h, p.step_s, p.mean.shape[0]) for h in drawing.capsules_s})
+    for h, f in enumerate(frames):
+        a, b, r = bone_capsules(p.mean[f].astype(np.float64), p.radius[f].astype(np.float64), p.parents,
+                                p.limb_radius)
+        centre, length, q = capsule_poses(a, b)
+        ok = np.isfinite(a).all(-1) & np.isfinite(b).all(-1) & np.isfinite(r) & (r > 0)
+        for bone in np.flatnonzero(ok):
+            d, first = 2.0 * float(r[bone]), 3 * (h * n + bone)
+            colour_a = (*rgb, CAPSULE_ALPHA)
+            out.append(Shape(f"{p.track}/capsules", first, CYLINDER, centre[bone][None],
+                             (d, d, max(float(length[bone]), 1e-4)), colour_a, tuple(float(v) for v in q[bone])))
+            out += [Shape(f"{p.track}/capsules", first + 1 + e, SPHERE, end[bone][None], (d, d, d), colour_a)
+                    for e, end in enumerate((a, b))]
+    return out
 
 
 @dataclass

@@ -28,7 +28,7 @@ from edge.config import load_config
 from edge.ros2 import setup
 from edge.ros2.bridge import BridgePlan, PredictionFeed, node_zenoh_config, open_zenoh
 from edge.ros2.inputs import MAX_KINECT_MARKERS, FaultLog, FrameRouter, InputPublisher, KinectConverter
-from edge.ros2.markers import SPHERE, MarkerBook, Predicted, Shape, shapes
+from edge.ros2.markers import CYLINDER, SPHERE, MarkerBook, Predicted, Shape, shapes
 from edge.runtime.threads import start_thread
 from edge.typedconfig import ConfigError
 
@@ -130,8 +130,8 @@ def marker_array(drawn: list[Shape], gone: list[tuple[str, int]], frame_id: str,
         m = Marker(header=header, ns=s.ns, id=s.id, type=s.kind, action=Marker.ADD, lifetime=life,
                    scale=Vector3(x=s.scale[0], y=s.scale[1], z=s.scale[2]),
                    color=ColorRGBA(r=s.color[0], g=s.color[1], b=s.color[2], a=s.color[3]))
-        m.pose.orientation.w = 1.0
-        if s.kind == SPHERE:
+        m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = s.orientation
+        if s.kind in (SPHERE, CYLINDER):
             x, y, z = s.points[0].tolist()
             m.pose.position = Point(x=x, y=y, z=z)
         else:

@@ -91,7 +91,7 @@ class EdgeApp:
         self.ros2 = Ros2Bridge.open(cfg, self.session, on_raw)  # None unless ros2.enabled
         self.publisher = Publisher(self.session, base, ros2=self.ros2, per_track_keys=cfg.ros2.per_track_keys)
         self.tap = RecordTap(self.recorder, cfg.recording, base, cfg.skeleton.frame_id, self.model_joints,
-                             self.ckpt.skeleton.parents, self.rotation)
+                             self.ckpt.skeleton.parents, self.rotation, self.limbs)
         for stage in (s for s in (self.scheduler, self.publisher, self.tap, self.scorer, self.view) if s is not None):
             self.tracks.listen(stage.on_track_event)
         self.tracks.listen(lambda event, track: event == "expired" and self.inbox.distrust(self.decoder.prefix + track))
