@@ -88,12 +88,14 @@ def test_aliases_that_multiply_a_value_cost_its_error_no_more_than_the_value(tmp
     assert time.monotonic() - start < 2.0 and len(str(info.value)) < 1000
 
 
-@pytest.mark.parametrize("key, value", [("model_rate", "0"), ("model_rate", "nan"), ("up_axis", "0"),
+@pytest.mark.parametrize("key, value", [("model_rate", "0"), ("model_rate", "nan"), ("model_rate", "1e300"),
+                                        ("up_axis", "0"),
                                         ("model_joints", "[]"), ("model_parents", "17"),
                                         ("model_joints", '["Hip", "RHip", "RKnee", "RAnkle", "LHip"]')])
 def test_recordings_whose_skeleton_metadata_the_fuzzer_damaged_are_skipped_with_the_reason(ctx, tmp_path, key,
                                                                                           value):
-    """A rate of 0 divided by zero (a traceback); a skeleton the trainer cannot read was written into the dataset."""
+    """A rate of 0 divided by zero (a traceback), one of 1e300 asked numpy for a grid of 10^300 frames (its
+    ValueError); a skeleton the trainer cannot read was written into the dataset."""
     from bench.fuzz import META_KEYS, rewrite_metadata
     from trainer.data.dataset import DatasetError
     from trainer.data.recordings import import_recordings

@@ -41,6 +41,7 @@ from .smooth import CONFIDENT_VAR, rts_smooth
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "validation", "test")
+MAX_RATE_HZ = 10_000.0  # a model rate above this is damaged metadata (the clips would be resampled to it)
 SEGMENT = re.compile(r"(.+)-\d{3}")  # edge-YYYYMMDD-HHMMSS-PID-NNN: the session is the name before -NNN
 
 
@@ -87,8 +88,8 @@ def _skeleton(reader) -> tuple:
         up = Skeleton(tuple(names), tuple(parents), meta.get("up_axis", "y")).up_axis
     except (KeyError, ValueError) as exc:
         raise DatasetError(f"the recording's skeleton metadata is not a skeleton: {exc}") from None
-    if not (math.isfinite(rate) and rate > 0):
-        raise DatasetError(f"the recording's model_rate {rate!r} is not a positive rate")
+    if not (math.isfinite(rate) and 0 < rate <= MAX_RATE_HZ):
+        raise DatasetError(f"the recording's model_rate {rate!r} is not a rate in (0, {MAX_RATE_HZ:g}] Hz")
     return names, parents, up, rate
 
 
