@@ -136,6 +136,7 @@ def _metadata(key: str, change):
     ("rate", lambda v: "-50.0", "rate -50.0 must be a positive number"),
     ("model", lambda v: v.update(depth=10**9), "has 1000000000 blocks, the weights 2"),  # built a billion blocks
     ("model", lambda v: v.update(width=2**31, ff_width=2**31), "cannot be built"),  # a RuntimeError, or the memory
+    ("model", lambda v: v.update(ff_width=10**400), "cannot be built"),  # torch's TypeError and its C++ stack trace
     ("skeleton", lambda v: v["parents"].__setitem__(3, float("inf")), "bad metadata"),  # OverflowError
 ])
 def test_checkpoints_the_fuzzer_damaged_are_checkpoint_errors(ctx, tmp_path, key, change, words):
@@ -143,8 +144,9 @@ def test_checkpoints_the_fuzzer_damaged_are_checkpoint_errors(ctx, tmp_path, key
 
     path = tmp_path / "damaged.safetensors"
     path.write_bytes(_header_edited(ctx.checkpoint_bytes, _metadata(key, change)))
-    with pytest.raises(CheckpointError, match=words):
+    with pytest.raises(CheckpointError, match=words) as info:
         load_checkpoint(path)
+    assert str(info.value).isprintable() and len(str(info.value)) < 1000
 
 
 def _bf16(header):

@@ -153,8 +153,10 @@ def _weights(path: Path, model: ModelConfig, tensors: dict) -> dict[str, torch.T
     try:
         with torch.device("meta"):  # the reference's names and shapes only: no memory, however large it claims
             reference = TransFusion(model).state_dict()
-    except RuntimeError as exc:  # sizes past what a tensor can hold
-        raise CheckpointError(f"{path}: the model configuration cannot be built: {exc}") from None
+    except (RuntimeError, TypeError, OverflowError, ValueError) as exc:  # sizes past what a tensor can hold, or
+        # past a C long (torch's TypeError, its message followed by a C++ stack trace: the first line is kept)
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+        raise CheckpointError(f"{path}: the model configuration cannot be built: {first}") from None
     missing = sorted(set(reference) - set(state))
     unexpected = sorted(set(state) - set(reference))
     wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in reference.items()
