@@ -1,7 +1,7 @@
 """Soak: a long session with people coming and going, faults and attacks, watched for leaks and loss.
 
     .venv/bin/python -m bench.soak [--minutes 10] [--tracks 4] [--track-period 20] [--attack-every 60] [--json out.json]
-    .venv/bin/python -m bench.soak --minutes 60 --router --swap-every 600 --kill-model-at 1200 \
+    .venv/bin/python -m bench.soak --minutes 60 --router --swap-every 600 --swap-first 300 --kill-model-at 1200 \
         --restart-router-at 2400 --json bench/results/soak-hour.json      # the hour under load, faults of the box
 
 Separate processes, as in a cell: ``edge-predict`` (Zenoh source, the shipped model, 50 hypotheses at
@@ -143,6 +143,7 @@ def main(argv=None) -> int:
     p.add_argument("--restart-router-at", type=float, default=0.0, help="seconds into the run (needs --router)")
     p.add_argument("--router-outage", type=float, default=5.0, help="seconds the router is gone")
     p.add_argument("--swap-every", type=float, default=0.0, help="seconds between hot swaps (0: none)")
+    p.add_argument("--swap-first", type=float, help="seconds into the run of the first swap (default --swap-every)")
     p.add_argument("--kill-model-at", type=float, default=0.0, help="seconds into the run: SIGKILL a model process")
     p.add_argument("--json")
     args = p.parse_args(argv)
@@ -225,7 +226,8 @@ log: {{status_line: false}}
     samples, attacks_sent, attack_times = [], {}, []
     next_attack = start + 30.0
     events: dict = {"swaps": [], "model_killed": None, "router": None}
-    next_swap = start + args.swap_every if args.swap_every else float("inf")
+    first = args.swap_every if args.swap_first is None else args.swap_first
+    next_swap = start + first if args.swap_every else float("inf")
     kill_at = start + args.kill_model_at if args.kill_model_at else float("inf")
     router_at = start + args.restart_router_at if args.restart_router_at else float("inf")
     while replay.poll() is None:
