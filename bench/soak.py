@@ -272,8 +272,14 @@ log: {{status_line: false}}
             for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items():
                 attacks_sent[k] = attacks_sent.get(k, 0) + v
     time.sleep(6.0)  # the last tracks expire (track_timeout_s 3 s, checked once a second)
-    final = json.loads(next(r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok)
-                       .payload.to_string())
+    final = None
+    for _ in range(6):  # after a router restart the robot's session may still be finding its way back
+        replies = [r.ok for r in session.get("hrc/soak/predictor/health", timeout=5) if r.ok]
+        if replies:
+            final = json.loads(replies[0].payload.to_string())
+            break
+    if final is None:
+        raise RuntimeError("no health reply at the end of the run")
     rss_end = rss_mb(edge.pid)
     edge.send_signal(signal.SIGINT)
     stopped = time.time()
@@ -376,16 +382,20 @@ def per_minute(samples: list, predictions: list, seen: list, recorded: set, star
             gaps[minute] = max(gaps.get(minute, 0.0), t - last_of[track])
         last_of[track] = t
     minutes = int(max(t for t, *_ in predictions) - start) // 60 + 1 if predictions else 0
+    pred_minute = np.array([int((t - start) // 60) for t, *_ in predictions], np.int64)
+    pred_latency = np.array([x[2] * 1e3 for x in predictions])
+    seen_minute = np.array([int((t - start) // 60) for _, t, _ in seen], np.int64)
+    seen_lost = np.array([h not in recorded for h, _, _ in seen], bool)
     for m in range(minutes):
-        lat = [x[2] * 1e3 for x in predictions if m * 60 <= x[0] - start < (m + 1) * 60]
+        lat = pred_latency[pred_minute == m]
         rss = [x["rss_mb"] for x in samples if m * 60 <= x["t"] < (m + 1) * 60]
-        frames = [h for h, t, _ in seen if m * 60 <= t - start < (m + 1) * 60]
+        in_minute = seen_minute == m
         rows.append({"minute": m, "predictions_per_person": round(len(lat) / tracks),
                      "longest_gap_s": round(gaps.get(m, 0.0), 2),
-                     "latency_p50_ms": round(float(np.percentile(lat, 50)), 1) if lat else None,
-                     "latency_p99_ms": round(float(np.percentile(lat, 99)), 1) if lat else None,
+                     "latency_p50_ms": round(float(np.percentile(lat, 50)), 1) if len(lat) else None,
+                     "latency_p99_ms": round(float(np.percentile(lat, 99)), 1) if len(lat) else None,
                      "rss_mb": round(float(np.median(rss)), 1) if rss else None,
-                     "frames_seen": len(frames), "frames_lost": sum(1 for h in frames if h not in recorded)})
+                     "frames_seen": int(in_minute.sum()), "frames_lost": int((in_minute & seen_lost).sum())})
     return rows
 
 
