@@ -69,6 +69,11 @@ def _describe(tp) -> str:
 
 
 def _convert(value: Any, tp, source: str, key: str):
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:  # YAML's "\ud800": a lone surrogate, which no file name or text can hold
+            raise ConfigError(source, key, f"must be Unicode text (a lone surrogate), got {shown(value)}") from None
     origin = typing.get_origin(tp)
     if tp is Any:
         return value

@@ -68,6 +68,8 @@ def test_a_hang_is_a_failure_and_the_outer_timer_is_kept():
     (b"filter:\n  measurement_std: 1" + b"0" * 400 + b"\n", "key 'filter.measurement_std': must be a number within"),
     (b"x: " + b"1" * 5000 + b"\n", "not valid YAML: Exceeds the limit (4300 digits)"),  # PyYAML's ValueError
     (b'zenoh:\n  "\\r": null\n', r"key 'zenoh.\r': unknown key"),  # a control character in a key, shown escaped
+    (b'skeleton:\n  preset: "\\ud800"\n', "key 'skeleton.preset': must be Unicode text"),  # UnicodeEncodeError, as a path
+    (b'zenoh:\n  "\\ud800": null\n', r"key 'zenoh.\ud800': unknown key"),
 ])
 def test_cell_files_the_fuzzer_found_are_one_line_config_errors(tmp_path, data, words):
     path = tmp_path / "cell.yaml"
