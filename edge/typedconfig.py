@@ -74,6 +74,8 @@ def _convert(value: Any, tp, source: str, key: str):
             value.encode("utf-8")
         except UnicodeEncodeError:  # YAML's "\ud800": a lone surrogate, which no file name or text can hold
             raise ConfigError(source, key, f"must be Unicode text (a lone surrogate), got {shown(value)}") from None
+        if "\x00" in value:  # YAML's "\0": no file name (nor any other value here) holds one
+            raise ConfigError(source, key, f"must not hold a NUL character, got {shown(value)}")
     origin = typing.get_origin(tp)
     if tp is Any:
         return value

@@ -70,6 +70,7 @@ def test_a_hang_is_a_failure_and_the_outer_timer_is_kept():
     (b'zenoh:\n  "\\r": null\n', r"key 'zenoh.\r': unknown key"),  # a control character in a key, shown escaped
     (b'skeleton:\n  preset: "\\ud800"\n', "key 'skeleton.preset': must be Unicode text"),  # UnicodeEncodeError, as a path
     (b'zenoh:\n  "\\ud800": null\n', r"key 'zenoh.\ud800': unknown key"),
+    (b'source:\n  replay:\n    path: "\\0"\n', "key 'source.replay.path': must not hold a NUL character"),  # ValueError
 ])
 def test_cell_files_the_fuzzer_found_are_one_line_config_errors(tmp_path, data, words):
     path = tmp_path / "cell.yaml"
@@ -77,6 +78,16 @@ def test_cell_files_the_fuzzer_found_are_one_line_config_errors(tmp_path, data, 
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert str(info.value).startswith(f"{path}: ") and words in str(info.value) and str(info.value).isprintable()
+
+
+def test_a_preset_name_too_long_for_a_file_name_is_a_config_error(tmp_path):
+    """The preset was looked up as a file, and a name past the file system's limit raised ENAMETOOLONG."""
+    from edge.io.skeletons import SkeletonMap
+
+    path = tmp_path / "cell.yaml"
+    path.write_text("skeleton:\n  preset: " + "y" * 300 + "\n")
+    with pytest.raises(ConfigError, match="key 'skeleton.preset': no shipped skeleton preset 'yyy"):
+        SkeletonMap.from_config(load_config(path))
 
 
 def test_aliases_that_multiply_a_value_cost_its_error_no_more_than_the_value(tmp_path):

@@ -55,6 +55,14 @@ class Preset(NamedTuple):
     notes: dict[str, str]  # model joint (or "general") -> where the preset approximates
 
 
+def is_file(path: Path) -> bool:
+    """``path.is_file()``, False where the name cannot be a file at all (too long: ENAMETOOLONG)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def presets() -> list[str]:
     """The shipped presets' names."""
     return sorted(p.stem for p in asset("skeletons").glob("*.yaml"))
@@ -65,7 +73,7 @@ def load_preset(name: str) -> Preset:
     (ValueError for a shipped name that is not one)."""
     if PRESET_NAME.fullmatch(name):
         path = asset("skeletons") / f"{name}.yaml"
-        if not path.is_file():
+        if not is_file(path):
             raise ValueError(f"no shipped skeleton preset {name!r} (shipped: {', '.join(presets())})")
     else:
         path = Path(name)
@@ -146,7 +154,7 @@ class SkeletonMap:
             try:
                 preset = load_preset(where)
             except ConfigError as exc:
-                if exc.key or Path(where).is_file():
+                if exc.key or is_file(Path(where)):
                     raise
                 raise ConfigError(src, "skeleton.preset", f"no preset file {where}") from None
             except ValueError as exc:
