@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from bench.soak import ROUTER  # a Zenoh router process: prints 'router up' once it listens
 from edge import messages
 from edge.io.zenoh_session import layered_config
 from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT
@@ -38,15 +39,6 @@ pytestmark = pytest.mark.e2e
 OUTAGE_S = 5.0  # the router (or the mocap publisher) is gone this long
 RETURN_S = 2.0  # predictions reach the subscriber within this of the router's return
 RECONNECT_S = 0.5  # every session's retry period (the cell's default)
-ROUTER = """
-import signal, sys, zenoh
-from edge.io.zenoh_session import layered_config
-session = zenoh.open(layered_config(mode="router", listen=[sys.argv[1]], multicast_scouting=False,
-                                    shared_memory=False))
-print("router up", flush=True)
-signal.sigwait({signal.SIGINT, signal.SIGTERM})
-session.close()
-"""
 
 
 class Router:
