@@ -138,7 +138,7 @@ def capsule_shapes(p: Predicted, drawing: Drawing, rgb: tuple[float, float, floa
     with a non-finite end or radius left out."""
     if p.limb_radius is None or not drawing.capsules_s:
         return []
-    out = []
+    out, colour_a = [], (*rgb, CAPSULE_ALPHA)
     n = len(bone_pairs(p.parents)[0])
     frames = sorted({frame_at(h, p.step_s, p.mean.shape[0]) for h in drawing.capsules_s})
     for h, f in enumerate(frames):
@@ -148,7 +148,6 @@ def capsule_shapes(p: Predicted, drawing: Drawing, rgb: tuple[float, float, floa
         ok = np.isfinite(a).all(-1) & np.isfinite(b).all(-1) & np.isfinite(r) & (r > 0)
         for bone in np.flatnonzero(ok):
             d, first = 2.0 * float(r[bone]), 3 * (h * n + bone)
-            colour_a = (*rgb, CAPSULE_ALPHA)
             out.append(Shape(f"{p.track}/capsules", first, CYLINDER, centre[bone][None],
                              (d, d, max(float(length[bone]), 1e-4)), colour_a, tuple(float(v) for v in q[bone])))
             out += [Shape(f"{p.track}/capsules", first + 1 + e, SPHERE, end[bone][None], (d, d, d), colour_a)
