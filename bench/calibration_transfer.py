@@ -33,7 +33,8 @@ import numpy as np
 
 from bench.cells import save
 from edge.model.calibration import FLOOR_M, Calibration
-from trainer.calibrate import held_out
+from edge.model.checkpoint import load_checkpoint
+from trainer.calibrate import held_out, stand_in_sampling
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +69,9 @@ def main(argv=None) -> None:
     p.add_argument("--json")
     args = p.parse_args(argv)
 
-    sets = [held_out(c, args.data, samples=args.samples, seed=i, stride=args.stride, batch_windows=16)
+    as_checkpoint = stand_in_sampling(load_checkpoint(args.checkpoint))  # the folds sampled as the checkpoint is
+    sets = [held_out(c, args.data, samples=args.samples, seed=i, stride=args.stride, batch_windows=16,
+                     **({} if i == 0 else as_checkpoint))
             for i, c in enumerate([args.checkpoint, *args.cross_fit])]
     people = np.concatenate([s.people for s in sets])
     names = sorted(set(people.tolist()))

@@ -11,7 +11,7 @@ import torch
 from edge.pipeline.envelope import Envelope
 from edge.model.calibration import (JOINT_SPEED, SPEED_WEIGHT, Calibration, conformal_quantile, motion_term,
                                      person_weights, scores, spread)
-from edge.model.checkpoint import load_checkpoint
+from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.model.motion import Skeleton, anchor_start, keep_bone_lengths
 from tests.conftest import SAMPLE
 from trainer.cli import main
@@ -350,3 +350,25 @@ def test_a_final_model_that_held_nobody_out_is_calibrated_by_its_folds_alone(two
         assert main(["calibrate", "--checkpoint", str(final), "--data", str(SAMPLE), "--samples", "8",
                      "--out", str(tmp_path / "none.safetensors")]) == 2
     assert "held no clips out" in caplog.text and not (tmp_path / "none.safetensors").exists()
+
+
+@pytest.mark.e2e
+def test_cross_fit_models_are_sampled_as_the_checkpoint_they_stand_in_for(two_folds, tmp_path, caplog):
+    """A fold's model recording another temperature (a student distilled before the checkpoint's temperature was
+    chosen) is scored at the checkpoint's: the envelope is the same as with a fold recording the checkpoint's."""
+    a, b = two_folds["S07"], two_folds["S01"]
+    hot = tmp_path / "hot.safetensors"
+    fold = load_checkpoint(b)
+    fold.info = dict(fold.info) | {"sampling": dict(fold.info["sampling"]) | {"temperature": 1.7}}
+    save_checkpoint(hot, fold)
+    common = ["--data", str(SAMPLE), "--samples", "8", "--stride", "10"]
+    assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(b), *common,
+                 "--out", str(tmp_path / "same.safetensors")]) == 0
+    with caplog.at_level(logging.INFO, logger="trainer.calibrate"):
+        assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(hot), *common,
+                     "--out", str(tmp_path / "hot-fold.safetensors")]) == 0
+    same = load_checkpoint(tmp_path / "same.safetensors").info["calibration"]
+    other = load_checkpoint(tmp_path / "hot-fold.safetensors").info["calibration"]
+    assert other["joint"] == same["joint"] and other["body"] == same["body"]
+    assert "temperature 1.0 (it records temperature 1.7)" in caplog.text
+

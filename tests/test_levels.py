@@ -18,8 +18,9 @@ from trainer.cli import main
 from trainer.evaluate import evaluate
 
 TEACHER = SHIPPED_CHECKPOINT.with_name("transfusion-cmu-teacher.safetensors")  # shipped without a calibration
-# sha256 of the shipped default's 0.90 scales (joint, body and zero velocity's, float64): its radii at 0.90
-SHIPPED_090 = "462da6386636f063937a24ea792254ec8aab1f30eb98a344b152b7d89674bb3e"
+# sha256 of the shipped default's 0.90 scales (joint, body and zero velocity's, float64): its radii at 0.90, which
+# every envelope figure of docs/ was measured with (a new calibration reruns them: bench/results/refresh.sh)
+SHIPPED_090 = "28f7a990b00cb28899f4cb68ac91048138975f8f19a84af044dda620601daa09"
 
 
 def _scores(windows: int, seed: int = 0):
@@ -63,10 +64,17 @@ def test_a_level_the_windows_cannot_support_is_the_largest_score_and_says_so():
     assert "fewer windows" not in Envelope(cal.at(0.99), 5).guarantee
 
 
-def test_the_shipped_models_090_radii_are_unchanged_and_it_carries_the_levels():
+def test_the_shipped_model_carries_its_cross_fitted_levels():
     ckpt = load_checkpoint(SHIPPED_CHECKPOINT)
     cal = checkpoint_calibration(ckpt)
     assert hashlib.sha256(_scales(cal).tobytes()).hexdigest() == SHIPPED_090 and cal.coverage == 0.9
+    # fitted on every training person: its teacher's three held-out people and the two folds' (configs/crossfit)
+    fitted = ckpt.info["calibration"]["fitted_on"]
+    sources = fitted["cross_fit"]
+    assert len(sources) == 3 and sum(s["windows"] for s in sources) == fitted["windows"] >= 14000
+    people = [p for s in sources for p in s["people"]]
+    assert len(people) == len(set(people)) == 17 and set(people) == set(ckpt.info["train_subjects"])
+    assert fitted["sampling"]["temperature"] == ckpt.info["sampling"]["temperature"] == 0.8
     assert Calibration.from_dict(ckpt.info["calibration"], ckpt.model.horizon).to_dict() == ckpt.info["calibration"]
     assert cal.coverages == LEVELS and all(cal.at(c).supported for c in LEVELS)
     clip = np.load(SAMPLE, allow_pickle=True)["positions_3d"].item()["S01"]["01_01"]

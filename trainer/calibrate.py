@@ -12,7 +12,9 @@ those few stand for them. Each ``cross_fit`` checkpoint is the same recipe train
 out; its hypotheses on *its* held-out people are scored the same way and pooled with the checkpoint's
 own, so the scale is fitted on every held-out person of every fold, each scored by a model that never saw
 them. (The guarantee is then the cross-conformal one, Vovk 2015 / Barber et al. 2021's CV+: exact for
-the folds' models, approximate for the checkpoint, which the folds stand in for.) ``balance="person"``
+the folds' models, approximate for the checkpoint, which the folds stand in for.) Standing in for it, every
+fold's model is sampled as the checkpoint is (the checkpoint's recorded sampling and the overrides: its
+temperature, steps and guidance), whatever sampling the fold's model records. ``balance="person"``
 weighs every person alike rather than every window.
 
 Levels: ``coverage`` is one coverage or several (default :data:`~edge.model.calibration.LEVELS`, 0.9, 0.99 and
@@ -26,7 +28,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,7 @@ from edge.model.calibration import (FLOOR_M, JOINT_SPEED, LEVELS, SPEED_FRAMES, 
                                     scores, spread, units)
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.model.predictor import MotionPredictor, SamplingConfig
+from edge.model.sampling import RecordedSampling
 
 from .evaluate import select_windows
 
@@ -105,6 +108,14 @@ def held_out(checkpoint: str | Path, data, meta=None, subjects: list[str] | None
                    asdict(sampling), ckpt.rate)
 
 
+def stand_in_sampling(ckpt, **sampling_overrides) -> dict:
+    """The recorded sampling fields of ``ckpt`` with ``sampling_overrides`` applied: the sampling a cross-fit model
+    standing in for ``ckpt`` is scored with, as keyword overrides of its own."""
+    sampling = SamplingConfig.for_checkpoint(ckpt, **sampling_overrides)
+    return {f.name: getattr(sampling, f.name) for f in fields(RecordedSampling)} | {
+        k: v for k, v in sampling_overrides.items() if v is not None}
+
+
 def compatible(main, other, name: str) -> None:
     """A cross-fit model must predict the same thing: the same window, rate and joints."""
     a, b = main.model, other.model
@@ -141,8 +152,14 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     if not own and not cross_fit:
         raise ValueError(f"{checkpoint} held no clips out of its training: name the people to calibrate on "
                          "(--subjects) or the models of the same recipe that held people out (--cross-fit)")
+    as_checkpoint = stand_in_sampling(ckpt, **sampling_overrides)
+    for path, other in zip(cross_fit, others):
+        differ = {k: v for k, v in asdict(SamplingConfig.for_checkpoint(other)).items() if as_checkpoint.get(k, v) != v}
+        if differ:
+            log.info("cross-fit checkpoint %s is sampled as %s is: %s (it records %s)", path, checkpoint,
+                     ", ".join(f"{k} {as_checkpoint[k]}" for k in differ), ", ".join(f"{k} {v}" for k, v in differ.items()))
     sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows,
-                     max_windows, loaded, **sampling_overrides)
+                     max_windows, loaded, **(sampling_overrides if i == 0 else as_checkpoint))
             for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others])) if own or i > 0]
     seen: dict[str, str] = {}
     for s in sets:
