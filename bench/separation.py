@@ -19,6 +19,11 @@ joint, at a frame up to ``T``, further from its newest observed position than ``
 
     .venv/bin/python -m bench.separation --data ../shared/data/cmu/clips.npz
 
+Beside it, the capsules' own coverage at 0.5 / 1 / 1.5 / 2 s (``capsules`` in the JSON), per level and mode: how
+often a true bone (the segment between its two true joints) lay inside its capsule without the limb radius, per
+bone (the share of the bones) and for the whole body (every bone of the frame at once): what the capsules promise
+(docs/planning.md) measured.
+
 ``--live`` measures the same live, on a replayed cell: ``edge-predict`` (a process of its own, the shipped model,
 ``--samples`` hypotheses at ``--rate`` per second, recording every prediction in full) replays a test subject's
 clips (``--replay``, by default the shipped clips of S02, a CMU test subject) for ``--seconds`` at each of
@@ -52,6 +57,7 @@ from trainer.stream import StreamedCell
 
 log = logging.getLogger("bench.separation")
 HUMAN_SPEED = 1.6  # m/s, ISO 13855's approach speed of the body
+COVERAGE_AT = (0.5, 1.0, 1.5, 2.0)  # s: where the capsules' coverage is read
 
 
 def segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -74,6 +80,16 @@ def window_figures(mean, radius, last, truth, parents, frames: int) -> tuple[flo
     return reach, travel, bool(outside.any())
 
 
+def capsule_coverage(mean, radius, truth, parents, frames) -> tuple[np.ndarray, np.ndarray]:
+    """At future frames ``frames``: (the share of the bones whose true segment lies inside its capsule, without
+    the limb radius; whether every bone does) ``[len(frames)]`` each. A segment lies in a capsule (convex) when
+    both its ends do."""
+    p, c = bones(parents)
+    a, b, r = bone_capsules(mean[frames], radius[frames], parents, np.zeros(len(parents), np.float32))
+    inside = (segment_distance(truth[frames][:, p], a, b) <= r) & (segment_distance(truth[frames][:, c], a, b) <= r)
+    return inside.mean(-1), inside.all(-1)
+
+
 def run(args) -> dict:
     ckpt = load_checkpoint(args.checkpoint)
     cal = checkpoint_calibration(ckpt)
@@ -90,17 +106,25 @@ def run(args) -> dict:
             cells[c, mode] = StreamedCell(cal.at(c), ckpt.model.horizon, h)
             cells[c, mode].envelope.mode = mode  # the cell's predictor.envelope
     gen = torch.Generator().manual_seed(0)
+    at = {f"{s:g}s": int(round(s * ckpt.rate)) - 1 for s in COVERAGE_AT if int(round(s * ckpt.rate)) <= ckpt.model.horizon}
+    covered: dict = {}  # (level, mode) -> [(per bone [T], whole body [T])]
     rows: dict = {}  # (stopping, level, mode) -> [(reach, travel, outside)]
     for start in range(0, len(windows), 8):
         hyps = predictor.predict(windows[start:start + 8, :h], args.samples, generator=gen)
         for b, w in enumerate(range(start, start + len(hyps))):
             for (c, mode), cell in cells.items():
                 _, centre, radius = cell.publish(index[w][:2], index[w][2], hyps[b], windows[w])
+                covered.setdefault((c, mode), []).append(
+                    capsule_coverage(centre, radius, windows[w, h:], parents, list(at.values())))
                 for t, f in frames.items():
                     rows.setdefault((t, c, mode), []).append(window_figures(
                         centre, radius, windows[w, h - 1], windows[w, h:], parents, f))
     out = {"checkpoint": args.checkpoint, "subjects": names, "windows": len(windows), "reaction_s": args.reaction,
-           "samples": args.samples, "rows": []}
+           "samples": args.samples, "rows": [], "capsules": []}
+    for (c, mode), v in covered.items():
+        bone, body = (np.mean([x[i] for x in v], axis=0) for i in (0, 1))
+        out["capsules"].append({"level": c, "mode": mode} | {f"bone@{k}": float(x) for k, x in zip(at, bone)}
+                               | {f"body@{k}": float(x) for k, x in zip(at, body)})
     for t in args.stopping:
         travel = np.array([x[1] for x in rows[(t, cal.coverage, args.modes[0])]])
         iso = HUMAN_SPEED * (args.reaction + t)
@@ -216,6 +240,13 @@ def table(out: dict) -> str:
         outside = "" if r["outside"] is None else f"{r['outside']:.4f}"
         lines.append(f"| {r['stopping_s']:g} | {r['approach']} | {r['mean_m']:.3f} | {r['p95_m']:.3f} | "
                      f"{r['max_m']:.3f} | {r['beyond']:.4f} | {outside} |")
+    if out.get("capsules"):
+        at = [k.split("@")[1] for k in out["capsules"][0] if k.startswith("bone@")]
+        lines += ["", f"true bones inside their capsules (no limb radius) at {' / '.join(at)}",
+                  "| envelope | per bone | whole body |", "|---|---|---|"]
+        for r in out["capsules"]:
+            bone, body = (" / ".join(f"{r[part + '@' + k]:.3f}" for k in at) for part in ("bone", "body"))
+            lines.append(f"| {r['mode']} {r['level']:g} | {bone} | {body} |")
     return "\n".join(lines)
 
 
