@@ -100,6 +100,7 @@ if [[ $LONG == long ]]; then
     # docs/results/models.md and envelope.md (about 2, 2, 9 and 1.5 min)
     step "${EVAL[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data "$DATA/cmu/clips.npz" \
         --json "$OUT/models-default-cmu.json" --plots docs/results/figures
+    cp docs/results/figures/{error_vs_horizon,envelope_vs_horizon,example_window}.png bench/figures/  # the same figures there
     step "${EVAL[@]}" --checkpoint edge/assets/transfusion-cmu-4block.safetensors --data "$DATA/cmu/clips.npz" \
         --json "$OUT/models-4block-cmu.json"
     step "${EVAL[@]}" --checkpoint edge/assets/transfusion-cmu.safetensors --data "$DATA/bandai-eval/clips.npz" \
