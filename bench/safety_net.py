@@ -11,7 +11,10 @@ person, 1 s of silence between clips (each starts a fresh track). The cases run 
 the same clips. From the live self-score over the whole session it reports, at 0.5, 1 and 2 s and over
 the horizon: the coverage of the truth by the published envelope and by the stand-still ball of the same
 radii, the mean radius published, the distance of the published centre and of the last pose from the truth, and the model's share of the
-centre at the end. The truth the live score uses is the filtered frames.
+centre at the end; and the coverage of both over the session's last minute (``last_minute``: the live score's
+window, what the status line and the health report as the cell's current coverage; the session's figure
+includes the minutes the online recalibration spent adapting from the calibrated radius). The truth the live
+score uses is the filtered frames.
 """
 
 from __future__ import annotations
@@ -61,12 +64,16 @@ log: {{status_line: false}}
         edge.wait(120)
         session.close()
         (tmp / "edge.log").write_text("".join(log_lines))
-    s = health["live_scores"]["session"]
+    s, last = health["live_scores"]["session"], health["live_scores"]["last_window"]
     return {"safety_net": safety_net, "streamed_s": round(time.time() - start, 1), "scored": s["scored"],
             "unscored": health["live_scores"]["unscored"],
             "coverage": {h: s.get(f"coverage_{h}") for h in HORIZONS} | {"all": s["coverage"]},
             "still_coverage": {h: s.get(f"still_coverage_{h}") for h in HORIZONS} | {"all": s["still_coverage"]},
             "radius": {h: s.get(f"radius_{h}") for h in HORIZONS},
+            "last_minute": {"scored": last["scored"],
+                            "coverage": {h: last.get(f"coverage_{h}") for h in HORIZONS} | {"all": last.get("coverage")},
+                            "still_coverage": {h: last.get(f"still_coverage_{h}") for h in HORIZONS}
+                            | {"all": last.get("still_coverage")}},
             "centre_error": s["centre_error"], "still_error": s["still_error"],
             "ade": s["ade"], "ade_median": s["ade_median"], "zero_velocity_ade": s["zero_velocity_ade"],
             "model_share_end": health["envelope"]["model_share"],
@@ -104,8 +111,9 @@ def main(argv=None) -> int:
           f"{where['commit']}{' with uncommitted changes' if where['uncommitted_changes'] else ''}, {where['cpu']}, "
           f"{where['cpu_count']} CPUs")
     print("| safety net | coverage 0.5 s / 1 s / 2 s / all | stand-still ball, same radii | mean radius (m) | "
-          "centre error | last pose error | model share 0.5 / 1 / 2 s | scored |")
-    print("|---|---|---|---|---:|---:|---|---:|")
+          "centre error | last pose error | model share 0.5 / 1 / 2 s | scored | last minute: coverage | "
+          "stand-still ball |")
+    print("|---|---|---|---|---:|---:|---|---:|---|---|")
     for c in cases:
         fmt = lambda d: " / ".join("-" if d.get(h) is None else f"{d[h]:.3f}" for h in (*HORIZONS, "all"))
         share = " / ".join(f"{c['model_share_end'].get(h, float('nan')):.2f}" for h in HORIZONS)
@@ -113,7 +121,7 @@ def main(argv=None) -> int:
         print(f"| {'on' if c['safety_net'] else 'off'} | {fmt(c['coverage'])} | {fmt(c['still_coverage'])} | "
               f"{radius} | "
               f"{c['centre_error']:.3f} | {c['still_error']:.3f} | {share if c['safety_net'] else '-'} | "
-              f"{c['scored']} |")
+              f"{c['scored']} | {fmt(c['last_minute']['coverage'])} | {fmt(c['last_minute']['still_coverage'])} |")
     save(args.json, {"data": args.data, "checkpoint": args.checkpoint, "hypotheses": args.hypotheses,
                      "threads": args.threads, "clips": len(clips), "minutes_per_case": total / 60, "cases": cases},
          "bench.safety_net", argv)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates the JSON files in bench/results/ that the pages in docs/results/ cite.
 #
-#   bash bench/results/refresh.sh         # every bench but the adaptation: about 30 minutes on 2 cores
+#   bash bench/results/refresh.sh         # every bench but the adaptation: about 40 minutes on 2 cores
 #   bash bench/results/refresh.sh long    # also trainer eval of the shipped models (about 15 minutes)
 #                                         # and the adaptation walk-through (about 50 minutes)
 #
@@ -52,8 +52,8 @@ step "$PY" -m bench.soak --minutes 3.5 --attack-every 45 --json "$OUT/soak.json"
 # docs/results/recording.md: three recordings of 30 s (about 2 min)
 step "$PY" -m bench.recording --seconds 30 --json "$OUT/recording.json"
 
-# docs/results/envelope.md: the safety net off and on, 1.25 min of bandai-eval each (about 3.5 min)
-step "$PY" -m bench.safety_net --data "$DATA/bandai-eval/clips.npz" --minutes 1.25 --threads 1 \
+# docs/results/envelope.md: the safety net off and on, 5 min of bandai-eval each (about 12 min)
+step "$PY" -m bench.safety_net --data "$DATA/bandai-eval/clips.npz" --minutes 5 --threads 1 \
     --json "$OUT/safety-net.json"
 
 # docs/results/envelope.md: the online recalibration from half the radius, 2.5 min of CMU test clips (about 3 min)
