@@ -21,8 +21,8 @@ joint, at a frame up to ``T``, further from its newest observed position than ``
 
 Beside it, the capsules' own coverage at 0.5 / 1 / 1.5 / 2 s (``capsules`` in the JSON), per level and mode: how
 often a true bone (the segment between its two true joints) lay inside its capsule without the limb radius, per
-bone (the share of the bones) and for the whole body (every bone of the frame at once): what the capsules promise
-(docs/planning.md) measured.
+bone (the share of the bones, and each bone's own: ``each_bone``, named by its child joint) and for the whole
+body (every bone of the frame at once): what the capsules promise (docs/planning.md) measured.
 
 ``--live`` measures the same live, on a replayed cell: ``edge-predict`` (a process of its own, the shipped model,
 ``--samples`` hypotheses at ``--rate`` per second, recording every prediction in full) replays a test subject's
@@ -80,14 +80,14 @@ def window_figures(mean, radius, last, truth, parents, frames: int) -> tuple[flo
     return reach, travel, bool(outside.any())
 
 
-def capsule_coverage(mean, radius, truth, parents, frames) -> tuple[np.ndarray, np.ndarray]:
+def capsule_coverage(mean, radius, truth, parents, frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """At future frames ``frames``: (the share of the bones whose true segment lies inside its capsule, without
-    the limb radius; whether every bone does) ``[len(frames)]`` each. A segment lies in a capsule (convex) when
-    both its ends do."""
+    the limb radius; whether every bone does) ``[len(frames)]`` each, and each bone's ``[len(frames), B]``. A
+    segment lies in a capsule (convex) when both its ends do."""
     p, c = bones(parents)
     a, b, r = bone_capsules(mean[frames], radius[frames], parents, np.zeros(len(parents), np.float32))
     inside = (segment_distance(truth[frames][:, p], a, b) <= r) & (segment_distance(truth[frames][:, c], a, b) <= r)
-    return inside.mean(-1), inside.all(-1)
+    return inside.mean(-1), inside.all(-1), inside
 
 
 def run(args) -> dict:
@@ -107,7 +107,7 @@ def run(args) -> dict:
             cells[c, mode].envelope.mode = mode  # the cell's predictor.envelope
     gen = torch.Generator().manual_seed(0)
     at = {f"{s:g}s": int(round(s * ckpt.rate)) - 1 for s in COVERAGE_AT if int(round(s * ckpt.rate)) <= ckpt.model.horizon}
-    covered: dict = {}  # (level, mode) -> [(per bone [T], whole body [T])]
+    covered: dict = {}  # (level, mode) -> [(per bone [T], whole body [T], each bone [T, B])]
     rows: dict = {}  # (stopping, level, mode) -> [(reach, travel, outside)]
     for start in range(0, len(windows), 8):
         hyps = predictor.predict(windows[start:start + 8, :h], args.samples, generator=gen)
@@ -121,10 +121,13 @@ def run(args) -> dict:
                         centre, radius, windows[w, h - 1], windows[w, h:], parents, f))
     out = {"checkpoint": args.checkpoint, "subjects": names, "windows": len(windows), "reaction_s": args.reaction,
            "samples": args.samples, "rows": [], "capsules": []}
+    names = [ckpt.skeleton.joint_names[j] for j in bones(parents)[1]]  # a bone is named by its child joint
     for (c, mode), v in covered.items():
-        bone, body = (np.mean([x[i] for x in v], axis=0) for i in (0, 1))
+        bone, body, each = (np.mean([x[i] for x in v], axis=0) for i in (0, 1, 2))
         out["capsules"].append({"level": c, "mode": mode} | {f"bone@{k}": float(x) for k, x in zip(at, bone)}
-                               | {f"body@{k}": float(x) for k, x in zip(at, body)})
+                               | {f"body@{k}": float(x) for k, x in zip(at, body)}
+                               | {"each_bone": {n: {k: float(each[i, b]) for i, k in enumerate(at)}
+                                                for b, n in enumerate(names)}})
     for t in args.stopping:
         travel = np.array([x[1] for x in rows[(t, cal.coverage, args.modes[0])]])
         iso = HUMAN_SPEED * (args.reaction + t)
@@ -243,10 +246,12 @@ def table(out: dict) -> str:
     if out.get("capsules"):
         at = [k.split("@")[1] for k in out["capsules"][0] if k.startswith("bone@")]
         lines += ["", f"true bones inside their capsules (no limb radius) at {' / '.join(at)}",
-                  "| envelope | per bone | whole body |", "|---|---|---|"]
+                  "| envelope | per bone | whole body | the least covered bone |", "|---|---|---|---|"]
         for r in out["capsules"]:
             bone, body = (" / ".join(f"{r[part + '@' + k]:.3f}" for k in at) for part in ("bone", "body"))
-            lines.append(f"| {r['mode']} {r['level']:g} | {bone} | {body} |")
+            worst = min(r["each_bone"], key=lambda n: sum(r["each_bone"][n].values()))  # over the horizons
+            lines.append(f"| {r['mode']} {r['level']:g} | {bone} | {body} | {worst} "
+                         f"{' / '.join(f'{v:.3f}' for v in r['each_bone'][worst].values())} |")
     return "\n".join(lines)
 
 
