@@ -71,7 +71,8 @@ log: {{status_line: false}}
             "still_coverage": {h: s.get(f"still_coverage_{h}") for h in HORIZONS} | {"all": s["still_coverage"]},
             "radius": {h: s.get(f"radius_{h}") for h in HORIZONS},
             "last_minute": {"scored": last["scored"],
-                            "coverage": {h: last.get(f"coverage_{h}") for h in HORIZONS} | {"all": last.get("coverage")},
+                            "coverage": {h: last.get(f"coverage_{h}") for h in HORIZONS}
+                            | {"all": last.get("coverage")},
                             "still_coverage": {h: last.get(f"still_coverage_{h}") for h in HORIZONS}
                             | {"all": last.get("still_coverage")}},
             "centre_error": s["centre_error"], "still_error": s["still_error"],

@@ -67,26 +67,31 @@ def segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(x - (a + t[..., None] * ab), axis=-1)
 
 
+def bones_inside(mean, radius, truth, parents) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of an envelope (``mean`` ``[F, J, 3]``, ``radius`` ``[F, J]``) and the truth ``[F, J, 3]`` -> (whether
+    each true bone lies inside its capsule, without the limb radius, ``[F, B]``; the capsules' radius ``[F, B]``).
+    A segment lies in a capsule (convex) when both its ends do."""
+    p, c = bones(parents)
+    a, b, r = bone_capsules(mean, radius, parents, np.zeros(len(parents), np.float32))  # [F, B, 3], [F, B]
+    return (segment_distance(truth[:, p], a, b) <= r) & (segment_distance(truth[:, c], a, b) <= r), r
+
+
 def window_figures(mean, radius, last, truth, parents, frames: int) -> tuple[float, float, bool]:
     """One window's first ``frames`` future frames -> (the prediction's ``S_h``, the truth's farthest travel,
     whether a true joint left its bones' capsules)."""
     mean, radius, truth = mean[:frames], radius[:frames], truth[:frames]
     p, c = bones(parents)
-    a, b, r = bone_capsules(mean, radius, parents, np.zeros(len(parents), np.float32))  # [F, B, 3], [F, B]
+    inside, r = bones_inside(mean, radius, truth, parents)
     moved = np.linalg.norm(mean - last, axis=-1)  # [F, J]
     reach = float((np.maximum(moved[:, p], moved[:, c]) + r).max())
     travel = float(np.linalg.norm(truth - last, axis=-1).max())
-    outside = (segment_distance(truth[:, p], a, b) > r) | (segment_distance(truth[:, c], a, b) > r)
-    return reach, travel, bool(outside.any())
+    return reach, travel, not bool(inside.all())
 
 
 def capsule_coverage(mean, radius, truth, parents, frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """At future frames ``frames``: (the share of the bones whose true segment lies inside its capsule, without
-    the limb radius; whether every bone does) ``[len(frames)]`` each, and each bone's ``[len(frames), B]``. A
-    segment lies in a capsule (convex) when both its ends do."""
-    p, c = bones(parents)
-    a, b, r = bone_capsules(mean[frames], radius[frames], parents, np.zeros(len(parents), np.float32))
-    inside = (segment_distance(truth[frames][:, p], a, b) <= r) & (segment_distance(truth[frames][:, c], a, b) <= r)
+    the limb radius; whether every bone does) ``[len(frames)]`` each, and each bone's ``[len(frames), B]``."""
+    inside, _ = bones_inside(mean[frames], radius[frames], truth[frames], parents)
     return inside.mean(-1), inside.all(-1), inside
 
 
@@ -106,7 +111,8 @@ def run(args) -> dict:
             cells[c, mode] = StreamedCell(cal.at(c), ckpt.model.horizon, h)
             cells[c, mode].envelope.mode = mode  # the cell's predictor.envelope
     gen = torch.Generator().manual_seed(0)
-    at = {f"{s:g}s": int(round(s * ckpt.rate)) - 1 for s in COVERAGE_AT if int(round(s * ckpt.rate)) <= ckpt.model.horizon}
+    at = {f"{s:g}s": int(round(s * ckpt.rate)) - 1 for s in COVERAGE_AT
+          if int(round(s * ckpt.rate)) <= ckpt.model.horizon}  # the capsules' coverage read at these frames
     covered: dict = {}  # (level, mode) -> [(per bone [T], whole body [T], each bone [T, B])]
     rows: dict = {}  # (stopping, level, mode) -> [(reach, travel, outside)]
     for start in range(0, len(windows), 8):
@@ -121,13 +127,13 @@ def run(args) -> dict:
                         centre, radius, windows[w, h - 1], windows[w, h:], parents, f))
     out = {"checkpoint": args.checkpoint, "subjects": names, "windows": len(windows), "reaction_s": args.reaction,
            "samples": args.samples, "rows": [], "capsules": []}
-    names = [ckpt.skeleton.joint_names[j] for j in bones(parents)[1]]  # a bone is named by its child joint
+    bone_names = [ckpt.skeleton.joint_names[j] for j in bones(parents)[1]]  # a bone is named by its child joint
     for (c, mode), v in covered.items():
         bone, body, each = (np.mean([x[i] for x in v], axis=0) for i in (0, 1, 2))
         out["capsules"].append({"level": c, "mode": mode} | {f"bone@{k}": float(x) for k, x in zip(at, bone)}
                                | {f"body@{k}": float(x) for k, x in zip(at, body)}
                                | {"each_bone": {n: {k: float(each[i, b]) for i, k in enumerate(at)}
-                                                for b, n in enumerate(names)}})
+                                                for b, n in enumerate(bone_names)}})
     for t in args.stopping:
         travel = np.array([x[1] for x in rows[(t, cal.coverage, args.modes[0])]])
         iso = HUMAN_SPEED * (args.reaction + t)

@@ -371,4 +371,3 @@ def test_cross_fit_models_are_sampled_as_the_checkpoint_they_stand_in_for(two_fo
     other = load_checkpoint(tmp_path / "hot-fold.safetensors").info["calibration"]
     assert other["joint"] == same["joint"] and other["body"] == same["body"]
     assert "temperature 1.0 (it records temperature 1.7)" in caplog.text
-

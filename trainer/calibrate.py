@@ -157,7 +157,8 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
         differ = {k: v for k, v in asdict(SamplingConfig.for_checkpoint(other)).items() if as_checkpoint.get(k, v) != v}
         if differ:
             log.info("cross-fit checkpoint %s is sampled as %s is: %s (it records %s)", path, checkpoint,
-                     ", ".join(f"{k} {as_checkpoint[k]}" for k in differ), ", ".join(f"{k} {v}" for k, v in differ.items()))
+                     ", ".join(f"{k} {as_checkpoint[k]}" for k in differ),
+                     ", ".join(f"{k} {v}" for k, v in differ.items()))
     sets = [held_out(c, data, meta, subjects if i == 0 else None, samples, seed + i, stride, batch_windows,
                      max_windows, loaded, **(sampling_overrides if i == 0 else as_checkpoint))
             for i, (c, loaded) in enumerate(zip([checkpoint, *cross_fit], [ckpt, *others])) if own or i > 0]
