@@ -222,6 +222,22 @@ def test_swept_capsules_hold_the_space_between_their_times():
     assert worst_unpadded > 0.01  # the capsules at the frames alone would not hold them
 
 
+def test_swept_over_several_people_is_each_persons_own():
+    rng = np.random.default_rng(11)
+    people = [read_prediction(_payload(_message(rng, k=0, f=f, j=j, stamp=stamp, step=step, track=f"p{i}")))
+              for i, (f, j, stamp, step) in enumerate([(5, 4, 100.0, 0.2), (3, 6, 100.13, 0.1), (7, 3, 99.9, 0.15)])]
+    space = OccupiedSpace(people)  # padded: frames, bones, stamps and steps all differ
+    for t0, t1 in ((100.25, 100.95), (100.0, 101.5), (100.3, 100.3), (98.0, 99.0), (100.5, 100.52)):
+        got = space.swept(t0, t1)
+        alone = [OccupiedSpace([p]).swept(t0, t1) for p in people]
+        np.testing.assert_array_equal(got.track, np.concatenate([np.full(len(s.track), i) for i, s in enumerate(alone)]))
+        for name in ("start", "end", "radius", "time", "bone"):
+            np.testing.assert_allclose(getattr(got, name), np.concatenate([getattr(s, name) for s in alone]),
+                                       atol=1e-6, err_msg=name)
+        assert got.outside_horizon == any(s.outside_horizon for s in alone)
+        assert got.bone_names == tuple(s.bone_names[0] for s in alone)
+
+
 def test_probability_within_counts_hypotheses_and_states_the_calibrated_bound():
     rng = np.random.default_rng(7)
     msgs = [_message(rng, 8, 4, 6, track="joint", envelope="joint 0.90 (conformal)"),

@@ -12,6 +12,7 @@ point (or the surface of a robot sphere) to the nearest capsule's surface, negat
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -226,28 +227,56 @@ class OccupiedSpace:
                 share[i] = _hypotheses_within(h, p.parents, p.limb_radius, x, distance)
         return Proximity(self.tracks, share, bound, bool(outside.any()))
 
+    @cached_property
+    def _rows_by_bone(self) -> np.ndarray:
+        """``[P * F, B, 7]``: each frame's capsules as start, direction and radius, the layout :meth:`swept`
+        gathers rows of (built on its first call)."""
+        return np.ascontiguousarray(self._rows.transpose(0, 2, 1))
+
     def swept(self, t0: float, t1: float) -> Swept:
         """Every person's capsules at ``t0``, at each future frame inside ``[t0, t1]`` and at ``t1``; each radius
         padded by half the largest move of an end plus half the change of radius to the neighbouring capsules of
-        the same bone, so that the capsules between two of them (interpolated) lie in their union."""
+        the same bone, so that the capsules between two of them (interpolated) lie in their union.
+
+        All people at once: each person's row of capsules ``[t0, its frames inside, t1]`` is laid out in one
+        array, the gaps taken along it and not across two people's rows."""
         if t1 < t0:
             raise ValueError(f"t1 ({t1}) is before t0 ({t0})")
-        parts, outside = [], False
-        for i, p in enumerate(self.predictions):
-            frames = p.frame_times()
-            times = np.unique(np.concatenate([[t0], frames[(frames > t0) & (frames < t1)], [t1]]))
-            a, d, r, out = self.at(times)
-            nb = len(self.bone_names[i])
-            a, r = a[:, i, :, :nb].transpose(1, 2, 0), r[i, :, :nb]  # [T, B, 3], [T, B]
-            e = a + d[:, i, :, :nb].transpose(1, 2, 0)
-            outside |= bool(out[i].any())
-            move = np.maximum(np.linalg.norm(np.diff(a, axis=0), axis=-1), np.linalg.norm(np.diff(e, axis=0), axis=-1))
-            gap = (move + np.abs(np.diff(r, axis=0))) / 2  # [T - 1, B]
-            pad = np.zeros_like(r)  # each capsule's: the larger gap of the two intervals it bounds
-            pad[:-1] = gap
-            pad[1:] = np.maximum(pad[1:], gap)
-            parts.append((a.reshape(-1, 3), e.reshape(-1, 3), (r + pad).reshape(-1), np.repeat(times, nb),
-                          np.full(r.size, i, np.intp), np.tile(np.arange(nb), len(times))))
-        empty = [np.zeros((0, 3), np.float32)] * 2 + [np.zeros(0, np.float32), np.zeros(0)] + [np.zeros(0, np.intp)] * 2
-        cols = [np.concatenate(c) for c in zip(*parts)] if parts else empty
-        return Swept(*cols, self.tracks, tuple(self.bone_names), outside)
+        n, f, b = self.radius.shape
+        rows = self._rows_by_bone
+        ends = np.array([t0, t1], np.float64)
+        i0, w, outside = self._frames_at(ends)  # [P, 2]
+        first = (np.arange(n) * f)[:, None]
+        x0 = rows[first + i0]
+        x = x0 + w[..., None, None] * (rows[first + np.minimum(i0 + 1, self.frames[:, None] - 1)] - x0)  # [P, 2, B, 7]
+        when = self.stamp[:, None] + (np.arange(f) + 1.0) * self.step[:, None]  # [P, F]
+        inside = (np.arange(f) < self.frames[:, None]) & (when > t0) & (when < t1)
+        count, lo = inside.sum(axis=1), np.argmax(inside, axis=1)  # the frames inside are a run: how many, the first
+        size = count + (2 if t1 > t0 else 1)  # t1 is a capsule of its own only when later than t0
+        offset = np.cumsum(size) - size
+        owner = np.repeat(np.arange(n), count)
+        k = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+        src, dst = owner * f + lo[owner] + k, offset[owner] + 1 + k
+        total = int(size.sum())
+        out = np.empty((total, b, 7), np.float32)
+        out[dst] = rows[src]
+        out[offset + size - 1] = x[:, 1]
+        out[offset] = x[:, 0]
+        times = np.empty(total)
+        times[dst] = when.reshape(-1)[src]
+        times[offset + size - 1] = t1
+        times[offset] = t0
+        start, end, radius = out[..., 0:3], out[..., 0:3] + out[..., 3:6], out[..., 6]
+        move = np.maximum(((start[1:] - start[:-1]) ** 2).sum(axis=-1), ((end[1:] - end[:-1]) ** 2).sum(axis=-1))
+        gap = (np.sqrt(move) + np.abs(radius[1:] - radius[:-1])) / 2  # [R - 1, B]
+        gap[offset[1:] - 1] = 0.0  # from one person's row to the next's
+        pad = np.zeros_like(radius)  # each capsule's: the larger gap of the two intervals it bounds
+        pad[:-1] = gap
+        pad[1:] = np.maximum(pad[1:], gap)
+        track = np.repeat(np.arange(n), size * b)
+        bone = np.tile(np.arange(b), total)
+        nb = np.array([len(names) for names in self.bone_names], np.intp).reshape(n)
+        keep = slice(None) if (nb == b).all() else bone < nb[track]  # the padding bones left out
+        return Swept(np.ascontiguousarray(start.reshape(-1, 3)[keep]), end.reshape(-1, 3)[keep],
+                     (radius + pad).reshape(-1)[keep], np.repeat(times, b)[keep], track[keep], bone[keep],
+                     self.tracks, tuple(self.bone_names), bool(outside.any()))
