@@ -91,34 +91,30 @@ def _distance(x: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.sqrt(ax * ax + ay * ay + az * az)
 
 
-def _sq(v: np.ndarray) -> np.ndarray:
-    """Squared lengths of the rows of ``v`` ``[M, 3]``."""
-    return np.einsum("ij,ij->i", v, v)
-
-
-def _hypotheses_within(h: np.ndarray, parents, limb_radius: np.ndarray, x: np.ndarray, distance: float) -> np.ndarray:
-    """The share of hypotheses ``h`` ``[K, J, 3]`` with a bone (to its limb radius) within ``distance`` of each point
-    ``x`` ``[N, 3]``. Points beyond reach of the ball around all the hypotheses' joints cannot be that close and
-    are not measured; for the others, the squared distance to every bone comes from two matrix products
-    (``|x - a|^2`` and ``(x - a).d`` expanded), not from arrays of differences."""
-    pa, ch = bones(parents)
-    share = np.zeros(len(x))
-    flat = h.reshape(-1, 3)
-    centre = flat.mean(axis=0)
-    ball = np.sqrt(_sq(flat - centre).max()) + float(np.max(limb_radius[ch])) + distance
-    inside = np.flatnonzero(_sq(x - centre) <= ball * abs(ball))
-    if not len(inside):
+def _hypotheses_within(h: np.ndarray, parent: np.ndarray, child: np.ndarray, reach: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The share of each person's hypotheses ``h`` ``[G, K, J, 3]`` with a bone within its ``reach`` ``[G, B]`` (the
+    query's distance plus the limb radius) of each point ``x`` ``[N, 3]``: ``[G, N]``. The bones are
+    ``parent``-``child`` ``[G, B]`` (joint indices). A point measures only the bones whose hull is within reach (the
+    ball around the bone's centre over the hypotheses that holds all of its segments), and those over every
+    hypothesis; the pairs are gathered coordinates first, as :func:`_distance` takes them."""
+    g, n = len(h), len(x)
+    h3 = np.ascontiguousarray(h.transpose(3, 0, 2, 1))  # [3, G, J, K]
+    people = np.arange(g)[:, None]
+    a, e = h3[:, people, parent], h3[:, people, child]  # [3, G, B, K]
+    d = e - a
+    centre = 0.5 * (a + e).mean(axis=-1)  # [3, G, B]
+    ra, re = a - centre[..., None], e - centre[..., None]
+    hull = np.sqrt(np.maximum(ra[0] * ra[0] + ra[1] * ra[1] + ra[2] * ra[2],
+                              re[0] * re[0] + re[1] * re[1] + re[2] * re[2]).max(axis=-1)) + reach  # [G, B]
+    q = [x[:, i][None, :, None] - centre[i][:, None, :] for i in range(3)]  # [G, N, B] each
+    person, point, bone = np.nonzero(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= (hull * np.abs(hull))[:, None, :])
+    share = np.zeros((g, n))
+    if not len(person):
         return share
-    a = h[:, pa].reshape(-1, 3)  # [K * B, 3]
-    d = h[:, ch].reshape(-1, 3) - a
-    q = x[inside]
-    u = q @ d.T - np.einsum("ij,ij->i", a, d)  # (x - a).d  [n, K * B]
-    dd = _sq(d)
-    s = np.clip(u / np.maximum(dd, 1e-18), 0.0, 1.0)
-    dist2 = _sq(q)[:, None] - 2.0 * (q @ a.T) + _sq(a) - s * (2.0 * u - s * dd)
-    reach = np.tile(distance + limb_radius[ch], len(h))  # [K * B]
-    close = (dist2 <= reach * np.abs(reach)).reshape(len(q), len(h), len(ch)).any(axis=2)  # [n, K]
-    share[inside] = close.mean(axis=1)
+    close = _distance(x.T[:, point, None], a[:, person, bone], d[:, person, bone]) <= reach[person, bone][:, None]
+    pair = person * n + point  # the candidates come ordered by person, point and bone: one run per (person, point)
+    first = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+    share[person[first], point[first]] = np.logical_or.reduceat(close, first, axis=0).mean(axis=1)  # [runs, K]
     return share
 
 
@@ -131,7 +127,8 @@ class OccupiedSpace:
         self.predictions = list(predictions)
         self.tracks = tuple(p.track_id for p in self.predictions)
         n, f = len(self.predictions), max((p.horizon for p in self.predictions), default=1)
-        b = max((len(bones(p.parents)[1]) for p in self.predictions), default=1)
+        self._bones = [bones(p.parents) for p in self.predictions]  # each person's (parent, child) joint indices
+        b = max((len(child) for _, child in self._bones), default=1)
         self.start = np.full((3, n, f, b), FAR, np.float32)
         self.direction = np.zeros((3, n, f, b), np.float32)
         self.radius = np.zeros((n, f, b), np.float32)
@@ -148,7 +145,7 @@ class OccupiedSpace:
             for x in (self.start[:, i], self.direction[:, i]):
                 x[:, fp:] = x[:, fp - 1:fp]
             self.radius[i, fp:] = self.radius[i, fp - 1]
-            self.bone_names.append(tuple(p.joint_names[c] for c in bones(p.parents)[1]))
+            self.bone_names.append(tuple(p.joint_names[c] for c in self._bones[i][1]))
         rows = np.concatenate([self.start, self.direction, self.radius[None]])  # [7, P, F, B]
         self._rows = np.ascontiguousarray(rows.transpose(1, 2, 0, 3)).reshape(n * f, 7, b)  # one gather for all
 
@@ -219,12 +216,20 @@ class OccupiedSpace:
         a, d, r, outside = self.at(t)
         near = (_distance(x.T[:, None, :, None], a, d) - r <= distance).any(axis=-1)  # [P, N]: a capsule that close
         i0, w, _ = self._frames_at(np.array([t]))
+        groups: dict[tuple[int, ...], list[int]] = {}  # the people whose hypotheses stack: usually everyone
         for i, p in enumerate(self.predictions):
             bound[i] = np.where(near[i], 1.0, p.guarantee.body_miss(len(p.joint_names)))
             if p.hypotheses:
-                f0, f1 = int(i0[i, 0]), min(int(i0[i, 0]) + 1, p.horizon - 1)
-                h = p.positions[:, f0] + w[i, 0] * (p.positions[:, f1] - p.positions[:, f0])  # [K, J, 3]
-                share[i] = _hypotheses_within(h, p.parents, p.limb_radius, x, distance)
+                groups.setdefault((p.hypotheses, len(p.joint_names), len(self._bones[i][1])), []).append(i)
+        for members in groups.values():
+            h = []
+            for i in members:
+                p, f0 = self.predictions[i], int(i0[i, 0])
+                x0 = p.positions[:, f0]
+                h.append(x0 + w[i, 0] * (p.positions[:, min(f0 + 1, p.horizon - 1)] - x0))  # [K, J, 3]
+            parent, child = (np.stack(v) for v in zip(*(self._bones[i] for i in members)))
+            reach = np.float32(distance) + np.stack([self.predictions[i].limb_radius[c] for i, c in zip(members, child)])
+            share[members] = _hypotheses_within(np.stack(h), parent, child, reach.astype(np.float32), x)
         return Proximity(self.tracks, share, bound, bool(outside.any()))
 
     @cached_property
