@@ -270,6 +270,35 @@ def test_probability_within_counts_hypotheses_and_states_the_calibrated_bound():
     assert got.bound[0, -1] == pytest.approx(0.6) and people[0].guarantee.body_miss(17) == 1.0  # 17 x 0.1: none
 
 
+def test_probability_within_prunes_no_bone_that_reaches_a_point():
+    rng = np.random.default_rng(12)
+    people = _people(rng, 3, k=16, f=4, j=7)
+    space, t, d = OccupiedSpace(people), 100.047, 0.25
+    targets = []  # points about the reach from joints of single hypotheses: inside some bones' reach, outside most
+    for _ in range(60):
+        p = people[rng.integers(len(people))]
+        joint = p.positions[rng.integers(p.hypotheses), 1, rng.integers(7)]
+        u = rng.normal(size=3)
+        targets.append(joint + u / np.linalg.norm(u) * rng.uniform(0.0, 0.6))
+    points = np.array(targets)
+    got = space.probability_within(points, d, t).share
+    for i, p in enumerate(people):
+        frames = p.stamp + (np.arange(p.horizon) + 1) * p.step
+        f0 = int(np.searchsorted(frames, t)) - 1
+        w = np.float32((t - frames[f0]) / p.step)
+        pose = (p.positions[:, f0] + w * (p.positions[:, f0 + 1] - p.positions[:, f0])).astype(np.float64)  # [K, J, 3]
+        pa, ch = bones(p.parents)
+        a, e = pose[:, pa], pose[:, ch]  # [K, B, 3]
+        x = points[:, None, None, :]
+        s = np.clip(((x - a) * (e - a)).sum(-1) / ((e - a) ** 2).sum(-1), 0, 1)
+        dist = np.linalg.norm(x - a - s[..., None] * (e - a), axis=-1) - p.limb_radius[ch]  # [N, K, B]
+        margin = np.abs(dist - d).min(axis=2)
+        want = (dist <= d).any(axis=2)
+        clear = margin > 1e-5  # a float32 rounding away from the edge
+        np.testing.assert_array_equal(got[i][clear.all(axis=1)], want[clear.all(axis=1)].mean(axis=1))
+        assert 0 < want.mean() < 1 and clear.all(axis=1).mean() > 0.9
+
+
 def test_the_store_keeps_each_persons_newest_and_leaves_stale_ones_out():
     rng = np.random.default_rng(8)
     now = [100.0]
