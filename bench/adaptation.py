@@ -56,9 +56,9 @@ def sh(*cmd, **kw) -> subprocess.CompletedProcess:
     return r
 
 
-# Candidate recipes, fixed before either is measured: a stronger fine-tune (lr 1e-4, half of every batch from
-# CMU) and configs/finetune-cell.yaml's (half that learning rate, three quarters of every batch from CMU). Both
-# are distilled into the serving student (student_init), not into a fresh one.
+# Candidate recipes, fixed before either is measured: configs/finetune-cell.yaml's (lr 1e-4, half of every batch
+# from CMU) and a gentler fine-tune (half that learning rate, three quarters of every batch from CMU). Both are
+# distilled into the serving student (student_init), not into a fresh one.
 RECIPES = {
     "lr1e-4-cmu0.5": {"lr": 1.0e-4, "cmu_weight": 0.5},
     "lr5e-5-cmu0.75": {"lr": 5.0e-5, "cmu_weight": 0.75},
@@ -103,13 +103,18 @@ log: {{status_line: false}}
     edge.wait(60)
 
 
+def pause(frames: np.ndarray, t0: float, t1: float) -> float:
+    """The longest time without a frame between ``t0`` and ``t1`` (frames' arrival times, sorted)."""
+    inside = frames[(frames > t0) & (frames < t1)]
+    return float(np.diff(np.concatenate([[t0], inside, [t1]])).max())
+
+
 def swap_check(work: Path, student: Path, port: int) -> dict:
     """The held-out session streamed at 120 Hz into edge-predict serving the shipped student; 6 s in, the new
     student replaces the configured file. From what a subscriber received and the predictor's status:
     the switch, the longest gap between predictions, resets, frames accepted."""
     import os
     import threading
-
 
     from edge import messages
     from edge.io.zenoh_session import open_peer
@@ -133,11 +138,12 @@ log: {{status_line: false}}
             break
     threading.Thread(target=lambda: lines.extend(edge.stdout), daemon=True).start()
     session = open_peer([f"tcp/127.0.0.1:{port}"])
-    got, statuses = [], []
+    got, statuses, frames = [], [], []
     subs = [session.declare_subscriber("hrc/cell1/prediction/*", lambda s: got.append(
                 (time.time(), messages.decode(s.payload.to_bytes(), messages.PREDICTION).model))),
             session.declare_subscriber("hrc/cell1/predictor/status", lambda s: statuses.append(
-                messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS)))]
+                messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS))),
+            session.declare_subscriber("hrc/cell1/skeleton/*", lambda s: frames.append(time.time()))]
     replay = subprocess.Popen([*EDGE_REPLAY, str(work / "session-heldout.npz"), "--subject", "S05",
                                "--rate", "120", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -164,6 +170,8 @@ log: {{status_line: false}}
     return {"predictions": len(models), "switched_at_prediction": switch, "models": sorted(set(models)),
             "switches": int(sum(a != b for a, b in zip(models, models[1:]))),
             "gap_at_the_switch_s": float(times[switch] - times[switch - 1]),
+            # the input's own pause in that gap (the replay's between two clips), if the switch fell after one
+            "frames_paused_before_the_switch_s": pause(np.array(frames), times[switch - 1], times[switch]),
             "longest_gap_within_1.5_s_of_the_replacement_s": float(gaps[near].max()), "prediction_period_s": 0.1,
             "file_replaced_to_first_new_prediction_s": float(times[switch] - replaced),
             "frames_received": int(last.frames_received), "frames_accepted": int(last.frames_accepted),

@@ -1,5 +1,5 @@
 # Fine-tune the shipped teacher on a cell's own recordings, without forgetting CMU (the recipe, docs/training.md:
-# lr 5e-5 and CMU at 0.75, chosen over lr 1e-4 and 0.5 on validation data by `python -m bench.adaptation`).
+# lr 1e-4 and CMU at 0.5, chosen over lr 5e-5 and 0.75 on validation data by `python -m bench.adaptation`).
 # Then distil it (configs/distill-cell.yaml), calibrate, `trainer compare` against the serving model, and
 # deploy by replacing the configured checkpoint file (edge-predict swaps it in without a restart).
 #
@@ -12,8 +12,8 @@ data:
   path: ../runs/cell.npz           # the cell's sessions (trainer import-recordings): its train split
   validation_fraction: 0.1         # of the cell's training clips, held out (the validation session stays out)
   mix:
-    - path: ../../shared/data/cmu/clips.npz   # three quarters of every batch from the original data: no
-      weight: 0.75                 # forgetting (less the base's validation clips, kept out to measure it)
+    - path: ../../shared/data/cmu/clips.npz   # half of every batch from the original data: no
+      weight: 0.5                  # forgetting (less the base's validation clips, kept out to measure it)
 model:                             # the shipped teacher's shape (configs/train-cmu.yaml)
   observed: 25
   horizon: 100
@@ -34,7 +34,7 @@ model:                             # the shipped teacher's shape (configs/train-
 optim:
   batch_size: 64
   iterations: 1500                 # ~5 min on 2 CPU cores
-  lr: 5.0e-5                       # a sixth of the original's: adapt, do not retrain
+  lr: 1.0e-4                       # a third of the original's: adapt, do not retrain
   lr_schedule: cosine
   warmup: 100
   ema: 0.995

@@ -122,4 +122,4 @@ def test_the_shipped_recipe_fits_the_shipped_teacher():
         {k: v for k, v in teacher.model.to_dict().items() if k != "dropout"}
     assert (cfg.model.target, cfg.model.heading, cfg.model.coordinates, cfg.model.proportions) == \
         (teacher.target, teacher.heading, teacher.coordinates, teacher.proportions)
-    assert [m.weight for m in cfg.data.mix] == [0.75]  # the recipe bench/adaptation.py chose on validation data
+    assert [m.weight for m in cfg.data.mix] == [0.5]  # the recipe bench/adaptation.py chose on validation data
