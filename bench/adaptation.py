@@ -118,6 +118,7 @@ def swap_check(work: Path, student: Path, port: int) -> dict:
 
     from edge import messages
     from edge.io.zenoh_session import open_peer
+    from edge.recording.loaders import load_mcap_frames
 
     model = work / "serving.safetensors"
     shutil.copyfile(SHIPPED, model)
@@ -138,12 +139,11 @@ log: {{status_line: false}}
             break
     threading.Thread(target=lambda: lines.extend(edge.stdout), daemon=True).start()
     session = open_peer([f"tcp/127.0.0.1:{port}"])
-    got, statuses, frames = [], [], []
+    got, statuses = [], []
     subs = [session.declare_subscriber("hrc/cell1/prediction/*", lambda s: got.append(
                 (time.time(), messages.decode(s.payload.to_bytes(), messages.PREDICTION).model))),
             session.declare_subscriber("hrc/cell1/predictor/status", lambda s: statuses.append(
-                messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS))),
-            session.declare_subscriber("hrc/cell1/skeleton/*", lambda s: frames.append(time.time()))]
+                messages.decode(s.payload.to_bytes(), messages.PREDICTOR_STATUS)))]
     replay = subprocess.Popen([*EDGE_REPLAY, str(work / "session-heldout.npz"), "--subject", "S05",
                                "--rate", "120", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -158,6 +158,8 @@ log: {{status_line: false}}
     for s in subs:
         s.undeclare()
     session.close()
+    # when the predictor received each frame (the recording's log times; the same clock as ``got``'s)
+    frames = np.array(sorted(t for f in sorted(folder.glob("*.mcap")) for t, _, _ in load_mcap_frames(f))) / 1e9
     models = [m for _, m in got]
     switch = next(i for i, m in enumerate(models) if m != models[0])
     times = np.array([t for t, _ in got])
