@@ -3,7 +3,7 @@ how the calibration people are weighed.
 
     .venv/bin/python -m bench.calibration_transfer [--checkpoint edge/assets/transfusion-cmu.safetensors]
         [--cross-fit runs/fold1/student-shallow/model.safetensors ...] [--data ../shared/data/cmu/clips.npz]
-        [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--leave-one-out] [--json out.json]
+        [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--coverage 0.9] [--leave-one-out] [--json out.json]
 
 Only held-out people (those the checkpoint's training held out, and with ``--cross-fit`` those each fold's
 model held out, scored by that model; never the test subjects). Two designs:
@@ -42,11 +42,11 @@ AT = (0.5, 1.0, 1.5, 2.0)
 
 
 def coverage(score: np.ndarray, fit: np.ndarray, held: np.ndarray, people: np.ndarray | None = None,
-             unit: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+             unit: np.ndarray | None = None, level: float = 0.9) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Per future frame: the share of ``held`` windows' joints inside the per-joint scale that
-    :meth:`Calibration.fit` fits on the ``fit`` windows (every person alike when ``people`` is given); with
+    :meth:`Calibration.fit` fits at ``level`` on the ``fit`` windows (every person alike when ``people`` is given); with
     ``unit`` (``[W, F, J]`` metres, :meth:`HeldOut.units`) also the mean radius on the ``held`` windows."""
-    cal = Calibration.fit(score[fit], score[fit], 0.9, FLOOR_M, {}, people=None if people is None else people[fit])
+    cal = Calibration.fit(score[fit], score[fit], level, FLOOR_M, {}, people=None if people is None else people[fit])
     scale = cal.scale("joint")[None, :, None]
     share = (score[held] <= scale).mean(axis=(0, 2))
     return share if unit is None else (share, (scale * unit[held]).mean(axis=(0, 2)))
@@ -64,6 +64,7 @@ def main(argv=None) -> None:
     p.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
     p.add_argument("--joint-speed", type=float, nargs="+", default=[0.0],
                    help="shares of each joint's own speed in its motion term to try (with every weight but 0)")
+    p.add_argument("--coverage", type=float, default=0.9, help="the level fitted and judged (0.9, 0.99, 0.999)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--json")
@@ -92,10 +93,10 @@ def main(argv=None) -> None:
                     per, radius = {}, {}
                     for q in names:
                         c, r = coverage(score, people != q, people == q, people if balance == "person" else None,
-                                        unit)
+                                        unit, args.coverage)
                         per[q], radius[q] = c[cols], r[cols]
-                    worst = float(max(np.abs(c - 0.9).max() for c in per.values()))
-                    mean = float(np.mean([np.abs(c - 0.9).max() for c in per.values()]))
+                    worst = float(max(np.abs(c - args.coverage).max() for c in per.values()))
+                    mean = float(np.mean([np.abs(c - args.coverage).max() for c in per.values()]))
                     rows.append({"weight": weight, "joint_speed": joint, "envelope": name, "balance": balance,
                                  "worst_error": worst,
                                  "mean_worst_error": mean,
@@ -106,8 +107,9 @@ def main(argv=None) -> None:
                 a = np.isin(people, args.group)
                 if a.all() or not a.any():
                     raise SystemExit(f"--group {args.group} must name some but not all of the people {names}")
-                one, two = coverage(score, a, ~a)[cols], coverage(score, ~a, a)[cols]
-                worst = float(max(np.abs(one - 0.9).max(), np.abs(two - 0.9).max()))
+                one = coverage(score, a, ~a, level=args.coverage)[cols]
+                two = coverage(score, ~a, a, level=args.coverage)[cols]
+                worst = float(max(np.abs(one - args.coverage).max(), np.abs(two - args.coverage).max()))
                 rows.append({"weight": weight, "joint_speed": joint, "envelope": name,
                              "forward": dict(zip(at, one.tolist())),
                              "backward": dict(zip(at, two.tolist())), "worst_error": worst})
