@@ -173,7 +173,7 @@ log: {{status_line: false}}
             "switches": int(sum(a != b for a, b in zip(models, models[1:]))),
             "gap_at_the_switch_s": float(times[switch] - times[switch - 1]),
             # the input's own pause in that gap (the replay's between two clips), if the switch fell after one
-            "frames_paused_before_the_switch_s": pause(np.array(frames), times[switch - 1], times[switch]),
+            "frames_paused_before_the_switch_s": pause(frames, times[switch - 1], times[switch]),
             "longest_gap_within_1.5_s_of_the_replacement_s": float(gaps[near].max()), "prediction_period_s": 0.1,
             "file_replaced_to_first_new_prediction_s": float(times[switch] - replaced),
             "frames_received": int(last.frames_received), "frames_accepted": int(last.frames_accepted),

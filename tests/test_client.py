@@ -230,7 +230,8 @@ def test_swept_over_several_people_is_each_persons_own():
     for t0, t1 in ((100.25, 100.95), (100.0, 101.5), (100.3, 100.3), (98.0, 99.0), (100.5, 100.52)):
         got = space.swept(t0, t1)
         alone = [OccupiedSpace([p]).swept(t0, t1) for p in people]
-        np.testing.assert_array_equal(got.track, np.concatenate([np.full(len(s.track), i) for i, s in enumerate(alone)]))
+        owners = np.concatenate([np.full(len(s.track), i) for i, s in enumerate(alone)])
+        np.testing.assert_array_equal(got.track, owners)
         for name in ("start", "end", "radius", "time", "bone"):
             np.testing.assert_allclose(getattr(got, name), np.concatenate([getattr(s, name) for s in alone]),
                                        atol=1e-6, err_msg=name)

@@ -91,7 +91,8 @@ def _distance(x: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.sqrt(ax * ax + ay * ay + az * az)
 
 
-def _hypotheses_within(h: np.ndarray, parent: np.ndarray, child: np.ndarray, reach: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _hypotheses_within(h: np.ndarray, parent: np.ndarray, child: np.ndarray, reach: np.ndarray,
+                       x: np.ndarray) -> np.ndarray:
     """The share of each person's hypotheses ``h`` ``[G, K, J, 3]`` with a bone within its ``reach`` ``[G, B]`` (the
     query's distance plus the limb radius) of each point ``x`` ``[N, 3]``: ``[G, N]``. The bones are
     ``parent``-``child`` ``[G, B]`` (joint indices). A point measures only the bones whose hull is within reach (the
@@ -228,8 +229,8 @@ class OccupiedSpace:
                 x0 = p.positions[:, f0]
                 h.append(x0 + w[i, 0] * (p.positions[:, min(f0 + 1, p.horizon - 1)] - x0))  # [K, J, 3]
             parent, child = (np.stack(v) for v in zip(*(self._bones[i] for i in members)))
-            reach = np.float32(distance) + np.stack([self.predictions[i].limb_radius[c] for i, c in zip(members, child)])
-            share[members] = _hypotheses_within(np.stack(h), parent, child, reach.astype(np.float32), x)
+            limb = np.stack([self.predictions[i].limb_radius[c] for i, c in zip(members, child)])  # [G, B]
+            share[members] = _hypotheses_within(np.stack(h), parent, child, np.float32(distance) + limb, x)
         return Proximity(self.tracks, share, bound, bool(outside.any()))
 
     @cached_property
