@@ -151,7 +151,26 @@ def test_the_recording_shows_the_switch(swap_run):
     assert ("status", 0) in models and ("status", 1) in models
 
 
-def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
+class Output:
+    """A process's output read line by line in a thread of its own, waited for with a deadline."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self._thread.start()
+
+    def wait_for(self, text: str, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while not any(text in line for line in list(self.lines)):
+            assert time.monotonic() < end, f"no {text!r} within {seconds} s:\n{''.join(self.lines)[-3000:]}"
+            time.sleep(0.05)
+
+    def text(self) -> str:
+        self._thread.join(30)
+        return "".join(self.lines)
+
+
+def test_sighup_asks_for_a_swap_and_does_not_kill_even_when_another_thread_receives_it(tmp_path):
     port = free_port()
     config = tmp_path / "cell.yaml"
     config.write_text(f"zenoh:\n  listen: [tcp/127.0.0.1:{port}]\nsource:\n  kind: zenoh\n"
@@ -159,24 +178,21 @@ def test_sighup_asks_for_a_swap_and_does_not_kill(tmp_path):
                       "log:\n  status_line: false\n")
     proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(config)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
     try:
-        for line in proc.stdout:
-            lines.append(line)
-            if "running: SIGHUP loads" in line:
-                break
-        proc.send_signal(signal.SIGHUP)
-        for line in proc.stdout:
-            lines.append(line)
-            if "model swap refused" in line:
-                break
+        out = Output(proc)
+        out.wait_for("running: SIGHUP loads", 120)
+        # the kernel may hand a process's signal to any of its threads; on Linux, kill() of a thread's id
+        # prefers that thread: here one of Zenoh's or torch's, never the main thread that runs the handlers
+        others = sorted(int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid)
+        os.kill(others[-1], signal.SIGHUP)
+        out.wait_for("model swap refused", 30)
         assert proc.poll() is None  # still running
         proc.send_signal(signal.SIGTERM)
-        rest, _ = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-    text = "".join(lines) + rest
+    text = out.text()
     assert proc.returncode == 0, text[-2000:]
     assert "SIGHUP received" in text and "it is the model already serving" in text
     footer = list(tmp_path.glob("rec/*.mcap"))

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import signal
 import sys
-import threading
+import time
 from pathlib import Path
 
 from edge.config import load_config
@@ -20,6 +21,7 @@ from edge.typedconfig import ConfigError
 
 log = logging.getLogger("edge")
 DEFAULT_CONFIG = "configs/cell.yaml"
+WAKE_S = 0.2  # the main thread wakes this often: a signal the kernel gave another thread is handled within it
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,16 +52,9 @@ def main(argv: list[str] | None = None) -> int:
                   "starter configuration for a cell, --config names one", DEFAULT_CONFIG)
         return 2
     init_zenoh_log()
-    app = None
-
-    def on_hangup(*_) -> None:
-        if app is None:
-            log.info("SIGHUP received while starting: ignored (nothing serves yet)")
-        else:
-            log.info("SIGHUP received: loading %s", app.models.path)
-            app.models.request_in_background("SIGHUP")
-
-    signal.signal(signal.SIGHUP, on_hangup)  # from the start: SIGHUP never kills the process
+    # a handler only queues the signal (SimpleQueue.put is safe there); the main thread logs and acts on it
+    signals: queue.SimpleQueue[int] = queue.SimpleQueue()
+    signal.signal(signal.SIGHUP, lambda signum, _: signals.put(signum))  # from the start: never kills the process
     try:
         cfg = load_config(asset(DEMO_CELL) if args.demo else args.config or DEFAULT_CONFIG)
         cfg.zenoh.listen = args.listen or cfg.zenoh.listen
@@ -75,14 +70,34 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         log.error("%s", exc)
         return 2
-    done = threading.Event()
+    while not signals.empty():
+        log.info("SIGHUP received while starting: ignored (nothing served yet)")
+        signals.get()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _: (log.info("%s received, shutting down", signal.Signals(signum).name),
-                                              done.set()))
+        signal.signal(sig, lambda signum, _: signals.put(signum))
     log.info("running: SIGHUP loads %s again (a hot swap), SIGINT or SIGTERM stops", app.models.path)
-    done.wait(args.duration)
+    serve_until_stopped(app, signals, args.duration)
     app.stop()
     return 0
+
+
+def serve_until_stopped(app: EdgeApp, signals: queue.SimpleQueue, duration: float | None) -> None:
+    """Act on the queued signals until SIGINT or SIGTERM (or ``duration`` seconds): SIGHUP asks for a swap.
+
+    The wait is never unbounded: Python runs a handler only in the main thread, and a signal the kernel delivers
+    to another thread (any of Zenoh's or torch's) does not wake a main thread blocked without a timeout."""
+    end = None if duration is None else time.monotonic() + duration
+    while end is None or (left := end - time.monotonic()) > 0:
+        try:
+            signum = signals.get(timeout=WAKE_S if end is None else min(WAKE_S, left))
+        except queue.Empty:
+            continue
+        if signum == signal.SIGHUP:
+            log.info("SIGHUP received: loading %s", app.models.path)
+            app.models.request_in_background("SIGHUP")
+        else:
+            log.info("%s received, shutting down", signal.Signals(signum).name)
+            return
 
 
 if __name__ == "__main__":
