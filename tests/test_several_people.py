@@ -70,11 +70,11 @@ def test_not_enough_compute_for_everyone_degrades_fairly_and_says_so(tmp_path):
     assert max(rates.values()) < 9.0  # reduced ...
     assert health["achieved_rate_hz"] == min(rates.values())
     # ... alike for every track: from the moment all four are tracked, each has as many predictions as the
-    # others, give or take the one a round in progress adds (a rate over a few predictions, as on a busy
-    # machine, is too coarse to compare)
+    # others, give or take a round in progress at either end of the count, which can split there (a rate over
+    # a few predictions, as on a busy machine, is too coarse to compare)
     start = max(t[0] for t in times.values())
     counts = [sum(1 for x in t if x > start + 0.5) for t in times.values()]
-    assert min(counts) >= 3 and max(counts) - min(counts) <= max(1, 0.1 * max(counts)), counts
+    assert min(counts) >= 3 and max(counts) - min(counts) <= max(2, 0.1 * max(counts)), counts
     # each prediction waits for one call, whatever the backlog would be by now (the calls of the whole run: the
     # health was asked a second before the end, and a slow last round would be measured against calls before it)
     assert np.percentile(lat, 99) < snap["compute_p99_ms_all"] / 1e3 + 0.3, (lat, snap["compute_p99_ms_all"])
