@@ -280,6 +280,25 @@ def test_weighing_every_person_alike_is_the_quantile_of_the_people_mixed_evenly(
     np.testing.assert_array_equal(same, conformal_quantile(values, 0.9, len(values)))
 
 
+def test_each_level_can_weigh_the_windows_its_own_way():
+    rng = np.random.default_rng(4)
+    people = np.array(["A"] * 3000 + ["B"] * 300 + ["C"] * 300)
+    spread_of = {"A": 1.0, "B": 2.0, "C": 3.0}  # the people of few windows have the larger scores
+    model = rng.gamma(2.0, 1.0, (len(people), 4, 3)) * np.array([spread_of[q] for q in people])[:, None, None]
+    zero = 2 * model
+    levels = (0.9, 0.99, 0.999)
+    window = Calibration.fit(model, zero, levels, 0.02, {})
+    person = Calibration.fit(model, zero, levels, 0.02, {}, people=people)  # every person alike, as before
+    mixed = Calibration.fit(model, zero, levels, 0.02, {}, people=people, balance=("window", "person", "person"))
+    assert mixed.joint == window.joint and mixed.body == window.body and mixed.levels == person.levels
+    assert all(p.joint[0] > w.joint[0] for p, w in zip(person.levels, window.levels))  # the small people's tail
+    assert Calibration.fit(model, zero, levels, 0.02, {}, people=people, balance="window") == window
+    with pytest.raises(ValueError, match="one per coverage level"):
+        Calibration.fit(model, zero, levels, 0.02, {}, people=people, balance=("window", "person"))
+    with pytest.raises(ValueError, match="needs each window's person"):
+        Calibration.fit(model, zero, levels, 0.02, {}, balance="person")
+
+
 @pytest.fixture(scope="module")
 def two_folds(tmp_path_factory):
     """Two tiny real models of one recipe, each holding out a different person of the shipped sample."""
@@ -324,6 +343,17 @@ def test_trainer_calibrate_cross_fits_on_every_folds_held_out_people(two_folds, 
     assert two["joint"] != one["joint"]  # the other fold's people changed the scale
     third = load_checkpoint(even).info["calibration"]
     assert third["fitted_on"]["balance"] == "person" and third["joint"] != two["joint"]
+    # each level weighed its own way: 0.9 as every window alike, the higher levels as every person alike
+    mixed = tmp_path / "mixed.safetensors"
+    assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(b), *common, "--balance", "window", "person",
+                 "person", "--out", str(mixed)]) == 0
+    fourth = load_checkpoint(mixed).info["calibration"]
+    assert fourth["fitted_on"]["balance"] == {"0.9": "window", "0.99": "person", "0.999": "person"}
+    assert fourth["coverage"] == 0.9 and fourth["joint"] == two["joint"] and fourth["body"] == two["body"]
+    assert fourth["levels"] == third["levels"] != two["levels"]
+    assert main(["calibrate", "--checkpoint", str(a), *common, "--balance", "window", "person",
+                 "--out", str(tmp_path / "two-of-three.safetensors")]) == 2  # one per level, or one for all
+    assert not (tmp_path / "two-of-three.safetensors").exists()
     # each person is scored by one model only: a fold holding out the same person is refused, nothing written
     assert main(["calibrate", "--checkpoint", str(a), "--cross-fit", str(a), *common,
                  "--out", str(tmp_path / "twice.safetensors")]) == 2

@@ -94,7 +94,7 @@ def cmd_calibrate(args) -> int:
     try:
         calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples,
                   seed=args.seed, coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
-                  cross_fit=args.cross_fit or (), balance=args.balance,
+                  cross_fit=args.cross_fit or (), balance=args.balance[0] if len(args.balance) == 1 else tuple(args.balance),
                   **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}),
                   **({} if args.joint_speed is None else {"joint_speed": args.joint_speed}))
     except ValueError as exc:  # a bad setting or a cross-fit model that does not fit (DatasetError is one too)
@@ -216,8 +216,9 @@ def _calibrate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cross-fit", nargs="+", metavar="CHECKPOINT", type=path_argument,
                    help="the same recipe trained with other people held out: each is scored on its own held-out "
                         "clips and pooled with the checkpoint's (more held-out people than one training leaves)")
-    p.add_argument("--balance", choices=["window", "person"], default="window",
-                   help="every calibration window weighs alike (default), or every person")
+    p.add_argument("--balance", choices=["window", "person"], nargs="+", default=["window"],
+                   help="every calibration window weighs alike (default), or every person: one for every level, or "
+                        "one per --coverage level")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int)
 

@@ -43,6 +43,7 @@ SPEED_FRAMES = 5  # the observed frames the speed is measured over
 JOINT_SPEED = 0.0  # the share of each joint's own speed in its motion term (bench/calibration_transfer.py)
 LEVELS = (0.9, 0.99, 0.999)  # the coverages trainer calibrate fits (the first is the checkpoint's own)
 SCALES = ("joint", "body", "zero_velocity_joint", "zero_velocity_body")
+BALANCE = ("window", "person")  # how the calibration windows weigh in a level's quantile: each alike, or each person
 
 
 def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
@@ -148,27 +149,37 @@ class Calibration:
     @classmethod
     def fit(cls, model_scores: np.ndarray, zero_scores: np.ndarray, coverage: float | tuple[float, ...],
             floor: float, fitted_on: dict, speed_weight: float = 0.0, speed_frames: int = SPEED_FRAMES,
-            people: np.ndarray | None = None, joint_speed: float = 0.0) -> Calibration:
+            people: np.ndarray | None = None, joint_speed: float = 0.0,
+            balance: str | tuple[str, ...] | None = None) -> Calibration:
         """From ``[W, F, J]`` scores of the model and of zero velocity on ``W`` calibration windows, at one
-        coverage or several (the first is the calibration's own, the others its :attr:`levels`); with
-        ``people`` (``[W]``, each window's person) every person weighs alike (:func:`person_weights`), else
-        every window does."""
+        coverage or several (the first is the calibration's own, the others its :attr:`levels`). ``balance``
+        (one of :data:`BALANCE`, or one per coverage): ``"person"`` weighs every person alike
+        (:func:`person_weights`, from ``people``, ``[W]``, each window's person), ``"window"`` every window; by
+        default every person alike where ``people`` is given, else every window."""
         w, f, j = model_scores.shape
-        weights, n = (None, w) if people is None else person_weights(np.asarray(people))
         coverages = (coverage,) if np.isscalar(coverage) else tuple(coverage)
         if len(set(coverages)) != len(coverages):
             raise ValueError(f"coverage levels must differ, got {coverages}")
+        if balance is None:
+            balance = "window" if people is None else "person"
+        balances = (balance,) * len(coverages) if isinstance(balance, str) else tuple(balance)
+        if len(balances) != len(coverages) or not set(balances) <= set(BALANCE):
+            raise ValueError(f"balance must be one of {BALANCE} or one per coverage level {coverages}, got {balance}")
+        if "person" in balances and people is None:
+            raise ValueError("every person alike needs each window's person (people)")
+        weights, n_person = (None, w) if people is None else person_weights(np.asarray(people))
         pooled = {}
         for name, s in (("joint", model_scores), ("zero_velocity_joint", zero_scores)):
             pooled[name] = s.transpose(0, 2, 1).reshape(w * j, f)  # every joint of every window
             pooled[name.replace("joint", "body")] = s.max(-1)  # a window's worst joint
         per_value = None if weights is None else {k: weights if "body" in k else np.repeat(weights, j) for k in SCALES}
 
-        def level(c: float) -> Level:
+        def level(c: float, by: str) -> Level:
+            n = n_person if by == "person" else w
             return Level(c, *(tuple(float(x) for x in conformal_quantile(
-                pooled[k], c, n, None if per_value is None else per_value[k])) for k in SCALES), supported(c, n))
+                pooled[k], c, n, per_value[k] if by == "person" else None)) for k in SCALES), supported(c, n))
 
-        own, *others = (level(float(c)) for c in coverages)
+        own, *others = (level(float(c), by) for c, by in zip(coverages, balances))
         return cls(own.coverage, floor, *(getattr(own, k) for k in SCALES), fitted_on, speed_weight, speed_frames,
                    joint_speed, tuple(others), own.supported)
 
