@@ -3,7 +3,7 @@ how the calibration people are weighed.
 
     .venv/bin/python -m bench.calibration_transfer [--checkpoint edge/assets/transfusion-cmu.safetensors]
         [--cross-fit runs/fold1/student-shallow/model.safetensors ...] [--data ../shared/data/cmu/clips.npz]
-        [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--coverage 0.9] [--leave-one-out] [--json out.json]
+        [--weights 0 0.25 0.5 0.75 1] [--joint-speed 0] [--coverage 0.9 ...] [--leave-one-out] [--json out.json]
 
 Only held-out people (those the checkpoint's training held out, and with ``--cross-fit`` those each fold's
 model held out, scored by that model; never the test subjects). Two designs:
@@ -17,10 +17,11 @@ model held out, scored by that model; never the test subjects). Two designs:
 
 for each weight of the motion term (the radius is ``scale x (spread + weight x speed x frames ahead +
 floor)``, :mod:`edge.model.calibration`; weight 0 is the spread alone) and each share of the speed that is the
-joint's own (``--joint-speed``; 0: every joint the mean joint speed), at 0.5/1/1.5/2 s. The rule: the
-setting whose worst coverage error over the horizons is smallest: for groups, the worst of both
-directions; left out one by one, the mean over the people of each one's worst (a person of a dozen
-windows is noisy, and one of them must not decide).
+joint's own (``--joint-speed``; 0: every joint the mean joint speed), at 0.5/1/1.5/2 s, and for each level
+(``--coverage``, one or several: the same scores serve every level). The rule, at each level: the setting whose
+worst coverage error over the horizons is smallest: for groups, the worst of both directions; left out one by
+one, the mean over the people of each one's worst (a person of a dozen windows is noisy, and one of them must
+not decide).
 Zero velocity is scored the same way (a ball around the last observed pose with the same motion term).
 """
 
@@ -64,7 +65,8 @@ def main(argv=None) -> None:
     p.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0])
     p.add_argument("--joint-speed", type=float, nargs="+", default=[0.0],
                    help="shares of each joint's own speed in its motion term to try (with every weight but 0)")
-    p.add_argument("--coverage", type=float, default=0.9, help="the level fitted and judged (0.9, 0.99, 0.999)")
+    p.add_argument("--coverage", type=float, nargs="+", default=[0.9],
+                   help="the levels fitted and judged, each on its own (0.9, 0.99, 0.999)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--json")
@@ -87,60 +89,60 @@ def main(argv=None) -> None:
         metres = [s.units(FLOOR_M, weight, joint) for s in sets] if args.leave_one_out else None
         for k, name in enumerate(("model", "zero velocity")):
             score = np.concatenate([b[k] for b in both])
-            if args.leave_one_out:
-                unit = np.concatenate([m[k] for m in metres])
-                for balance in ("window", "person"):
-                    per, radius = {}, {}
-                    for q in names:
-                        c, r = coverage(score, people != q, people == q, people if balance == "person" else None,
-                                        unit, args.coverage)
-                        per[q], radius[q] = c[cols], r[cols]
-                    worst = float(max(np.abs(c - args.coverage).max() for c in per.values()))
-                    mean = float(np.mean([np.abs(c - args.coverage).max() for c in per.values()]))
-                    rows.append({"weight": weight, "joint_speed": joint, "envelope": name, "balance": balance,
-                                 "worst_error": worst,
-                                 "mean_worst_error": mean,
-                                 "people": {q: dict(zip(at, c.tolist())) for q, c in per.items()},
-                                 "radius": {q: dict(zip(at, r.tolist())) for q, r in radius.items()},
-                                 "mean_radius": dict(zip(at, np.mean(list(radius.values()), axis=0).tolist()))})
-            else:
-                a = np.isin(people, args.group)
-                if a.all() or not a.any():
-                    raise SystemExit(f"--group {args.group} must name some but not all of the people {names}")
-                one = coverage(score, a, ~a, level=args.coverage)[cols]
-                two = coverage(score, ~a, a, level=args.coverage)[cols]
-                worst = float(max(np.abs(one - args.coverage).max(), np.abs(two - args.coverage).max()))
-                rows.append({"weight": weight, "joint_speed": joint, "envelope": name,
-                             "forward": dict(zip(at, one.tolist())),
-                             "backward": dict(zip(at, two.tolist())), "worst_error": worst})
+            for level in args.coverage:
+                setting = {"coverage": level, "weight": weight, "joint_speed": joint, "envelope": name}
+                if args.leave_one_out:
+                    unit = np.concatenate([m[k] for m in metres])
+                    for balance in ("window", "person"):
+                        per, radius = {}, {}
+                        for q in names:
+                            c, r = coverage(score, people != q, people == q, people if balance == "person" else None,
+                                            unit, level)
+                            per[q], radius[q] = c[cols], r[cols]
+                        rows.append(setting | {
+                            "balance": balance,
+                            "worst_error": float(max(np.abs(c - level).max() for c in per.values())),
+                            "mean_worst_error": float(np.mean([np.abs(c - level).max() for c in per.values()])),
+                            "people": {q: dict(zip(at, c.tolist())) for q, c in per.items()},
+                            "radius": {q: dict(zip(at, r.tolist())) for q, r in radius.items()},
+                            "mean_radius": dict(zip(at, np.mean(list(radius.values()), axis=0).tolist()))})
+                else:
+                    a = np.isin(people, args.group)
+                    if a.all() or not a.any():
+                        raise SystemExit(f"--group {args.group} must name some but not all of the people {names}")
+                    one = coverage(score, a, ~a, level=level)[cols]
+                    two = coverage(score, ~a, a, level=level)[cols]
+                    rows.append(setting | {
+                        "forward": dict(zip(at, one.tolist())), "backward": dict(zip(at, two.tolist())),
+                        "worst_error": float(max(np.abs(one - level).max(), np.abs(two - level).max()))})
     if args.leave_one_out:
-        print("\n| weight | joint's own speed | envelope | each | " + " | ".join(f"{q} left out" for q in names)
+        print("\n| level | weight | joint's own speed | envelope | each | " + " | ".join(f"{q} left out" for q in names)
               + " | worst error | mean of each person's worst | mean radius, each person alike (m) |\n|---|---|---|---|"
-              + "---|" * (len(names) + 3))
+              + "---|" * (len(names) + 4))
         for r in rows:
-            print(f"| {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | {r['balance']} | " + " | ".join(
-                " / ".join(f"{x:.2f}" for x in r["people"][q].values()) for q in names)
-                + f" | {r['worst_error']:.3f} | {r['mean_worst_error']:.3f} | "
-                + " / ".join(f"{x:.3f}" for x in r["mean_radius"].values()) + " |")
+            print(f"| {r['coverage']:g} | {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | {r['balance']} | "
+                  + " | ".join(" / ".join(f"{x:.3f}" for x in r["people"][q].values()) for q in names)
+                  + f" | {r['worst_error']:.3f} | {r['mean_worst_error']:.4f} | "
+                  + " / ".join(f"{x:.3f}" for x in r["mean_radius"].values()) + " |")
     else:
         rest = sorted(set(names) - set(args.group))
-        print(f"\n| weight | joint's own speed | envelope | fit {'+'.join(args.group)} -> {'+'.join(rest)} | fit "
-              f"{'+'.join(rest)} -> {'+'.join(args.group)} | worst error |\n|---|---|---|---|---|---|")
+        print(f"\n| level | weight | joint's own speed | envelope | fit {'+'.join(args.group)} -> {'+'.join(rest)} | fit "
+              f"{'+'.join(rest)} -> {'+'.join(args.group)} | worst error |\n|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | "
+            print(f"| {r['coverage']:g} | {r['weight']:g} | {r['joint_speed']:g} | {r['envelope']} | "
                   f"{' / '.join(f'{x:.3f}' for x in r['forward'].values())} | "
                   f"{' / '.join(f'{x:.3f}' for x in r['backward'].values())} | {r['worst_error']:.3f} |")
-    model = [r for r in rows if r["envelope"] == "model"]
     key = "mean_worst_error" if args.leave_one_out else "worst_error"  # one small person's noise must not decide
-    best = min(model, key=lambda r: r[key])
-    print(f"\nsmallest {key.replace('_', ' ')} of the model's envelope: weight {best['weight']:g}, joint's own "
-          f"speed {best['joint_speed']:g}"
-          + (f", every {best['balance']} alike" if args.leave_one_out else "") + f" ({best[key]:.3f})")
+    best = []
+    for level in args.coverage:
+        pick = min((r for r in rows if r["envelope"] == "model" and r["coverage"] == level), key=lambda r: r[key])
+        best.append({k: pick[k] for k in ("coverage", "weight", "joint_speed", key)}
+                    | ({"balance": pick["balance"]} if args.leave_one_out else {}))
+        print(f"at {level:g}, the smallest {key.replace('_', ' ')} of the model's envelope: weight {pick['weight']:g}, "
+              f"joint's own speed {pick['joint_speed']:g}"
+              + (f", every {pick['balance']} alike" if args.leave_one_out else "") + f" ({pick[key]:.4f})")
     save(args.json, {"checkpoint": args.checkpoint, "cross_fit": args.cross_fit, "windows": len(people),
-                     "people": names,
-                     "best": {k: best[k] for k in ("weight", "joint_speed", "envelope", key)}
-                     | ({"balance": best["balance"]} if args.leave_one_out else {}), "rows": rows},
-         "bench.calibration_transfer", argv)
+                     "people": names, "best": best, "rows": rows}, "bench.calibration_transfer", argv)
 
 
 if __name__ == "__main__":
