@@ -184,6 +184,27 @@ def test_the_calibration_folds_hold_out_every_training_person_once():
     assert set().union(*held) == set(ast.literal_eval(trained) if isinstance(trained, str) else trained)
 
 
+@pytest.mark.parametrize("fold", [1, 2])
+@pytest.mark.parametrize("depth, shipped", [(2, "transfusion-cmu.safetensors"), (4, "transfusion-cmu-4block.safetensors")])
+def test_the_shipped_recipes_fold_students_are_its_recipe_with_the_folds_people_held_out(fold, depth, shipped):
+    """edge/assets/crossfit/residual-fold*-student-*: the students a calibration of the default (two blocks) and
+    of the four-block student is cross-fitted with: the same network and distillation, the fold's people held out."""
+    import ast
+
+    from edge.model.checkpoint import load_checkpoint
+    from trainer.config import TrainConfig
+
+    student = load_checkpoint(ROOT / "edge" / "assets" / "crossfit" / f"residual-fold{fold}-student-{depth}block.safetensors")
+    model = load_checkpoint(ROOT / "edge" / "assets" / shipped)
+    assert student.model == model.model and student.rate == model.rate
+    assert student.info["distill_iterations"] == model.info["distill_iterations"]
+    assert student.info["teacher_sampling"] == model.info["teacher_sampling"]
+    clips = student.info["validation_clips"]
+    held = {c.split("/")[0] for c in (ast.literal_eval(clips) if isinstance(clips, str) else clips)}
+    config = load_yaml(ROOT / "configs" / "crossfit" / f"train-cmu-fold{fold}.yaml", TrainConfig)
+    assert held == set(config.data.validation_subjects)
+
+
 @pytest.mark.parametrize("text, key, words", [
     ("predictor:\n  ddim_steps: 0\n", "predictor.ddim_steps", "at least 1"),
     ("predictor:\n  temperature: 3\n", "predictor.temperature", "(0, 2]"),
