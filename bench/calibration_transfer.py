@@ -89,10 +89,10 @@ def main(argv=None) -> None:
         metres = [s.units(FLOOR_M, weight, joint) for s in sets] if args.leave_one_out else None
         for k, name in enumerate(("model", "zero velocity")):
             score = np.concatenate([b[k] for b in both])
+            unit = np.concatenate([m[k] for m in metres]) if args.leave_one_out else None
             for level in args.coverage:
                 setting = {"coverage": level, "weight": weight, "joint_speed": joint, "envelope": name}
                 if args.leave_one_out:
-                    unit = np.concatenate([m[k] for m in metres])
                     for balance in ("window", "person"):
                         per, radius = {}, {}
                         for q in names:

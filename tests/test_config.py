@@ -185,7 +185,8 @@ def test_the_calibration_folds_hold_out_every_training_person_once():
 
 
 @pytest.mark.parametrize("fold", [1, 2])
-@pytest.mark.parametrize("depth, shipped", [(2, "transfusion-cmu.safetensors"), (4, "transfusion-cmu-4block.safetensors")])
+@pytest.mark.parametrize("depth, shipped", [(2, "transfusion-cmu.safetensors"),
+                                            (4, "transfusion-cmu-4block.safetensors")])
 def test_the_shipped_recipes_fold_students_are_its_recipe_with_the_folds_people_held_out(fold, depth, shipped):
     """edge/assets/crossfit/residual-fold*-student-*: the students a calibration of the default (two blocks) and
     of the four-block student is cross-fitted with: the same network and distillation, the fold's people held out."""
@@ -194,7 +195,8 @@ def test_the_shipped_recipes_fold_students_are_its_recipe_with_the_folds_people_
     from edge.model.checkpoint import load_checkpoint
     from trainer.config import TrainConfig
 
-    student = load_checkpoint(ROOT / "edge" / "assets" / "crossfit" / f"residual-fold{fold}-student-{depth}block.safetensors")
+    folds = ROOT / "edge" / "assets" / "crossfit"
+    student = load_checkpoint(folds / f"residual-fold{fold}-student-{depth}block.safetensors")
     model = load_checkpoint(ROOT / "edge" / "assets" / shipped)
     assert student.model == model.model and student.rate == model.rate
     assert student.info["distill_iterations"] == model.info["distill_iterations"]

@@ -10,8 +10,6 @@ import re
 import os
 import shutil
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -25,7 +23,8 @@ from edge.config import CellConfig
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.pipeline.predict_stage import checkpoint_id
 from edge.typedconfig import from_dict
-from tests.conftest import ROOT, SAMPLE, SHIPPED_CHECKPOINT, free_port
+from tests.conftest import SAMPLE, SHIPPED_CHECKPOINT, free_port
+from tests.test_faults_box import EdgePredict
 from tests.zenoh_util import Collector, Streamer, open_client, wait_connected
 
 pytestmark = pytest.mark.e2e
@@ -151,50 +150,25 @@ def test_the_recording_shows_the_switch(swap_run):
     assert ("status", 0) in models and ("status", 1) in models
 
 
-class Output:
-    """A process's output read line by line in a thread of its own, waited for with a deadline."""
-
-    def __init__(self, proc: subprocess.Popen):
-        self.lines: list[str] = []
-        self._thread = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
-        self._thread.start()
-
-    def wait_for(self, text: str, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while not any(text in line for line in list(self.lines)):
-            assert time.monotonic() < end, f"no {text!r} within {seconds} s:\n{''.join(self.lines)[-3000:]}"
-            time.sleep(0.05)
-
-    def text(self) -> str:
-        self._thread.join(30)
-        return "".join(self.lines)
-
-
 def test_sighup_asks_for_a_swap_and_does_not_kill_even_when_another_thread_receives_it(tmp_path):
     port = free_port()
     config = tmp_path / "cell.yaml"
     config.write_text(f"zenoh:\n  listen: [tcp/127.0.0.1:{port}]\nsource:\n  kind: zenoh\n"
                       f"predictor:\n  checkpoint: {SHIPPED_CHECKPOINT}\nrecording:\n  folder: {tmp_path / 'rec'}\n"
                       "log:\n  status_line: false\n")
-    proc = subprocess.Popen([sys.executable, "-m", "edge.runtime.cli", "--config", str(config)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    edge = EdgePredict(config)
     try:
-        out = Output(proc)
-        out.wait_for("running: SIGHUP loads", 120)
+        edge.wait_for("running: SIGHUP loads", 120)
         # the kernel may hand a process's signal to any of its threads; on Linux, kill() of a thread's id
         # prefers that thread: here one of Zenoh's or torch's, never the main thread that runs the handlers
-        others = sorted(int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid)
+        others = sorted(int(t) for t in os.listdir(f"/proc/{edge.proc.pid}/task") if int(t) != edge.proc.pid)
         os.kill(others[-1], signal.SIGHUP)
-        out.wait_for("model swap refused", 30)
-        assert proc.poll() is None  # still running
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=30)
+        edge.wait_for("model swap refused", 30)
+        assert edge.proc.poll() is None  # still running
+        edge.stop(signal.SIGTERM, 30)  # exit code 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    text = out.text()
-    assert proc.returncode == 0, text[-2000:]
-    assert "SIGHUP received" in text and "it is the model already serving" in text
+        edge.close()
+    assert "SIGHUP received" in edge.text and "it is the model already serving" in edge.text
     footer = list(tmp_path.glob("rec/*.mcap"))
     assert footer and all(open(p, "rb").read()[-8:] == b"\x89MCAP0\r\n" for p in footer)  # closed properly
 

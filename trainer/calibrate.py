@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edge.model.calibration import (BALANCE, FLOOR_M, JOINT_SPEED, LEVELS, SPEED_FRAMES, SPEED_WEIGHT, Calibration,
-                                    motion_term, scores, spread, units)
+from edge.model.calibration import (FLOOR_M, JOINT_SPEED, LEVELS, SPEED_FRAMES, SPEED_WEIGHT, Calibration,
+                                    level_balances, motion_term, scores, spread, units)
 from edge.model.checkpoint import load_checkpoint, save_checkpoint
 from edge.model.predictor import MotionPredictor, SamplingConfig
 from edge.model.sampling import RecordedSampling
@@ -128,7 +128,8 @@ def compatible(main, other, name: str) -> None:
 def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None = None, meta: str | Path | None = None,
               subjects: list[str] | None = None, samples: int = 50, seed: int = 0, coverage: float | tuple = LEVELS,
               floor: float = FLOOR_M, stride: int = 5, batch_windows: int = 8, max_windows: int | None = None,
-              speed_weight: float = SPEED_WEIGHT, cross_fit: list[str] | tuple = (), balance: str | tuple = "window",
+              speed_weight: float = SPEED_WEIGHT, cross_fit: list[str] | tuple = (),
+              balance: str | tuple | list = "window",
               joint_speed: float = JOINT_SPEED, **sampling_overrides) -> Calibration:
     """Fit on ``subjects`` (default ``["validation"]``) and each ``cross_fit`` checkpoint's own held-out
     clips, and write the calibrated checkpoint to ``out`` (default: in place). Returns the calibration."""
@@ -139,10 +140,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
         raise ValueError(f"speed_weight must be >= 0, got {speed_weight}")
     if not 0 <= joint_speed <= 1:
         raise ValueError(f"joint_speed must be in [0, 1], got {joint_speed}")
-    balances = (balance,) * len(coverages) if isinstance(balance, str) else tuple(balance)
-    if len(balances) != len(coverages) or not set(balances) <= set(BALANCE):
-        raise ValueError(f"balance must be one of {BALANCE}, for every level or one per level "
-                         f"({', '.join(f'{c:g}' for c in coverages)}), got {balance!r}")
+    balances = level_balances(balance, coverages)  # checked before anything is scored
     subjects = subjects or ["validation"]
     ckpt = load_checkpoint(checkpoint)
     others = [load_checkpoint(other) for other in cross_fit]
@@ -176,7 +174,8 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     fitted_on = {"data": str(data), "subjects": subjects if own else [], "clips": sets[0].clips if own else [],
                  "windows": int(len(people)), "stride": stride, "hypotheses": samples, "seed": seed,
                  "sampling": sampling,
-                 "balance": balances[0] if len(set(balances)) == 1 else {f"{c:g}": b for c, b in zip(coverages, balances)},
+                 "balance": balances[0] if len(set(balances)) == 1 else {f"{c:g}": b
+                                                                         for c, b in zip(coverages, balances)},
                  "people": {p: int((people == p).sum()) for p in sorted(seen)}}
     if cross_fit:
         fitted_on["cross_fit"] = [s.source(subjects if own and i == 0 else ["validation"]) for i, s in enumerate(sets)]
@@ -192,7 +191,7 @@ def calibrate(checkpoint: str | Path, data: str | Path, out: str | Path | None =
     save_checkpoint(target, ckpt)
     f = ckpt.model.horizon
     at = {s: int(round(s * ckpt.rate)) - 1 for s in (0.5, 1.0, 1.5, 2.0) if int(round(s * ckpt.rate)) - 1 < f}
-    each = balances[0] if len(set(balances)) == 1 else " / ".join(balances)
+    each = " / ".join(balances) if len(set(balances)) > 1 else balances[0]
     log.info("calibrated %s on %d windows of %d people (%s%s), each %s alike: scale %s; written to %s", checkpoint,
              len(people), len(seen), ", ".join(sorted(seen)),
              f"; {len(cross_fit)} cross-fit models" if cross_fit else "", each,

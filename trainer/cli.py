@@ -94,7 +94,7 @@ def cmd_calibrate(args) -> int:
     try:
         calibrate(args.checkpoint, args.data, args.out, args.meta, args.subjects, samples=args.samples,
                   seed=args.seed, coverage=args.coverage, stride=args.stride, max_windows=args.max_windows,
-                  cross_fit=args.cross_fit or (), balance=args.balance[0] if len(args.balance) == 1 else tuple(args.balance),
+                  cross_fit=args.cross_fit or (), balance=args.balance,
                   **({} if args.speed_weight is None else {"speed_weight": args.speed_weight}),
                   **({} if args.joint_speed is None else {"joint_speed": args.joint_speed}))
     except ValueError as exc:  # a bad setting or a cross-fit model that does not fit (DatasetError is one too)

@@ -43,7 +43,7 @@ SPEED_FRAMES = 5  # the observed frames the speed is measured over
 JOINT_SPEED = 0.0  # the share of each joint's own speed in its motion term (bench/calibration_transfer.py)
 LEVELS = (0.9, 0.99, 0.999)  # the coverages trainer calibrate fits (the first is the checkpoint's own)
 SCALES = ("joint", "body", "zero_velocity_joint", "zero_velocity_body")
-BALANCE = ("window", "person")  # how the calibration windows weigh in a level's quantile: each alike, or each person
+BALANCE = ("window", "person")  # in a level's quantile every calibration window weighs alike, or every person
 
 
 def spread(hypotheses: np.ndarray, quantile: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +111,17 @@ def person_weights(people: np.ndarray) -> tuple[np.ndarray, float]:
     return w, float(w.sum() ** 2 / (w ** 2).sum())
 
 
+def level_balances(balance: str | tuple[str, ...] | list[str], coverages: tuple[float, ...]) -> tuple[str, ...]:
+    """How each of ``coverages`` weighs the calibration windows (:data:`BALANCE`): ``balance`` is one for every
+    level (a name, or a sequence of one) or one per level; ValueError otherwise."""
+    given = (balance,) if isinstance(balance, str) else tuple(balance)
+    balances = given * len(coverages) if len(given) == 1 else given
+    if len(balances) != len(coverages) or not set(balances) <= set(BALANCE):
+        raise ValueError(f"balance must be one of {BALANCE}, for every level or one per coverage level "
+                         f"({', '.join(f'{c:g}' for c in coverages)}), got {balance!r}")
+    return balances
+
+
 @dataclass(frozen=True)
 class Level:
     """The scales at one more coverage, fitted on the same scores as the calibration's own."""
@@ -162,9 +173,7 @@ class Calibration:
             raise ValueError(f"coverage levels must differ, got {coverages}")
         if balance is None:
             balance = "window" if people is None else "person"
-        balances = (balance,) * len(coverages) if isinstance(balance, str) else tuple(balance)
-        if len(balances) != len(coverages) or not set(balances) <= set(BALANCE):
-            raise ValueError(f"balance must be one of {BALANCE} or one per coverage level {coverages}, got {balance}")
+        balances = level_balances(balance, coverages)
         if "person" in balances and people is None:
             raise ValueError("every person alike needs each window's person (people)")
         weights, n_person = (None, w) if people is None else person_weights(np.asarray(people))
